@@ -1,0 +1,34 @@
+"""`python -m bench [--device cpu]`: every benchmark of the suite, one table each."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUITE = ["bench.physics", "bench.lqg", "bench.iteration"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--only", default=None, help="comma-separated subset of: " + ", ".join(SUITE))
+    args, rest = ap.parse_known_args()
+    names = SUITE if args.only is None else [f"bench.{n.split('.')[-1]}" for n in args.only.split(",")]
+    failed = []
+    for name in names:
+        print(f"\n===== {name} =====", flush=True)
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            print(f"(skipped: {e})")
+            continue
+        rc = mod.main(["--device", args.device, *rest])
+        if rc:
+            failed.append(name)
+    if failed:
+        print("failed:", ", ".join(failed))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+# The paper's 3-DoF planar arm (DESIGN section 4). Angles in degrees.
+name: planar3
+robot: planar3
+dt: 0.03
+substeps: 30
+obstacle_radius: 0.05
+obstacle_height: 0.4
+noise_smooth_sigma: 2.0
+train:
+  - {q0: [-90.0, 20.0, 2.0], target: [0.369, 0.651, 83.9], obstacle: [0.655, -0.058]}
+  - {q0: [-90.0, 20.0, 2.0], target: [0.391, 0.655, 81.4], obstacle: [0.696, -0.062]}
+  - {q0: [-90.0, 20.0, 2.0], target: [0.330, 0.686, 85.3], obstacle: [0.693, -0.093]}
+  - {q0: [-90.0, 20.0, 2.0], target: [0.643, 0.449, 51.5], obstacle: [0.678, -0.013]}
+test:
+  - {q0: [-90.0, 20.0, 2.0], target: [0.199, 0.717, 97.9], obstacle: [0.678, -0.088]}
+cost:
+  kind: sqrt
+  w1: 1.0e4
+  w2: 50.0
+  w3: 2.0e6
+  w4: 10.0
+  w5: 5.0e-2
+  w6: 2.0e3
+  w7: 1.0e-6
+  gamma1: 1.0e-10
+  gamma2: 1.0e-10
+  d_safe: 0.15
+policy:
+  hidden: [40, 40]
+  iterations: 5000
+  batch_size: 128
+  lr: 1.0e-3
+init:
+  kp: 1.0
+  kd: 0.3
+  variance: 1.0

@@ -1,0 +1,433 @@
+"""Dualist GPS (Algorithm 1 of the paper), one readable function: `run`.
+
+    1: initialize p_i                                   (PD-style TVLG)
+    2: for iteration k = 1..K:
+    3:   run p_i to collect samples D_i                 (batched Warp rollouts, seeded noise)
+    4:   fit linear-Gaussian dynamics to D_i            (fitted: GMM+NIW; analytic: Warp autodiff)
+    5:   fit the linearized global policy pbar_i        (regression or autograd Jacobian)
+    6:   update g_i and b_i from D_i                    (best / worst samples)
+    7:   adjust eps                                      (MDGPS step-size rule)
+    8:   optimize p_i under the dualist constraints     (batched dual solver)
+    9:   optimize pi_theta (eq. 13)                     (supervised step)
+
+MDGPS, B-MDGPS, D-MDGPS and "MDGPS no k/N worst" differ only in which constraints step 8 uses and
+which samples step 9 sees; the exploration noise is identical across variants.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dgps.config import Config
+from dgps.lqg import LinearGaussianPolicy, dualist_update, expected_cost, forward_pass
+from dgps.noise import exploration_noise
+from dgps.samples import SampleBatch
+from dgps.sampling import Rollouts, linear_gaussian_action, rollout
+from dgps.step_size import adapted_dualist_bounds, update_step_mult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PhaseTimer:
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        yield
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------------------------
+# components
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Components:
+    """Everything built once per run from the config (immutable models; learners keep state)."""
+
+    cfg: Config
+    robot: object
+    task: object  # dgps.task.ReachingTask
+    sim: object  # physics.ArmDynamics
+    dynamics_model: object  # FittedDynamics | AnalyticDynamics
+    policy: torch.nn.Module  # the global policy pi_theta
+    device: torch.device
+    train_ids: torch.Tensor  # [M] condition indices of the training conditions
+    test_ids: torch.Tensor  # [M_test]
+
+
+def build(cfg: Config) -> Components:
+    from dgps.dynamics_analytic import AnalyticDynamics
+    from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+    from dgps.policy import GlobalPolicy
+    from dgps.task import ReachingTask
+    from physics import ArmDynamics
+    from robots import load_robot
+
+    device = torch.device(cfg.device)
+    robot = load_robot(cfg.task.robot)
+    task = ReachingTask.from_config(cfg.task, robot)
+    sim = ArmDynamics(robot, cfg.task.dt, cfg.task.substeps, device=str(device), dtype=torch.float64)
+    M, n = task.n_train, robot.n_joints
+    train_ids = torch.arange(M)
+    test_ids = torch.arange(M, len(task.conditions))
+    d = cfg.dynamics
+    if d.kind == "fitted":
+        model = FittedDynamics(FittedDynamicsConfig(
+            n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_iterations * cfg.samples,
+            em_iters=d.em_iters, strength=d.prior_strength, reg=d.cov_floor, seed=cfg.seed))
+    else:
+        model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
+                                 cov_floor=d.cov_floor)
+    torch.manual_seed(cfg.seed)
+    policy = GlobalPolicy(task.dX, task.dU, hidden=tuple(cfg.task.policy.hidden)).to(device)
+    return Components(cfg, robot, task, sim, model, policy, device, train_ids, test_ids)
+
+
+# ----------------------------------------------------------------------------------------------
+# sampling
+# ----------------------------------------------------------------------------------------------
+def _initial_joint_state(comp: Components, ids: torch.Tensor, n_per: int) -> tuple[torch.Tensor, torch.Tensor]:
+    q0 = torch.stack([comp.task.conditions[i].q0 for i in ids.tolist()]).to(comp.device, torch.float64)
+    q0 = q0.repeat_interleave(n_per, 0)
+    return q0, torch.zeros_like(q0)
+
+
+def _state_fn(comp: Components, ids: torch.Tensor, n_per: int):
+    cond = ids.repeat_interleave(n_per).to(comp.device)
+    return lambda q, qd: comp.task.state(q, qd, cond)
+
+
+def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
+    """N noisy rollouts of every local controller: samples [M, N, T, ...] and the joint states."""
+    cfg = comp.cfg
+    M, N, T, dU = local.M, cfg.samples, cfg.horizon, local.dU
+    noise = exploration_noise(cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU,
+                              cfg.task.noise_smooth_sigma).to(comp.device)
+    rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
+    act = linear_gaussian_action(rep(local.K), rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
+    q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
+    ro = rollout(comp.sim.step, _state_fn(comp, comp.train_ids, N), q0, qd0, T, act)
+    x = ro.x.view(M, N, T, -1)
+    u = ro.u.view(M, N, T, dU)
+    cost = comp.task.cost.evaluate_trajectory(x, u)
+    valid = ro.finite.view(M, N) & torch.isfinite(cost).all(-1)
+    cost = torch.where(valid[..., None], cost, torch.zeros_like(cost))
+    return SampleBatch(x, u, cost, valid), ro
+
+
+@torch.no_grad()
+def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
+    """Noise-free rollouts of pi_theta from every condition (train then test); final EE distance [C]."""
+    ids = torch.arange(len(comp.task.conditions))
+    q0, qd0 = _initial_joint_state(comp, ids, 1)
+    net = comp.policy
+
+    def act(t, x):
+        return net(x).to(torch.float64)
+
+    ro = rollout(comp.sim.step, _state_fn(comp, ids, 1), q0, qd0, comp.cfg.horizon, act)
+    x_final = comp.task.state(ro.q[:, -1], ro.qd[:, -1], ids.to(comp.device))
+    g = x_final[:, comp.task.layout.g_slice]
+    npos = 2 if comp.task.planar else 3
+    dist = g[:, :npos].norm(dim=-1)
+    dist = torch.where(ro.finite, dist, torch.full_like(dist, float("nan")))
+    return ro, dist
+
+
+# ----------------------------------------------------------------------------------------------
+# the algorithm
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class AlgoState:
+    """What carries over between iterations (all checkpointed)."""
+
+    iteration: int
+    local: LinearGaussianPolicy  # p_i, [M, T, ...]
+    step_mult: torch.Tensor  # [M]
+    eta: torch.Tensor  # [M], warm start of the dual solver
+    prev: dict | None = None  # last iteration's pbar, new p_i, dynamics and cost, for the step rule
+
+
+def laplace_cost(policy: LinearGaussianPolicy, dynamics, cost) -> torch.Tensor:
+    mu, sigma = forward_pass(policy, dynamics)
+    return expected_cost(mu, sigma, cost)[0]
+
+
+def initial_state(comp: Components) -> AlgoState:
+    from dgps.init_controller import init_pd_policy
+
+    cfg, task = comp.cfg, comp.task
+    q0 = torch.stack([task.conditions[i].q0 for i in comp.train_ids.tolist()]).to(torch.float64)
+    hold = comp.sim.bias(q0.to(comp.device), torch.zeros_like(q0).to(comp.device)).cpu()  # gravity at q0
+    local = init_pd_policy(q0, cfg.horizon, task.dX, cfg.task.init.kp, cfg.task.init.kd,
+                           cfg.task.init.variance, hold_torque=hold).to(comp.device)
+    M = task.n_train
+    return AlgoState(0, local, torch.full((M,), cfg.algo.init_step_mult, dtype=torch.float64),
+                     torch.ones(M, dtype=torch.float64))
+
+
+def supervised_update(comp: Components, samples: SampleBatch, local: LinearGaussianPolicy,
+                      optimizer: torch.optim.Optimizer, generator: torch.Generator) -> float:
+    """Step 9 (eq. 13): fit pi_theta to the local controllers at every kept sample state."""
+    from dgps.policy import closed_form_covariance, supervised_step, supervised_targets
+
+    pc = comp.cfg.task.policy
+    x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst)
+    losses = supervised_step(comp.policy, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size,
+                             lr=pc.lr, generator=generator, optimizer=optimizer)
+    comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True).to(comp.policy.action_cov))
+    return float(losses[-50:].mean()) if len(losses) else float("nan")
+
+
+def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: PhaseTimer) -> tuple[AlgoState, dict]:
+    """One pass of Algorithm 1's loop body; returns the new state and this iteration's metrics."""
+    from dgps.good_bad import fit_trajectory_distribution, select_good_bad
+    from dgps.linearize_policy import linearize_policy
+
+    cfg, a, task = comp.cfg, comp.cfg.algo, comp.task
+    k, T, M = st.iteration, cfg.horizon, task.n_train
+
+    with timer("sampling"):  # step 3
+        samples, ro = sample_local(comp, st.local, k)
+    with timer("dynamics_fit"):  # step 4
+        dyn = comp.dynamics_model.update(samples)
+    with timer("cost_expansion"):
+        cost = task.cost.expand(samples.x, samples.u)
+    if k == 0:  # catch pi_theta up to the initial controllers before linearizing it
+        with timer("supervised"):
+            supervised_update(comp, samples, st.local, optimizer, generator)
+    with timer("pbar_fit"):  # step 5
+        pbar = linearize_policy(comp.policy, samples, method=a.pbar_method)
+    with timer("good_bad"):  # step 6
+        good = bad = good_idx = bad_idx = None
+        if a.use_good or a.use_bad:
+            good_idx, bad_idx = select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
+            good = fit_trajectory_distribution(samples, good_idx, a.good_bad_cov) if a.use_good else None
+            bad = fit_trajectory_distribution(samples, bad_idx, a.good_bad_cov) if a.use_bad else None
+    with timer("step_size"):  # step 7
+        step_mult = st.step_mult
+        if st.prev is not None:
+            p = st.prev
+            step_mult, _, _ = update_step_mult(
+                st.step_mult, laplace_cost(p["pbar"], p["dyn"], p["cost"]),
+                laplace_cost(p["local"], p["dyn"], p["cost"]), laplace_cost(pbar, dyn, cost),
+                a.min_step_mult, a.max_step_mult)
+        eps = a.base_kl_step * step_mult * T
+        chi = torch.full((M,), a.chi * T, dtype=torch.float64) if good is not None else None
+        xi = torch.full((M,), a.xi * T, dtype=torch.float64) if bad is not None else None
+        if a.adapt_dualist_bounds and (chi is not None or xi is not None):
+            cur = laplace_cost(st.local, dyn, cost)
+            bad_cost = laplace_cost(bad, dyn, cost) if bad is not None else cur
+            chi_a, xi_a = adapted_dualist_bounds(torch.full((M,), a.chi * T, dtype=torch.float64),
+                                                 torch.full((M,), a.xi * T, dtype=torch.float64),
+                                                 step_mult, bad_cost, cur)
+            chi = chi_a if chi is not None else None
+            xi = xi_a if xi is not None else None
+    with timer("dual_solve"):  # step 8
+        res = dualist_update(dyn, cost, pbar, good, bad, eps=eps, chi=chi, xi=xi, max_omega=a.max_omega,
+                             max_nu=a.max_nu, eta_init=st.eta)
+        ok = res.ok if res.ok is not None else torch.ones(M, dtype=torch.bool)
+        new_local = _keep_failed(res.policy, st.local, ok)
+    with timer("supervised"):  # step 9
+        sl_loss = supervised_update(comp, samples, new_local, optimizer, generator)
+    with timer("evaluation"):
+        gro, dist = sample_global(comp)
+
+    d, _ = task.cost.distance(samples.x)  # [M, N, T]
+    safe = task.cost.safe_distance_cost(samples.x)  # [M, N]
+    usable = samples.usable()
+    m = {
+        "iteration": k,
+        "safe_cost_total": float(safe[usable].sum()),
+        "n_touch": int(((d < 0).any(-1) & usable).sum()),
+        "n_unsafe": int(((d < cfg.task.cost.d_safe).any(-1) & usable).sum()),
+        "n_failed_samples": int((~usable).sum()),
+        "mean_sample_cost": float(samples.total_cost()[usable].mean()),
+        "final_dist_train": float(dist[: M].nanmean()),
+        "supervised_loss": sl_loss,
+        "n_passes": int(res.n_passes),
+    }
+    if len(comp.test_ids):
+        m["final_dist_test"] = float(dist[M:].nanmean())
+    for i in range(M):
+        m[f"final_dist_c{i}"] = float(dist[i])
+        m[f"eps_c{i}"] = float(eps[i])
+        m[f"step_mult_c{i}"] = float(step_mult[i])
+        m[f"kl_prior_c{i}"] = float(res.kl_prior[i])
+        m[f"kl_good_c{i}"] = float(res.kl_good[i])
+        m[f"kl_bad_c{i}"] = float(res.kl_bad[i])
+        m[f"eta_c{i}"] = float(res.eta[i])
+        m[f"omega_c{i}"] = float(res.omega[i])
+        m[f"nu_c{i}"] = float(res.nu[i])
+        m[f"feasible_c{i}"] = int(bool(res.feasible[i]))
+        m[f"fallback_c{i}"] = res.fallback[i] if res.fallback else "none"
+        m[f"update_ok_c{i}"] = int(bool(ok[i]))
+    new = AlgoState(k + 1, new_local, step_mult, torch.where(ok, res.eta, st.eta),
+                    prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost})
+    extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
+    return new, {"metrics": m, **extras}
+
+
+def _keep_failed(new: LinearGaussianPolicy, old: LinearGaussianPolicy, ok: torch.Tensor) -> LinearGaussianPolicy:
+    """Conditions whose update failed keep their previous controller (recorded in the metrics)."""
+    if bool(ok.all()):
+        return new
+    sel = ok.to(new.K.device)
+    pick = lambda a, b: torch.where(sel.view(-1, *([1] * (a.dim() - 1))), a, b.to(a))  # noqa: E731
+    return LinearGaussianPolicy(pick(new.K, old.K), pick(new.k, old.k), pick(new.cov, old.cov))
+
+
+# ----------------------------------------------------------------------------------------------
+# the run: loop, outputs, checkpoints
+# ----------------------------------------------------------------------------------------------
+def _lg_dict(obj) -> dict | None:
+    if obj is None:
+        return None
+    names = {"LinearGaussianPolicy": ("K", "k", "cov"), "LinearGaussianDynamics": ("F", "f", "cov", "x0_mean", "x0_cov"),
+             "QuadraticCost": ("L", "l", "c")}[type(obj).__name__]
+    return {"type": type(obj).__name__, **{n: getattr(obj, n).detach().cpu() for n in names}}
+
+
+def _lg_obj(d: dict | None, device):
+    if d is None:
+        return None
+    import dgps.lqg as lqg
+
+    cls = getattr(lqg, d["type"])
+    return cls(*[v.to(device) for k, v in d.items() if k != "type"])
+
+
+def _arm_points(comp: Components, q: torch.Tensor) -> np.ndarray:
+    """q [..., n] -> polyline points [..., n + 2, 3] (base, joints, end effector)."""
+    with torch.no_grad():
+        return comp.robot.link_poses(q.to(torch.float64).cpu())[..., :3, 3].numpy()
+
+
+def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows: list) -> dict:
+    prev = None if st.prev is None else {k: _lg_dict(v) for k, v in st.prev.items()}
+    return {
+        "iteration": st.iteration, "local": _lg_dict(st.local), "step_mult": st.step_mult, "eta": st.eta,
+        "prev": prev, "policy": comp.policy.state_dict(), "optimizer": optimizer.state_dict(),
+        "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
+        "dynamics_model": comp.dynamics_model.state_dict(), "metrics": rows,
+    }
+
+
+def restore_state(comp: Components, ck: dict, optimizer, generator) -> AlgoState:
+    comp.policy.load_state_dict(ck["policy"])
+    optimizer.load_state_dict(ck["optimizer"])
+    generator.set_state(ck["generator"])
+    torch.set_rng_state(ck["torch_rng"])
+    comp.dynamics_model.load_state_dict(ck["dynamics_model"])
+    prev = None if ck["prev"] is None else {k: _lg_obj(v, comp.device) for k, v in ck["prev"].items()}
+    return AlgoState(ck["iteration"], _lg_obj(ck["local"], comp.device), ck["step_mult"], ck["eta"], prev)
+
+
+def run(cfg: Config, run_dir: Path) -> list[dict]:
+    """Train for cfg.iterations (resuming from run_dir/checkpoints/last.pt if present); returns the metrics rows."""
+    from dgps.recording import RolloutRecorder
+    from dgps.run_io import MetricsTable, load_checkpoint, save_checkpoint
+
+    run_dir = Path(run_dir)
+    ck_dir = run_dir / "checkpoints"
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    comp = build(cfg)
+    optimizer = torch.optim.Adam(comp.policy.parameters(), lr=cfg.task.policy.lr)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    st = initial_state(comp)
+    rows: list[dict] = []
+    last = ck_dir / "last.pt"
+    if last.exists():
+        ck = load_checkpoint(last)
+        st = restore_state(comp, ck, optimizer, generator)
+        rows = list(ck["metrics"])
+        log.info("resumed from %s at iteration %d", last, st.iteration)
+    table = MetricsTable(run_dir / "metrics.csv", rows)
+    names = [f"train_{i}" for i in range(comp.task.n_train)] + [f"test_{i}" for i in range(len(comp.test_ids))]
+    rec = RolloutRecorder(run_dir / "rollouts.rrd" if cfg.record else None, run_name=run_dir.name,
+                          spawn=cfg.spawn_viewer, time_stride=cfg.record_stride)
+    if st.iteration == 0 or cfg.record:
+        conds = comp.task.conditions
+        rec.log_scene(torch.stack([c.target_position for c in conds]).numpy(),
+                      torch.stack([c.obstacle_position for c in conds]).numpy(),
+                      comp.task.obstacle_radius, comp.task.obstacle_height, names)
+    stop = _StopFlag()
+    bar = _progress(cfg, st.iteration)
+    try:
+        while st.iteration < cfg.iterations and not stop.requested:
+            timer = PhaseTimer()
+            st, out = iteration(comp, st, optimizer, generator, timer)
+            m = out["metrics"]
+            with timer("logging"):
+                M, N = comp.task.n_train, cfg.samples
+                q = out["rollouts"].q.view(M, N, cfg.horizon + 1, -1)
+                rec.log_rollouts(m["iteration"], names[:M], _arm_points(comp, q), cfg.task.dt,
+                                 good=None if out["good_idx"] is None else out["good_idx"].cpu().numpy(),
+                                 bad=None if out["bad_idx"] is None else out["bad_idx"].cpu().numpy())
+                gq = out["global_rollouts"].q
+                rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt, label="policy")
+            for name, sec in timer.seconds.items():
+                m[f"seconds_{name}"] = sec
+            m["seconds_iteration"] = sum(timer.seconds.values())
+            rec.log_metrics(m["iteration"], {k: v for k, v in m.items() if not k.startswith("fallback")})
+            table.append(m)
+            rows = table.rows
+            if st.iteration % cfg.checkpoint_every == 0 or st.iteration == cfg.iterations:
+                save_checkpoint(last, checkpoint_state(comp, st, optimizer, generator, rows))
+                torch.save(comp.policy.state_dict(), ck_dir / f"policy_iter{m['iteration']:03d}.pt")
+            bar.update(1)
+            bar.set_postfix(safe=f"{m['safe_cost_total']:.3g}", dist=f"{m['final_dist_train']:.3f}",
+                            cost=f"{m['mean_sample_cost']:.3g}", s=f"{m['seconds_iteration']:.1f}")
+    finally:
+        bar.close()
+        rec.close()
+        stop.restore()
+    if cfg.figures and rows:
+        from dgps.figures import plot_run
+
+        plot_run(run_dir, title=f"{cfg.task.name} {cfg.algo.name} {cfg.dynamics.kind} seed {cfg.seed}")
+    if stop.requested:
+        log.warning("stopped by signal after iteration %d; resume by running again in %s", st.iteration, run_dir)
+    return rows
+
+
+def _progress(cfg: Config, start: int):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.algo.name} s{cfg.seed}", disable=not cfg.progress,
+                dynamic_ncols=True)
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM ask the loop to stop after the current iteration's checkpoint; a second one stops now."""
+
+    def __init__(self):
+        import signal
+
+        self.requested = False
+        self._old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread
+                pass
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("signal %d: finishing this iteration and its checkpoint, then stopping", signum)
+
+    def restore(self):
+        import signal
+
+        for sig, h in self._old.items():
+            signal.signal(sig, h)

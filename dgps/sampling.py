@@ -1,0 +1,73 @@
+"""Batched rollouts of controllers through the simulator (Algorithm 1, step 3, and evaluation).
+
+All M*N trajectories advance together: one simulator call per control step for the whole batch.
+A trajectory whose state becomes non-finite is frozen (its later states are held at zero so the
+rest of the batch is unaffected), flagged in `finite`, and excluded downstream.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+log = logging.getLogger(__name__)
+
+StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+StateFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+ActionFn = Callable[[int, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    """x [B, T, dX], u [B, T, dU], q/qd [B, T+1, n] (joint state before each step and after the last),
+    finite [B] bool (False if the simulation went non-finite)."""
+
+    x: torch.Tensor
+    u: torch.Tensor
+    q: torch.Tensor
+    qd: torch.Tensor
+    finite: torch.Tensor
+
+
+def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+            action: ActionFn) -> Rollouts:
+    """Run `horizon` control steps. q0, qd0 [B, n]; action(t, x [B, dX]) -> u [B, dU]."""
+    B, n = q0.shape
+    q, qd = q0.clone(), qd0.clone()
+    finite = torch.ones(B, dtype=torch.bool, device=q0.device)
+    qs, qds, xs, us = [q], [qd], [], []
+    for t in range(horizon):
+        x = state(q, qd)
+        u = action(t, x)
+        ok = torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1)
+        if not bool(ok.all()):
+            finite &= ok
+            x = torch.where(finite[:, None], x, torch.zeros_like(x))
+            u = torch.where(finite[:, None], u, torch.zeros_like(u))
+        q, qd = step(torch.where(finite[:, None], q, torch.zeros_like(q)),
+                     torch.where(finite[:, None], qd, torch.zeros_like(qd)), u)
+        ok = torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1)
+        if not bool(ok.all()):
+            newly = finite & ~ok
+            log.warning("rollout: %d trajectories went non-finite at step %d; they are excluded",
+                        int(newly.sum()), t)
+            finite &= ok
+        q = torch.where(finite[:, None], q, torch.zeros_like(q))
+        qd = torch.where(finite[:, None], qd, torch.zeros_like(qd))
+        xs.append(x)
+        us.append(u)
+        qs.append(q)
+        qds.append(qd)
+    return Rollouts(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(qs, 1), torch.stack(qds, 1), finite)
+
+
+def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> ActionFn:
+    """u_t = K_t x_t + k_t + chol(C_t) n_t. K [B, T, dU, dX], k [B, T, dU], chol [B, T, dU, dU], noise [B, T, dU]."""
+    offset = k + (chol @ noise.unsqueeze(-1)).squeeze(-1)  # all time steps at once, [B, T, dU]
+
+    def act(t: int, x: torch.Tensor) -> torch.Tensor:
+        return (K[:, t] @ x.unsqueeze(-1)).squeeze(-1) + offset[:, t]
+
+    return act
