@@ -1,0 +1,115 @@
+"""Batched EM (dgps.gmm): monotone objective, recovery of a known mixture, exact helpers."""
+
+import numpy as np
+import pytest
+import torch
+
+from dgps.gmm import GMM, fit_gmm, moment_match
+
+DT = torch.float64
+
+
+def _mixture(seed: int, P: int = 1500):
+    """Three well-separated 2-D Gaussians with known weights, means, covariances."""
+    g = torch.Generator().manual_seed(seed)
+    w = torch.tensor([0.5, 0.3, 0.2], dtype=DT)
+    mu = torch.tensor([[0.0, 0.0], [6.0, 1.0], [-2.0, 7.0]], dtype=DT)
+    L = torch.tensor([[[1.0, 0.0], [0.5, 0.6]], [[0.4, 0.0], [-0.2, 1.2]], [[0.8, 0.0], [0.0, 0.3]]],
+                     dtype=DT)
+    lab = torch.multinomial(w, P, replacement=True, generator=g)
+    z = mu[lab] + torch.einsum("pij,pj->pi", L[lab], torch.randn(P, 2, generator=g, dtype=DT))
+    return z, w, mu, L @ L.mT
+
+
+@pytest.mark.parametrize("K", [3, 6])
+def test_em_never_decreases_objective(K):
+    z, *_ = _mixture(0)
+    gen = torch.Generator().manual_seed(1)
+    _, hist = fit_gmm(z[None], n_clusters=K, iters=60, tol=0.0, reg=1e-3, generator=gen)
+    h = hist[0]
+    assert h.shape[0] == 61  # tol 0 never stops early
+    assert torch.isfinite(h).all()
+    assert (h[1:] - h[:-1] >= -1e-10).all(), (h[1:] - h[:-1]).min()
+    assert h[-1] > h[0] + 1e-3  # it actually improved
+
+
+def test_em_recovers_known_mixture():
+    z, w, mu, cov = _mixture(2, P=3000)
+    gen = torch.Generator().manual_seed(3)
+    gmm, _ = fit_gmm(z[None], n_clusters=3, iters=200, tol=1e-10, reg=1e-6, generator=gen)
+    # match fitted components to true ones by nearest mean
+    d = torch.cdist(mu, gmm.means[0])
+    match = d.argmin(1)
+    assert sorted(match.tolist()) == [0, 1, 2]
+    # Monte-Carlo tolerances: ~4 standard errors at 3000 points
+    assert torch.allclose(gmm.weights[0, match], w, atol=0.04)
+    assert torch.allclose(gmm.means[0, match], mu, atol=0.15)
+    assert torch.allclose(gmm.covs[0, match], cov, atol=0.2)
+
+
+def test_zero_weight_points_are_ignored_and_batch_is_independent():
+    z, *_ = _mixture(4, P=400)
+    z2, *_ = _mixture(5, P=400)
+    init, _ = fit_gmm(z[None], n_clusters=3, iters=3, generator=torch.Generator().manual_seed(0))
+    ref, _ = fit_gmm(z[None], n_clusters=3, iters=20, tol=0.0, init=init)
+    # batch of 2: set 0 = z padded with 100 garbage points of weight 0; set 1 unrelated
+    pad = torch.full((100, 2), 1e3, dtype=DT)
+    zb = torch.stack([torch.cat([z, pad]), torch.cat([z2, z2[:100]])])
+    wb = torch.stack([torch.cat([torch.ones(400, dtype=DT), torch.zeros(100, dtype=DT)]),
+                      torch.ones(500, dtype=DT)])
+    init2 = GMM(init.weights.expand(2, -1), init.means.expand(2, -1, -1), init.covs.expand(2, -1, -1, -1))
+    out, _ = fit_gmm(zb, wb, n_clusters=3, iters=20, tol=0.0, init=init2)
+    assert torch.allclose(out.means[0], ref.means[0], atol=1e-8)
+    assert torch.allclose(out.covs[0], ref.covs[0], atol=1e-8)
+    assert torch.allclose(out.weights[0], ref.weights[0], atol=1e-10)
+
+
+def test_responsibilities_match_direct_densities():
+    z, *_ = _mixture(6, P=50)
+    gmm, _ = fit_gmm(z[None], n_clusters=3, iters=10, generator=torch.Generator().manual_seed(0))
+    r = gmm.responsibilities(z[None])[0]
+    dens = torch.stack([gmm.weights[0, k] * torch.distributions.MultivariateNormal(
+        gmm.means[0, k], gmm.covs[0, k]).log_prob(z).exp() for k in range(3)], -1)
+    assert torch.allclose(r, dens / dens.sum(-1, keepdim=True), atol=1e-10)
+    ll = gmm.log_likelihood(z[None])[0]
+    assert torch.allclose(ll, dens.sum(-1).log().mean(), atol=1e-10)
+
+
+def test_deterministic_given_generator():
+    z, *_ = _mixture(7, P=300)
+    a, ha = fit_gmm(z[None], n_clusters=4, generator=torch.Generator().manual_seed(9))
+    b, hb = fit_gmm(z[None], n_clusters=4, generator=torch.Generator().manual_seed(9))
+    assert torch.equal(a.means, b.means) and torch.equal(ha, hb)
+
+
+def test_moment_match_formula():
+    g = torch.Generator().manual_seed(0)
+    K, D = 4, 3
+    A = torch.randn(1, K, D, D, generator=g, dtype=DT)
+    gmm = GMM(torch.full((1, K), 0.25, dtype=DT), torch.randn(1, K, D, generator=g, dtype=DT),
+              A @ A.mT + 0.1 * torch.eye(D, dtype=DT))
+    p = torch.softmax(torch.randn(1, 5, K, generator=g, dtype=DT), -1)
+    mu0, phi = moment_match(gmm, p)
+    m, c = gmm.means[0].numpy(), gmm.covs[0].numpy()
+    for s in range(5):
+        ps = p[0, s].numpy()
+        mref = (ps[:, None] * m).sum(0)
+        cref = sum(ps[k] * (c[k] + np.outer(m[k] - mref, m[k] - mref)) for k in range(K))
+        np.testing.assert_allclose(mu0[0, s].numpy(), mref, atol=1e-12)
+        np.testing.assert_allclose(phi[0, s].numpy(), cref, atol=1e-12)
+
+
+def test_bad_input_raises():
+    with pytest.raises(ValueError, match="z"):
+        fit_gmm(torch.zeros(5, 2, dtype=DT))
+    with pytest.raises(ValueError, match="w"):
+        fit_gmm(torch.zeros(1, 5, 2, dtype=DT), -torch.ones(1, 5, dtype=DT))
+
+
+def test_safe_cholesky_rescues_semidefinite_elements():
+    from dgps.gmm import safe_cholesky
+    a = torch.stack([torch.eye(3, dtype=DT), torch.ones(3, 3, dtype=DT)])  # second is rank 1
+    L = safe_cholesky(a)
+    assert torch.isfinite(L).all()
+    assert torch.allclose(L[0], torch.eye(3, dtype=DT))
+    assert torch.allclose(L[1] @ L[1].T, a[1], atol=1e-6)

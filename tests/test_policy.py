@@ -1,0 +1,213 @@
+"""Global policy (dgps.policy) and its linearization pbar (dgps.linearize_policy)."""
+import pytest
+import torch
+
+from dgps.linearize_policy import fit_linear_gaussian, linearize_policy
+from dgps.lqg import LinearGaussianPolicy
+from dgps.policy import (GlobalPolicy, closed_form_covariance, eq13_loss, supervised_step,
+                         supervised_targets)
+from dgps.samples import SampleBatch
+
+DT = torch.float64
+
+
+def _spd(g, *shape, d):
+    A = torch.randn(*shape, d, d, generator=g, dtype=DT)
+    return A @ A.mT + 0.2 * torch.eye(d, dtype=DT)
+
+
+def _teacher(seed=0, S=400, dX=4, dU=2):
+    g = torch.Generator().manual_seed(seed)
+    K = torch.randn(dU, dX, generator=g, dtype=DT)
+    k = torch.randn(dU, generator=g, dtype=DT)
+    x = 3.0 + 2.0 * torch.randn(S, dX, generator=g, dtype=DT)  # off-centre: standardization matters
+    return x, x @ K.T + k, _spd(g, S, d=dU), K, k
+
+
+def test_eq13_loss_matches_explicit_sum():
+    x, mu, P, *_ = _teacher(1, S=20)
+    pol = GlobalPolicy(4, 2, dtype=DT)
+    pol.set_standardization(x)
+    with torch.no_grad():
+        d = pol(x) - mu
+        ref = sum(float(d[s] @ P[s] @ d[s]) for s in range(20)) / 20
+        assert abs(float(eq13_loss(pol, x, mu, P)) - ref) < 1e-10
+
+
+def test_supervised_step_lowers_loss_and_recovers_linear_teacher():
+    torch.manual_seed(0)
+    x, mu, P, K, k = _teacher(2)
+    pol = GlobalPolicy(4, 2, hidden=(40, 40), dtype=torch.float32)
+    pol.set_standardization(x)
+    with torch.no_grad():
+        before = float(eq13_loss(pol, x.float(), mu, P))
+    losses = supervised_step(pol, x, mu, P, iterations=200, batch_size=64, lr=2e-2,
+                             generator=torch.Generator().manual_seed(0))
+    assert losses.shape == (200,) and torch.isfinite(losses).all()
+    with torch.no_grad():
+        after = float(eq13_loss(pol, x.float(), mu, P))
+        xt, mut, *_ = _teacher(3, S=200)  # held-out states of the same teacher
+        rel = (pol(xt.float()).double() - (xt @ K.T + k)).norm() / (xt @ K.T + k).norm()
+    assert after < 0.01 * before
+    assert rel < 0.05
+
+
+def test_linear_network_recovers_teacher_exactly():
+    torch.manual_seed(0)
+    x, mu, P, K, k = _teacher(4)
+    pol = GlobalPolicy(4, 2, hidden=(), dtype=DT)
+    supervised_step(pol, x, mu, P, iterations=800, batch_size=None, lr=5e-2)
+    W, b = pol.net[0].weight.detach(), pol.net[0].bias.detach()
+    K_hat = W / pol.x_std
+    k_hat = b - K_hat @ pol.x_mean
+    assert torch.allclose(K_hat, K, atol=1e-4) and torch.allclose(k_hat, k, atol=1e-4)
+
+
+def test_precision_weighting_decides_the_compromise():
+    # one state, two contradicting targets: the minimizer is the precision-weighted mean
+    x = torch.zeros(2, 1, dtype=DT)
+    mu = torch.tensor([[0.0], [1.0]], dtype=DT)
+    P = torch.tensor([[[1.0]], [[3.0]]], dtype=DT)
+    pol = GlobalPolicy(1, 1, hidden=(), dtype=DT)
+    supervised_step(pol, x, mu, P, iterations=500, batch_size=None, lr=5e-2)
+    assert abs(float(pol(x[:1]).detach()) - 0.75) < 1e-4
+
+
+def test_closed_form_covariance_formula_and_optimality():
+    g = torch.Generator().manual_seed(5)
+    P = _spd(g, 50, d=3)
+    full = closed_form_covariance(P)
+    assert torch.allclose(full, torch.linalg.inv(P.mean(0)), atol=1e-12)
+    diag = closed_form_covariance(P, diagonal=True)
+    assert torch.allclose(diag, torch.diag(1.0 / P.mean(0).diagonal()), atol=1e-12)
+
+    def term(S):  # eq. 13 covariance term: mean_s tr(P_s S) - logdet S
+        return float(torch.einsum("sij,ji->s", P, S).mean() - torch.logdet(S))
+
+    for _ in range(5):
+        E = 1e-3 * torch.randn(3, 3, generator=g, dtype=DT)
+        assert term(full) <= term(full + E @ E.T + 1e-4 * torch.eye(3, dtype=DT))
+        dd = torch.diag(1e-3 * torch.randn(3, generator=g, dtype=DT))
+        assert term(diag) <= term(diag + dd)
+
+
+def _samples(M=2, N=7, T=3, dX=4, dU=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(M, N, T, dX, generator=g, dtype=DT)
+    u = torch.randn(M, N, T, dU, generator=g, dtype=DT)
+    cost = torch.rand(M, N, T, generator=g, dtype=DT)
+    return SampleBatch(x, u, cost)
+
+
+def test_supervised_targets_and_drop_worst():
+    s = _samples()
+    g = torch.Generator().manual_seed(1)
+    loc = LinearGaussianPolicy(torch.randn(2, 3, 2, 4, generator=g, dtype=DT),
+                               torch.randn(2, 3, 2, generator=g, dtype=DT), _spd(g, 2, 3, d=2))
+    x, mu, prec = supervised_targets(s, loc)
+    assert x.shape == (2 * 7 * 3, 4) and prec.shape == (42, 2, 2)
+    # entry (m=1, n=4, t=2) in (m, n, t) order
+    i = (1 * 7 + 4) * 3 + 2
+    assert torch.allclose(mu[i], loc.K[1, 2] @ s.x[1, 4, 2] + loc.k[1, 2])
+    assert torch.allclose(prec[i], torch.linalg.inv(loc.cov[1, 2]))
+    x2, _, _ = supervised_targets(s, loc, drop_worst_k=2)
+    assert x2.shape[0] == 2 * 5 * 3
+    worst = s.total_cost().argsort(1, descending=True)[:, :2]
+    kept = {tuple(r.tolist()) for r in x2}
+    for m in range(2):
+        for n in range(7):
+            inside = tuple(s.x[m, n, 0].tolist()) in kept
+            assert inside == (n not in worst[m].tolist())
+
+
+def test_standardization_is_set_once_and_saved():
+    s = _samples()
+    pol = GlobalPolicy(4, 2)
+    pol.set_standardization(s.x)
+    mean = pol.x_mean.clone()
+    pol.set_standardization(s.x + 100.0)  # no-op: computed once per run
+    assert torch.equal(pol.x_mean, mean)
+    other = GlobalPolicy(4, 2)
+    other.load_state_dict(pol.state_dict())
+    assert bool(other.standardized) and torch.equal(other.x_std, pol.x_std)
+    assert torch.equal(other(s.x.float()), pol(s.x.float()))
+
+
+def _linear_net(dX, dU, seed):
+    torch.manual_seed(seed)
+    pol = GlobalPolicy(dX, dU, hidden=(), dtype=DT)
+    pol.set_standardization(torch.randn(50, dX, dtype=DT) * 2 + 1)
+    W, b = pol.net[0].weight.detach(), pol.net[0].bias.detach()
+    K = W / pol.x_std
+    return pol, K, b - K @ pol.x_mean
+
+
+def test_pbar_regression_recovers_linear_network():
+    pol, K, k = _linear_net(4, 2, 0)
+    s = _samples(N=7)  # N > dX: identifiable without a prior
+    cov = 0.1 * torch.eye(2, dtype=DT)
+    pb = linearize_policy(pol, s, cov, method="regression", prior_strength=0.0)
+    assert torch.allclose(pb.K, K.expand_as(pb.K), atol=1e-7)
+    assert torch.allclose(pb.k, k.expand_as(pb.k), atol=1e-7)
+    assert torch.allclose(pb.cov, cov.expand(2, 3, 2, 2))
+    jac = linearize_policy(pol, s, cov, method="jacobian")
+    assert torch.allclose(jac.K, pb.K, atol=1e-7) and torch.allclose(jac.k, pb.k, atol=1e-7)
+    # few samples (N = 2 < dX): the Jacobian prior keeps the regression exact
+    s2 = _samples(N=2, seed=3)
+    pj = linearize_policy(pol, s2, cov, prior="jacobian", prior_strength=1e-4)
+    assert torch.allclose(pj.K, K.expand_as(pj.K), atol=1e-9)
+
+
+def test_pbar_jacobian_matches_finite_differences_on_mlp():
+    torch.manual_seed(1)
+    pol = GlobalPolicy(3, 2, hidden=(16, 16), dtype=DT)
+    s = _samples(M=1, N=3, T=2, dX=3, dU=2, seed=4)
+    pol.set_standardization(s.x)
+    pb = linearize_policy(pol, s, 0.1 * torch.eye(2, dtype=DT), method="jacobian")
+    h = 1e-6
+    J = torch.zeros(2, 3, dtype=DT)
+    for n in range(3):
+        for j in range(3):
+            e = torch.zeros(3, dtype=DT)
+            e[j] = h
+            x = s.x[0, n, 1]
+            J[:, j] += ((pol(x + e) - pol(x - e)) / (2 * h)).detach() / 3
+    assert torch.allclose(pb.K[0, 1], J, atol=1e-6)
+    mean_out = pol(s.x[0, :, 1]).detach().mean(0)
+    assert torch.allclose(pb.K[0, 1] @ s.x[0, :, 1].mean(0) + pb.k[0, 1], mean_out, atol=1e-10)
+
+
+def test_regression_prior_pulls_unidentified_directions_to_k0():
+    # all samples share x at t: nothing identifies K, so K = K0 and k passes through the mean
+    x = torch.ones(1, 3, 1, 2, dtype=DT)
+    y = torch.tensor([1.0, 2.0, 3.0], dtype=DT).reshape(1, 3, 1, 1)
+    K0 = torch.tensor([[[[0.5, -1.0]]]], dtype=DT)
+    K, k, res = fit_linear_gaussian(x, y, torch.ones(1, 3, dtype=torch.bool), 1e-4, K0=K0)
+    assert torch.allclose(K, K0) and torch.allclose(K[0, 0] @ x[0, 0, 0] + k[0, 0], y.mean().reshape(1))
+    assert torch.allclose(res, torch.tensor(2.0 / 3, dtype=DT).reshape(1, 1, 1, 1))
+
+
+def test_bad_shapes_raise():
+    pol = GlobalPolicy(4, 2)
+    with pytest.raises(ValueError, match="mu_target"):
+        supervised_step(pol, torch.zeros(5, 4), torch.zeros(5, 3), torch.eye(2).expand(5, 2, 2))
+    with pytest.raises(ValueError, match="method"):
+        linearize_policy(pol, _samples(), None, method="nope")
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_policy_pipeline():
+    s = _samples().to("cuda")
+    pol = GlobalPolicy(4, 2, device="cuda")
+    g = torch.Generator().manual_seed(0)
+    loc = LinearGaussianPolicy(torch.randn(2, 3, 2, 4, generator=g, dtype=DT).cuda(),
+                               torch.randn(2, 3, 2, generator=g, dtype=DT).cuda(),
+                               _spd(g, 2, 3, d=2).cuda())
+    x, mu, prec = supervised_targets(s, loc)
+    losses = supervised_step(pol, x, mu, prec, iterations=50, generator=torch.Generator().manual_seed(0))
+    assert losses.device.type == "cuda" and torch.isfinite(losses).all()
+    pol.action_cov.copy_(closed_form_covariance(prec))
+    for m in ("regression", "jacobian"):
+        pb = linearize_policy(pol, s, method=m)
+        assert pb.K.device.type == "cuda" and torch.isfinite(pb.K).all()
