@@ -1,11 +1,13 @@
 # Main config: D-MDGPS on the planar arm with dynamics fitted from samples.
 # Schema and ranges: dgps/config.py. Override anything on the command line, e.g.
 #   python -m dgps.train algo=mdgps seed=3 iterations=20 horizon=200
+# `_self_` comes first so that the group files (task/, algo/, dynamics/) override the shared
+# defaults below; the command line overrides everything.
 defaults:
+  - _self_
   - task: planar3
   - algo: dmdgps
   - dynamics: fitted
-  - _self_
 
 seed: 0
 iterations: 50
@@ -19,6 +21,30 @@ figures: true
 progress: true
 checkpoint_every: 1
 resume: null
+
+# Shared by every algorithm variant (the authors' values); algo/*.yaml set what differs.
+algo:
+  drop_worst: 0
+  base_kl_step: 0.1     # eps per time step (times T and the step multiplier)
+  chi: 0.4              # KL(p || good) <= chi * T
+  xi: 60.0              # KL(p || bad)  >= xi * T
+  max_omega: 0.1
+  max_nu: 2.0
+  n_good: 1
+  n_bad: 1
+  good_bad_cov: 0.03
+  init_step_mult: 1.0
+  min_step_mult: 0.5
+  max_step_mult: 3.0
+  adapt_dualist_bounds: false
+  pbar_method: regression
+
+dynamics:
+  n_clusters: 20
+  max_buffer_samples: 20   # trajectories per condition kept for the GMM prior
+  em_iters: 100
+  prior_strength: 1.0
+  cov_floor: 1.0e-6
 
 hydra:
   run:

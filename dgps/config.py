@@ -36,6 +36,11 @@ class CostConfig:
     gamma1: float = 1.0e-10
     gamma2: float = 1.0e-10
     d_safe: float = 0.15
+    w7_final: float = 0.0  # control cost at the final step (the paper has none)
+    g_weights: Optional[list[float]] = None  # per-component weights of |g|^2 (None: all 1)
+    hinge_length: Optional[float] = None  # hinge Gauss-Newton curvature length (None: d_safe; 0: none)
+    curvature: str = "auto"  # "auto" | "exact" | "psd" (see dgps.cost)
+    distance: str = "analytic"  # "analytic" | "fcl" signed distance in the cost
 
 
 @dataclass
@@ -94,7 +99,7 @@ class AlgoConfig:
 class DynamicsConfig:
     kind: str = "fitted"  # "fitted" (GMM prior + NIW) or "analytic" (Warp autodiff)
     n_clusters: int = 20
-    max_buffer_iterations: int = 20
+    max_buffer_samples: int = 20  # trajectories per condition kept for the GMM prior (GPS default)
     em_iters: int = 100
     prior_strength: float = 1.0
     cov_floor: float = 1.0e-6
@@ -182,7 +187,14 @@ def validate(c: Config) -> None:
         _nonneg(f"task.cost.{w}", getattr(t.cost, w))
     _positive("task.cost.gamma1", t.cost.gamma1)
     _positive("task.cost.gamma2", t.cost.gamma2)
-    _nonneg("task.cost.d_safe", t.cost.d_safe)
+    _positive("task.cost.d_safe", t.cost.d_safe)
+    _nonneg("task.cost.w7_final", t.cost.w7_final)
+    if t.cost.hinge_length is not None:
+        _nonneg("task.cost.hinge_length", t.cost.hinge_length)
+    if t.cost.curvature not in ("auto", "exact", "psd"):
+        _fail("task.cost.curvature", t.cost.curvature, "allowed: auto, exact, psd")
+    if t.cost.distance not in ("analytic", "fcl"):
+        _fail("task.cost.distance", t.cost.distance, "allowed: analytic, fcl")
     if not t.policy.hidden or any(h < 1 for h in t.policy.hidden):
         _fail("task.policy.hidden", t.policy.hidden, "a non-empty list of positive layer widths")
     if t.policy.iterations < 0:
@@ -218,8 +230,8 @@ def validate(c: Config) -> None:
         _fail("dynamics.kind", d.kind, "allowed: fitted, analytic")
     if d.n_clusters < 1:
         _fail("dynamics.n_clusters", d.n_clusters, "must be >= 1")
-    if d.max_buffer_iterations < 1:
-        _fail("dynamics.max_buffer_iterations", d.max_buffer_iterations, "must be >= 1")
+    if d.max_buffer_samples < 1:
+        _fail("dynamics.max_buffer_samples", d.max_buffer_samples, "must be >= 1")
     if d.em_iters < 1:
         _fail("dynamics.em_iters", d.em_iters, "must be >= 1")
     _positive("dynamics.prior_strength", d.prior_strength)

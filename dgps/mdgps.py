@@ -81,7 +81,7 @@ def build(cfg: Config) -> Components:
     d = cfg.dynamics
     if d.kind == "fitted":
         model = FittedDynamics(FittedDynamicsConfig(
-            n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_iterations * cfg.samples,
+            n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_samples,
             em_iters=d.em_iters, strength=d.prior_strength, reg=d.cov_floor, seed=cfg.seed))
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,

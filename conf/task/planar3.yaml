@@ -25,6 +25,11 @@ cost:
   gamma1: 1.0e-10
   gamma2: 1.0e-10
   d_safe: 0.15
+  w7_final: 0.0
+  g_weights: null       # weights of the components of |g|^2 (null: all 1)
+  hinge_length: null    # hinge Gauss-Newton curvature length (null: d_safe)
+  curvature: auto
+  distance: analytic    # or fcl
 policy:
   hidden: [40, 40]
   iterations: 5000

@@ -1,0 +1,43 @@
+# The project's 7-DoF anthropomorphic arm (robots/urdf/arm7.urdf), the paper's second experiment.
+# Conditions designed against the URDF (dgps/task.py documents how); angles in degrees.
+# Note: the initial hand is already within d_safe = 0.217 m of each obstacle (hinge active at t = 0).
+name: arm7
+robot: arm7
+dt: 0.03
+substeps: 30
+obstacle_radius: 0.06
+obstacle_height: 0.6
+noise_smooth_sigma: 2.0
+train:
+  - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.525, 0.187, -0.136, 106.0, 3.0, -63.1], obstacle: [0.475, 0.008, -0.213]}
+  - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.318, 0.155, 0.112, -171.0, -17.8, -149.1], obstacle: [0.372, -0.008, -0.089]}
+  - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.64, 0.052, 0.107, 146.6, -45.1, -153.5], obstacle: [0.533, -0.059, -0.091]}
+  - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.304, 0.345, -0.196, -174.8, -71.1, -112.2], obstacle: [0.365, 0.088, -0.243]}
+test:
+  - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.384, 0.285, -0.032, -118.2, 15.4, 126.3], obstacle: [0.405, 0.058, -0.161]}
+cost:
+  kind: lorentzian
+  w1: 300.0
+  w2: 300.0
+  w3: 500.0
+  w4: 30.0
+  w5: 30.0
+  w6: 50.0
+  w7: 0.1
+  gamma1: 1.0e-5
+  gamma2: 1.0e-5
+  d_safe: 0.217
+  w7_final: 0.0
+  g_weights: null
+  hinge_length: null
+  curvature: auto
+  distance: analytic
+policy:
+  hidden: [64, 64]
+  iterations: 5000
+  batch_size: 128
+  lr: 1.0e-3
+init:
+  kp: 5.0
+  kd: 1.0
+  variance: 1.0

@@ -1,0 +1,281 @@
+"""The reaching task: conditions, the state map from kinematics, its Jacobian, reachability."""
+import math
+
+import pytest
+import torch
+
+from dgps.task import (ConditionConfig, ReachingTask, TaskConfig, arm7_task, planar3_task, rotation_log,
+                       rpy_matrix, so3_left_jacobian_inv, wrap_angle)
+
+F64 = torch.float64
+L1, L2, L3 = 0.335, 0.27, 0.195  # DESIGN section 4
+
+
+@pytest.fixture(scope="module")
+def planar():
+    return planar3_task()
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return arm7_task()
+
+
+def _planar_chain(q):
+    """Closed-form planar FK: joint positions [..., 4, 2] (base, j2, j3, EE) and EE yaw."""
+    a1 = q[..., 0]
+    a2 = a1 + q[..., 1]
+    a3 = a2 + q[..., 2]
+    p0 = torch.zeros(*q.shape[:-1], 2, dtype=q.dtype)
+    p1 = p0 + L1 * torch.stack([a1.cos(), a1.sin()], -1)
+    p2 = p1 + L2 * torch.stack([a2.cos(), a2.sin()], -1)
+    p3 = p2 + L3 * torch.stack([a3.cos(), a3.sin()], -1)
+    return torch.stack([p0, p1, p2, p3], -2), a3
+
+
+def _seg_dist(c, a, b):
+    """Distance from points c [..., D] to segments a-b [..., D]."""
+    ab = b - a
+    t = (((c - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-300)).clamp(0, 1)
+    return (c - (a + t[..., None] * ab)).norm(dim=-1)
+
+
+def _rodrigues(rv):
+    th = rv.norm(dim=-1, keepdim=True)
+    k = rv / th
+    K = torch.zeros(*rv.shape[:-1], 3, 3, dtype=rv.dtype)
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K = K - K.mT
+    s, c = th.sin()[..., None], th.cos()[..., None]
+    return torch.eye(3, dtype=rv.dtype) + s * K + (1 - c) * K @ K
+
+
+# ---------------------------------------------------------------------------- conditions
+def test_planar_conditions_match_design(planar):
+    assert planar.n_train == 4 and len(planar.test) == 1 and planar.dX == 12 and planar.dU == 3
+    q0 = torch.tensor([-90.0, 20.0, 2.0], dtype=F64) * math.pi / 180
+    targets = [(0.369, 0.651, 83.9), (0.391, 0.655, 81.4), (0.330, 0.686, 85.3), (0.643, 0.449, 51.5),
+               (0.199, 0.717, 97.9)]
+    obstacles = [(0.655, -0.058), (0.696, -0.062), (0.693, -0.093), (0.678, -0.013), (0.678, -0.088)]
+    for c, (tx, ty, tyaw), (ox, oy) in zip(planar.conditions, targets, obstacles):
+        torch.testing.assert_close(c.q0, q0)
+        torch.testing.assert_close(c.target_pose[:2, 3], torch.tensor([tx, ty], dtype=F64))
+        yaw = math.atan2(c.target_pose[1, 0], c.target_pose[0, 0])
+        assert abs(yaw - math.radians(tyaw)) < 1e-12
+        torch.testing.assert_close(c.obstacle_position, torch.tensor([ox, oy, 0.0], dtype=F64))
+    assert planar.obstacle_radius == 0.05
+    assert planar.cost.config.w3 == 2.0e6 and planar.cost.config.d_safe == 0.15
+
+
+def test_planar_targets_reachable_within_joint_limits(planar):
+    # closed-form IK of the 3-link arm for the full pose (x, y, yaw)
+    for c in planar.conditions:
+        x, y = c.target_pose[:2, 3].tolist()
+        phi = math.atan2(c.target_pose[1, 0], c.target_pose[0, 0])
+        assert math.hypot(x, y) < L1 + L2 + L3
+        wx, wy = x - L3 * math.cos(phi), y - L3 * math.sin(phi)
+        c2 = (wx * wx + wy * wy - L1 * L1 - L2 * L2) / (2 * L1 * L2)
+        assert abs(c2) <= 1.0
+        found = False
+        for q2 in (math.acos(c2), -math.acos(c2)):
+            q1 = math.atan2(wy, wx) - math.atan2(L2 * math.sin(q2), L1 + L2 * math.cos(q2))
+            q = torch.tensor([q1, q2, 0.0], dtype=F64)
+            q[2] = wrap_angle(torch.tensor(phi - q1 - q2, dtype=F64))
+            if (q.abs() <= 2.18).all():
+                pts, yaw = _planar_chain(q)
+                torch.testing.assert_close(pts[-1], torch.tensor([x, y], dtype=F64))
+                found = True
+        assert found, "no IK branch within the joint limits"
+
+
+def test_planar_initial_arm_clears_every_obstacle(planar):
+    link_r = 0.025
+    for c in planar.conditions:
+        pts, _ = _planar_chain(c.q0)
+        o = c.obstacle_position[:2]
+        d = _seg_dist(o.expand(3, 2), pts[:-1], pts[1:]).min()
+        assert d > planar.obstacle_radius + link_r + 0.05
+        # the initial EE is outside the hinge zone too
+        x0 = planar.initial_state(planar.conditions.index(c))
+        assert planar.cost.distance(x0) > planar.cost.config.d_safe
+
+
+def test_arm7_conditions_reachable_by_damped_least_squares(arm):
+    # IK on the task's own target error g = (p - p_t, log(R_t' R)) with its Jacobian, from q0,
+    # clamped to the joint limits: the target pose (position and orientation) is reached
+    lo = torch.as_tensor(arm.robot.joint_lower, dtype=F64)
+    hi = torch.as_tensor(arm.robot.joint_upper, dtype=F64)
+    n = 7
+    assert arm.n_train == 4 and len(arm.test) == 1 and arm.dX == 26 and arm.dU == 7
+    idx = list(range(len(arm.conditions)))  # all conditions at once, one batch element each
+    q = torch.stack([c.q0 for c in arm.conditions])
+    zero = torch.zeros_like(q)
+    for it in range(100):
+        e = arm.state(q, zero, idx)[:, 14:20]
+        if e.norm(dim=-1).max() < 1e-10:
+            break
+        J = arm.state_jacobian(q, zero, idx)[:, 14:20, :n]
+        dq = (J.mT @ torch.linalg.solve(J @ J.mT + 1e-6 * torch.eye(6, dtype=F64), e[..., None]))[..., 0]
+        q = torch.minimum(torch.maximum(q - dq, lo), hi)
+    T = arm.ee_pose(q)
+    for i, c in enumerate(arm.conditions):
+        assert (T[i, :3, 3] - c.target_position).norm() < 1e-6
+        assert rotation_log(c.target_pose[:3, :3].T @ T[i, :3, :3]).norm() < 1e-6
+
+
+def test_arm7_obstacle_halfway_and_clear_of_initial_arm(arm):
+    caps = max(s.radius for s in arm.robot.collision_shapes)
+    s = torch.linspace(0, 1, 50, dtype=F64)[:, None]
+    for c in arm.conditions:
+        hand0 = arm.ee_pose(c.q0[None])[0, :3, 3]
+        mid = 0.5 * (hand0 + c.target_position)
+        assert (c.obstacle_position - mid).norm() < 2e-3
+        frames = arm.robot.link_poses(c.q0[None])[0, :, :3, 3]  # base, bodies, EE
+        pts = torch.cat([a + (b - a) * s for a, b in zip(frames[:-1], frames[1:])])
+        op = pts - c.obstacle_position
+        x = torch.zeros(len(pts), 26, dtype=F64)
+        x[:, 20:23] = op
+        d = arm.cost.distance(x)
+        assert d.min() > caps + 0.02  # links (as capsules of the largest radius) clear the cylinder
+        assert 0.35 < (c.target_position - hand0).norm() < 0.6
+
+
+# ---------------------------------------------------------------------------- state
+def test_planar_state_matches_closed_form_fk(planar):
+    g = torch.Generator().manual_seed(0)
+    q = (torch.rand(50, 3, generator=g, dtype=F64) * 2 - 1) * 2.18
+    qd = torch.randn(50, 3, generator=g, dtype=F64)
+    c = planar.conditions[2]
+    x = planar.state(q, qd, 2)
+    pts, yaw = _planar_chain(q)
+    ee = pts[:, -1]
+    tyaw = math.atan2(c.target_pose[1, 0], c.target_pose[0, 0])
+    torch.testing.assert_close(x[:, :3], q, rtol=0, atol=0)
+    torch.testing.assert_close(x[:, 3:6], qd, rtol=0, atol=0)
+    torch.testing.assert_close(x[:, 6:8], ee - c.target_pose[:2, 3], rtol=0, atol=1e-12)
+    torch.testing.assert_close(x[:, 9:11], ee - c.obstacle_position[:2], rtol=0, atol=1e-12)
+    # yaw components: equal to the closed form modulo 2 pi and inside (-pi, pi]
+    for col, ref in ((8, yaw - tyaw), (11, yaw)):
+        diff = x[:, col] - ref
+        torch.testing.assert_close(torch.remainder(diff + math.pi, 2 * math.pi) - math.pi,
+                                   torch.zeros(50, dtype=F64), rtol=0, atol=1e-12)
+        assert (x[:, col] > -math.pi).all() and (x[:, col] <= math.pi).all()
+
+
+def test_yaw_wrap():
+    a = torch.tensor([math.pi, -math.pi, 3 * math.pi, -3 * math.pi + 0.1, 0.3, -0.3, 7.0], dtype=F64)
+    w = wrap_angle(a)
+    torch.testing.assert_close(w, torch.tensor([math.pi, math.pi, math.pi, -math.pi + 0.1, 0.3, -0.3,
+                                                7.0 - 2 * math.pi], dtype=F64), rtol=0, atol=1e-12)
+
+
+def test_planar_yaw_error_wraps_across_pi(planar):
+    # EE yaw -170 deg vs target yaw +170 deg: the error is +20 deg, not -340
+    tgt = torch.eye(4, dtype=F64)
+    tgt[:3, :3] = rpy_matrix(torch.tensor([0.0, 0.0, math.radians(170.0)], dtype=F64))
+    q = torch.tensor([[math.radians(-170.0), 0.0, 0.0]], dtype=F64)
+    x = planar.state(q, torch.zeros_like(q), target=tgt, obstacle=torch.zeros(3, dtype=F64))
+    assert abs(x[0, 8].item() - math.radians(20.0)) < 1e-12
+    assert abs(x[0, 11].item() - math.radians(-170.0)) < 1e-12
+
+
+def test_arm7_state_layout(arm):
+    g = torch.Generator().manual_seed(1)
+    q = arm.conditions[0].q0 + 0.3 * torch.randn(20, 7, generator=g, dtype=F64)
+    qd = torch.randn(20, 7, generator=g, dtype=F64)
+    c = arm.conditions[1]
+    x = arm.state(q, qd, 1)
+    T = arm.robot.fk(q)
+    torch.testing.assert_close(x[:, 14:17], T[:, :3, 3] - c.target_position)
+    torch.testing.assert_close(x[:, 20:23], T[:, :3, 3] - c.obstacle_position)
+    # rotation parts: exp of the rotation vectors reproduces R_t' R and R
+    torch.testing.assert_close(_rodrigues(x[:, 17:20]), c.target_pose[:3, :3].T @ T[:, :3, :3], rtol=0, atol=1e-10)
+    torch.testing.assert_close(_rodrigues(x[:, 23:26]), T[:, :3, :3], rtol=0, atol=1e-10)
+
+
+def test_rotation_log_inverts_exp_including_near_pi_and_zero():
+    g = torch.Generator().manual_seed(2)
+    axis = torch.randn(40, 3, generator=g, dtype=F64)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    ang = torch.cat([torch.rand(30, generator=g, dtype=F64) * 3.1,
+                     torch.tensor([1e-8, 1e-5, 0.3, 2.6, 2.7, 3.0, 3.1, 3.14, 3.1415, 3.14159], dtype=F64)])
+    rv = axis * ang[:, None]
+    torch.testing.assert_close(rotation_log(_rodrigues(rv)), rv, rtol=0, atol=1e-8)
+    # finite gradient at the identity
+    R = torch.eye(3, dtype=F64).requires_grad_(True)
+    rotation_log(R).sum().backward()
+    assert torch.isfinite(R.grad).all()
+
+
+def test_so3_left_jacobian_inverse_matches_finite_differences():
+    # d log(exp([w]x) R) / dw at w = 0, for small (series branch), moderate and large angles
+    phis = torch.tensor([[1e-5, -2e-5, 3e-5], [0.01, 0.0, -0.02], [0.5, -0.3, 0.8], [1.0, 2.0, -1.5]], dtype=F64)
+    h = 1e-7
+    for phi in phis:
+        R = _rodrigues(phi[None])[0] if phi.norm() > 0 else torch.eye(3, dtype=F64)
+        fd = torch.zeros(3, 3, dtype=F64)
+        for k in range(3):
+            e = torch.zeros(1, 3, dtype=F64)
+            e[0, k] = h
+            fd[:, k] = (rotation_log(_rodrigues(e)[0] @ R) - rotation_log(_rodrigues(-e)[0] @ R)) / (2 * h)
+        torch.testing.assert_close(so3_left_jacobian_inv(phi), fd, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("which", ["planar", "arm"])
+def test_state_jacobian_matches_finite_differences(which, planar, arm):
+    task = planar if which == "planar" else arm
+    n = task.robot.n_joints
+    g = torch.Generator().manual_seed(3)
+    q = task.conditions[0].q0 + 0.4 * torch.randn(6, n, generator=g, dtype=F64)
+    qd = torch.randn(6, n, generator=g, dtype=F64)
+    J = task.state_jacobian(q, qd, 1)
+    assert tuple(J.shape) == (6, task.dX, 2 * n)
+    h = 1e-6
+    fd = torch.zeros_like(J)
+    for k in range(2 * n):
+        e = torch.zeros(2 * n, dtype=F64)
+        e[k] = h
+        fd[..., k] = (task.state(q + e[:n], qd + e[n:], 1) - task.state(q - e[:n], qd - e[n:], 1)) / (2 * h)
+    torch.testing.assert_close(J, fd, rtol=0, atol=1e-7)
+
+
+def test_batched_conditions_and_shapes(planar):
+    g = torch.Generator().manual_seed(4)
+    q = torch.randn(4, 5, 2, 3, generator=g, dtype=F64)
+    qd = torch.randn(4, 5, 2, 3, generator=g, dtype=F64)
+    x = planar.state(q, qd, [0, 1, 2, 3])
+    assert tuple(x.shape) == (4, 5, 2, 12)
+    for m in range(4):
+        torch.testing.assert_close(x[m], planar.state(q[m], qd[m], m))
+    J = planar.state_jacobian(q, qd, [0, 1, 2, 3])
+    assert tuple(J.shape) == (4, 5, 2, 12, 6)
+    torch.testing.assert_close(J[2], planar.state_jacobian(q[2], qd[2], 2))
+
+
+def test_config_from_plain_dict_and_errors(planar):
+    cfg = {"robot": "planar3", "obstacle_radius": 0.05, "obstacle_height": 0.4, "dt": 0.03,
+           "train": [{"q0": [-90, 20, 2], "target": [0.369, 0.651, 83.9], "obstacle": [0.655, -0.058]}],
+           "test": [], "cost": {"w6": 10.0}}
+    t = ReachingTask.from_config(cfg, robot=planar.robot)
+    assert t.n_train == 1 and t.cost.config.w6 == 10.0 and t.cost.config.w1 == 1.0e4
+    torch.testing.assert_close(t.conditions[0].target_pose, planar.conditions[0].target_pose)
+    # the project's Hydra schema (dgps.config.TaskConfig) is accepted as is
+    from dgps import config as schema
+
+    sc = schema.TaskConfig(train=[schema.ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
+    assert ReachingTask.from_config(sc, robot=planar.robot).n_train == 1
+    bad = TaskConfig(train=[ConditionConfig([-90.0, 20.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
+    with pytest.raises(ValueError, match=r"train\[0\]\.q0"):
+        ReachingTask.from_config(bad, robot=planar.robot)
+    bad = TaskConfig(train=[ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6], [0.6, 0.0])])
+    with pytest.raises(ValueError, match=r"train\[0\]\.target"):
+        ReachingTask.from_config(bad, robot=planar.robot)
+    with pytest.raises(ValueError, match="train"):
+        ReachingTask.from_config(TaskConfig(train=[]), robot=planar.robot)
+    q = torch.zeros(2, 3, dtype=F64)
+    with pytest.raises(ValueError, match="condition"):
+        planar.state(q, q, 7)
+    with pytest.raises(ValueError, match="qd"):
+        planar.state(q, q[:, :2], 0)
+    with pytest.raises(ValueError, match="condition"):
+        planar.state(q, q)
