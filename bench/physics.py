@@ -1,0 +1,131 @@
+"""Benchmark of `physics.ArmDynamics`: rollout throughput and linearization cost.
+
+`python -m bench.physics [--device cpu] [--batch 24,1024] [--horizon 500] [--repeats 3]` prints, for
+planar3 and arm7 (dt = 0.03 s, 30 substeps, float64):
+- rollout throughput: control steps per second (B * T / wall time) of one `rollout` with a torque
+  tensor [B, T, n] (a single Warp launch);
+- linearization time per state: `linearize` (Warp autodiff over the 30 recorded substeps, 2n
+  backward passes for the whole batch) against central finite differences of the same `step`
+  (all 2 * 3n perturbed states of the batch in ONE batched `step` call, i.e. the fastest FD),
+  their ratio, and the largest relative difference of the two Jacobians (a sanity check).
+Every number is the median of --repeats timed runs after an untimed warm-up (kernel compile).
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+
+import torch
+
+F64 = torch.float64
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip() + f" (Warp CPU backend: one thread; {torch.get_num_threads()} torch threads)"
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device, repeats: int, warmup=None) -> float:
+    (warmup or fn)()  # untimed: kernel compile, workspaces
+    _sync(device)
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        walls.append(time.perf_counter() - t0)
+    return statistics.median(walls)
+
+
+def states(robot, B: int, device, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    n = robot.n_joints
+    lo = torch.as_tensor(robot.joint_lower) + 0.4
+    hi = torch.as_tensor(robot.joint_upper) - 0.4
+    q = lo + (hi - lo) * torch.rand(B, n, generator=g, dtype=F64)
+    qd = 0.5 * torch.randn(B, n, generator=g, dtype=F64)
+    tau = 0.5 * torch.as_tensor(robot.torque_limit_np) * (2 * torch.rand(B, n, generator=g, dtype=F64) - 1)
+    return q.to(device), qd.to(device), tau.to(device)
+
+
+def fd_linearize(dyn, q, qd, tau, eps: float = 1e-6):
+    """Central differences of `step`, all 2 * (2n + n) perturbations in one batched call."""
+    B, n = q.shape
+    m = 3 * n
+    z = torch.cat([q, qd, tau], 1)  # [B, 3n]
+    pert = eps * torch.eye(m, dtype=z.dtype, device=z.device)
+    zz = torch.cat([z[:, None] + pert, z[:, None] - pert], 1).reshape(-1, m)  # [B * 2m, 3n]
+    qn, qdn = dyn.step(zz[:, :n], zz[:, n : 2 * n], zz[:, 2 * n :])
+    out = torch.cat([qn, qdn], 1).reshape(B, 2, m, 2 * n)
+    J = ((out[:, 0] - out[:, 1]) / (2 * eps)).transpose(1, 2)  # [B, 2n, 3n]
+    return J[:, :, : 2 * n], J[:, :, 2 * n :]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--batch", default="24,1024", help="comma-separated batch sizes")
+    ap.add_argument("--horizon", type=int, default=500)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--robots", default="planar3,arm7")
+    args, _ = ap.parse_known_args(argv)
+
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING  # keep the table clean of Warp's init/module-load lines
+    from physics import ArmDynamics
+    from robots import load_robot
+
+    device = torch.device(args.device)
+    batches = [int(b) for b in args.batch.split(",")]
+    print(f"device: {device_name(device)}; dt 0.03 s, 30 substeps, float64, T = {args.horizon}, "
+          f"median of {args.repeats}")
+    roll_rows, lin_rows = [], []
+    for name in args.robots.split(","):
+        robot = load_robot(name)
+        dyn = ArmDynamics(robot, dt=0.03, substeps=30, device=device, dtype=F64)
+        n = robot.n_joints
+        for B in batches:
+            q, qd, tau = states(robot, B, device)
+            torques = tau[:, None].expand(B, args.horizon, n).contiguous()
+            wall = timed(lambda: dyn.rollout(q, qd, torques), device, args.repeats,
+                         warmup=lambda: dyn.rollout(q, qd, torques[:, :2]))
+            roll_rows.append((name, B, args.horizon, wall, B * args.horizon / wall))
+            t_ad = timed(lambda: dyn.linearize(q, qd, tau), device, args.repeats)
+            t_fd = timed(lambda: fd_linearize(dyn, q, qd, tau), device, args.repeats)
+            A, Bm = dyn.linearize(q, qd, tau)
+            A_fd, B_fd = fd_linearize(dyn, q, qd, tau)
+            J, J_fd = torch.cat([A, Bm], 2), torch.cat([A_fd, B_fd], 2)
+            rel = ((J - J_fd).flatten(1).abs().amax(1) / J_fd.flatten(1).abs().amax(1)).max().item()
+            lin_rows.append((name, B, 1e3 * t_ad / B, 1e3 * t_fd / B, t_fd / t_ad, rel))
+            print(f"  done {name} B={B}", file=sys.stderr, flush=True)
+
+    print("\nrollout throughput")
+    print(f"{'robot':<8} {'B':>6} {'T':>5} {'wall [s]':>10} {'control steps/s':>16}")
+    for name, B, T, wall, sps in roll_rows:
+        print(f"{name:<8} {B:>6} {T:>5} {wall:>10.3f} {sps:>16,.0f}")
+    print("\nlinearization time per state (one control step, A [2n, 2n] and B [2n, n])")
+    print(f"{'robot':<8} {'B':>6} {'autodiff [ms]':>14} {'central FD [ms]':>16} {'FD / autodiff':>14} {'max rel diff':>13}")
+    for name, B, ad, fd, ratio, rel in lin_rows:
+        print(f"{name:<8} {B:>6} {ad:>14.4f} {fd:>16.4f} {ratio:>14.2f} {rel:>13.1e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,293 @@
+"""Warp kernels for serial chains of revolute joints, generated per (n joints, scalar type).
+
+Everything runs one thread per environment. Loops over bodies are unrolled at code generation
+(`range(wp.static(N))`, N <= 16 = Warp's default `max_unroll`), so the recorded kernels are exactly
+differentiable by Warp's reverse mode: Warp does not replay loops with run-time bounds in the
+adjoint, and every vector/matrix component below is written at most once (Warp's in-place component
+writes are only differentiable under that rule; see `wp.config.enable_vector_component_overwrites`).
+
+Dynamics (all quantities in the base frame, which is inertial):
+- forward recursion for body i: joint axis z_i, joint origin p_i, COM c_i, world inertia
+  Iw_i = R_i I_i R_i^T, angular velocity w_i and, with qdd = 0, angular acceleration wd_i and COM
+  acceleration a_i (this is the forward half of recursive Newton-Euler);
+- the geometric Jacobians of each COM, Jv_i[:, j] = z_j x (c_i - p_j), Jw_i[:, j] = z_j (j <= i);
+- mass matrix M = sum_i m_i Jv_i^T Jv_i + Jw_i^T Iw_i Jw_i (equal to the composite-rigid-body result);
+- bias b(q, qd) = c(q, qd) + g(q) = sum_i Jv_i^T m_i (a_i - gravity) + Jw_i^T (Iw_i wd_i +
+  w_i x Iw_i w_i), i.e. the Newton-Euler body wrenches projected on the joints (the backward half of
+  recursive Newton-Euler written as a Jacobian-transpose sum).
+
+Do not add `from __future__ import annotations` here: Warp reads the annotation objects.
+"""
+import functools
+from types import SimpleNamespace
+
+import warp as wp
+
+
+@functools.lru_cache(maxsize=None)
+def build(n: int, scalar) -> SimpleNamespace:
+    """Generate the types, functions and kernels for an n-joint chain in `scalar` (wp.float32/64)."""
+    if not 1 <= n <= 16:
+        raise ValueError(f"n joints must be in [1, 16] (loop unrolling limit), got {n}")
+    N = n
+    # one Warp module per (n, scalar): a single compile for all kernels of this chain size
+    mod = wp.get_module(f"physics_chain_n{n}_{scalar.__name__}")
+    vec3 = wp.types.vector(length=3, dtype=scalar)
+    mat33 = wp.types.matrix(shape=(3, 3), dtype=scalar)
+    vecn = wp.types.vector(length=n, dtype=scalar)
+    matn = wp.types.matrix(shape=(n, n), dtype=scalar)
+    matn3 = wp.types.matrix(shape=(n, 3), dtype=scalar)
+    mat44 = wp.types.matrix(shape=(4, 4), dtype=scalar)
+
+    @wp.struct
+    class Model:
+        rot0: wp.array(dtype=mat33)  # [n] joint-origin rotation in the parent body frame
+        pos0: wp.array(dtype=vec3)  # [n] joint-origin translation in the parent body frame
+        axis: wp.array(dtype=vec3)  # [n] unit joint axis in the body frame
+        mass: wp.array(dtype=scalar)  # [n]
+        com: wp.array(dtype=vec3)  # [n] body frame
+        inertia: wp.array(dtype=mat33)  # [n] about the COM, body frame
+        damping: wp.array(dtype=scalar)  # [n]
+        tau_lim: wp.array(dtype=scalar)  # [n]
+        q_lo: wp.array(dtype=scalar)  # [n]
+        q_hi: wp.array(dtype=scalar)  # [n]
+        gravity: vec3  # base frame
+        ee_rot: mat33  # end-effector pose in the last body frame
+        ee_pos: vec3
+
+    @wp.func
+    def axis_rotation(a: vec3, angle: scalar) -> mat33:
+        """Rodrigues: rotation by `angle` about the unit vector `a`."""
+        c = wp.cos(angle)
+        s = wp.sin(angle)
+        one = scalar(1.0)
+        eye = mat33(one, scalar(0.0), scalar(0.0), scalar(0.0), one, scalar(0.0), scalar(0.0), scalar(0.0), one)
+        return c * eye + s * wp.skew(a) + (one - c) * wp.outer(a, a)
+
+    @wp.func
+    def dynamics_terms(model: Model, q: vecn, qd: vecn):
+        """Mass matrix M [n, n] and bias b = c(q, qd) + g(q) [n] (see the module docstring)."""
+        zero3 = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        one = scalar(1.0)
+        R = mat33(one, scalar(0.0), scalar(0.0), scalar(0.0), one, scalar(0.0), scalar(0.0), scalar(0.0), one)
+        p = zero3
+        w = zero3
+        wd = zero3
+        ap = zero3  # acceleration of the current body's frame origin (qdd = 0)
+        Z = matn3()  # row j: joint axis j, world
+        P = matn3()  # row j: joint origin j, world
+        M = matn()
+        b = vecn()
+        for i in range(wp.static(N)):
+            Rj = R * model.rot0[i]
+            p_new = p + R * model.pos0[i]
+            z = Rj * model.axis[i]
+            R_new = Rj * axis_rotation(model.axis[i], q[i])
+            r = p_new - p
+            ap = ap + wp.cross(wd, r) + wp.cross(w, wp.cross(w, r))
+            wd = wd + wp.cross(w, z) * qd[i]
+            w = w + z * qd[i]
+            R = R_new
+            p = p_new
+            Z[i] = z
+            P[i] = p
+            c = p + R * model.com[i]
+            rc = c - p
+            ac = ap + wp.cross(wd, rc) + wp.cross(w, wp.cross(w, rc))
+            Iw = R * model.inertia[i] * wp.transpose(R)
+            m = model.mass[i]
+            force = m * (ac - model.gravity)
+            torque = Iw * wd + wp.cross(w, Iw * w)
+            JvT = matn3()  # Jv_i transposed, rows j <= i
+            JwT = matn3()
+            for j in range(wp.static(N)):
+                if j <= i:
+                    JvT[j] = wp.cross(Z[j], c - P[j])
+                    JwT[j] = Z[j]
+            M = M + m * (JvT * wp.transpose(JvT)) + JwT * Iw * wp.transpose(JwT)
+            b = b + JvT * force + JwT * torque
+        return M, b
+
+    @wp.func
+    def potential_energy(model: Model, q: vecn) -> scalar:
+        one = scalar(1.0)
+        R = mat33(one, scalar(0.0), scalar(0.0), scalar(0.0), one, scalar(0.0), scalar(0.0), scalar(0.0), one)
+        p = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        V = scalar(0.0)
+        for i in range(wp.static(N)):
+            p = p + R * model.pos0[i]
+            R = R * model.rot0[i] * axis_rotation(model.axis[i], q[i])
+            V = V - model.mass[i] * wp.dot(model.gravity, p + R * model.com[i])
+        return V
+
+    @wp.func
+    def cholesky_solve(A: matn, rhs: vecn) -> vecn:
+        """x = A^{-1} rhs for symmetric positive definite A; NaN when A is not (reported upstream)."""
+        L = matn()
+        for i in range(wp.static(N)):
+            for j in range(wp.static(N)):
+                if j <= i:
+                    s = A[i, j]
+                    for k in range(wp.static(N)):
+                        if k < j:
+                            s = s - L[i, k] * L[j, k]
+                    if j == i:
+                        L[i, i] = wp.sqrt(s)
+                    else:
+                        L[i, j] = s / L[j, j]
+        y = vecn()
+        for i in range(wp.static(N)):
+            s = rhs[i]
+            for k in range(wp.static(N)):
+                if k < i:
+                    s = s - L[i, k] * y[k]
+            y[i] = s / L[i, i]
+        x = vecn()
+        for ii in range(wp.static(N)):
+            i = wp.static(N - 1) - ii
+            s = y[i]
+            for kk in range(wp.static(N)):
+                k = wp.static(N - 1) - kk
+                if k > i:
+                    s = s - L[k, i] * x[k]
+            x[i] = s / L[i, i]
+        return x
+
+    @wp.func
+    def substep(model: Model, q: vecn, qd: vecn, tau: vecn, h: scalar):
+        """One semi-implicit Euler substep with implicit damping and joint-limit stops.
+
+        (M + h D) (qd' - qd) = h (clip(tau) - b(q, qd) - D qd);  q' = q + h qd';
+        then a joint past a limit is put on the limit and its velocity into the limit is removed.
+        """
+        M, b = dynamics_terms(model, q, qd)
+        Dh = matn()
+        rhs = vecn()
+        for i in range(wp.static(N)):
+            d = model.damping[i]
+            Dh[i, i] = h * d
+            lim = model.tau_lim[i]
+            rhs[i] = h * (wp.clamp(tau[i], -lim, lim) - b[i] - d * qd[i])
+        dv = cholesky_solve(M + Dh, rhs)
+        q_new = vecn()
+        qd_new = vecn()
+        zero = scalar(0.0)
+        for i in range(wp.static(N)):
+            v = qd[i] + dv[i]
+            qi = q[i] + h * v
+            hi = model.q_hi[i]
+            lo = model.q_lo[i]
+            v = wp.where(qi > hi, wp.min(v, zero), v)
+            v = wp.where(qi < lo, wp.max(v, zero), v)
+            qi = wp.clamp(qi, lo, hi)
+            q_new[i] = qi
+            qd_new[i] = v
+        return q_new, qd_new
+
+    @wp.kernel(module=mod)
+    def substep_kernel(
+        model: Model,
+        q: wp.array(dtype=vecn),
+        qd: wp.array(dtype=vecn),
+        tau: wp.array(dtype=vecn),
+        h: scalar,
+        q_out: wp.array(dtype=vecn),
+        qd_out: wp.array(dtype=vecn),
+    ):
+        t = wp.tid()
+        qn, vn = substep(model, q[t], qd[t], tau[t], h)
+        q_out[t] = qn
+        qd_out[t] = vn
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def step_kernel(
+        model: Model,
+        q: wp.array(dtype=vecn),
+        qd: wp.array(dtype=vecn),
+        tau: wp.array(dtype=vecn),
+        h: scalar,
+        substeps: int,
+        q_out: wp.array(dtype=vecn),
+        qd_out: wp.array(dtype=vecn),
+    ):
+        """A whole control step in one launch (forward only: the substep loop is not replayed)."""
+        t = wp.tid()
+        qi = q[t]
+        vi = qd[t]
+        u = tau[t]
+        for _s in range(substeps):
+            qi, vi = substep(model, qi, vi, u, h)
+        q_out[t] = qi
+        qd_out[t] = vi
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def rollout_kernel(
+        model: Model,
+        tau: wp.array2d(dtype=vecn),  # [B, T]
+        h: scalar,
+        substeps: int,
+        horizon: int,
+        q_traj: wp.array2d(dtype=vecn),  # [B, T + 1], row 0 holds q0 on entry
+        qd_traj: wp.array2d(dtype=vecn),
+    ):
+        b = wp.tid()
+        qi = q_traj[b, 0]
+        vi = qd_traj[b, 0]
+        for t in range(horizon):
+            u = tau[b, t]
+            for _s in range(substeps):
+                qi, vi = substep(model, qi, vi, u, h)
+            q_traj[b, t + 1] = qi
+            qd_traj[b, t + 1] = vi
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def terms_kernel(
+        model: Model,
+        q: wp.array(dtype=vecn),
+        qd: wp.array(dtype=vecn),
+        M_out: wp.array(dtype=matn),
+        b_out: wp.array(dtype=vecn),
+        energy_out: wp.array(dtype=scalar),
+    ):
+        t = wp.tid()
+        M, b = dynamics_terms(model, q[t], qd[t])
+        M_out[t] = M
+        b_out[t] = b
+        v = qd[t]
+        energy_out[t] = scalar(0.5) * wp.dot(v, M * v) + potential_energy(model, q[t])
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def ee_pose_kernel(model: Model, q: wp.array(dtype=vecn), pose_out: wp.array(dtype=mat44)):
+        t = wp.tid()
+        one = scalar(1.0)
+        R = mat33(one, scalar(0.0), scalar(0.0), scalar(0.0), one, scalar(0.0), scalar(0.0), scalar(0.0), one)
+        p = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        qt = q[t]
+        for i in range(wp.static(N)):
+            p = p + R * model.pos0[i]
+            R = R * model.rot0[i] * axis_rotation(model.axis[i], qt[i])
+        pe = p + R * model.ee_pos
+        Re = R * model.ee_rot
+        T = mat44()
+        for r in range(3):
+            for c in range(3):
+                T[r, c] = Re[r, c]
+            T[r, 3] = pe[r]
+        T[3, 3] = one
+        pose_out[t] = T
+
+    return SimpleNamespace(
+        n=n,
+        scalar=scalar,
+        vec3=vec3,
+        mat33=mat33,
+        vecn=vecn,
+        matn=matn,
+        mat44=mat44,
+        Model=Model,
+        substep_kernel=substep_kernel,
+        step_kernel=step_kernel,
+        rollout_kernel=rollout_kernel,
+        terms_kernel=terms_kernel,
+        ee_pose_kernel=ee_pose_kernel,
+    )
