@@ -52,11 +52,13 @@ class AnalyticDynamics:
         s = x[..., : 2 * n]
         q, qd = s[:, :, :-1, :n].reshape(-1, n), s[:, :, :-1, n:].reshape(-1, n)
         sim_dtype = self.sim.dtype
-        A, B = self.sim.linearize(q.to(sim_dtype), qd.to(sim_dtype), u[:, :, :-1].reshape(-1, dU).to(sim_dtype))
+        A, B, qn, qdn = self.sim.linearize(q.to(sim_dtype), qd.to(sim_dtype),
+                                          u[:, :, :-1].reshape(-1, dU).to(sim_dtype), return_step=True)
         A, B = A.to(torch.float64), B.to(torch.float64)
         cond = self.condition_ids.to(x.device).view(M, 1, 1).expand(M, N, T - 1).reshape(-1)
-        s_next = s[:, :, 1:].reshape(-1, 2 * n)
-        J = self.state_jacobian(s_next[:, :n], s_next[:, n:], cond).to(torch.float64)  # [P, dX, 2n]
+        # J_phi at the simulated successor of each sample state (equal to the sample's next state
+        # for real rollouts; exact for any batch)
+        J = self.state_jacobian(qn.to(torch.float64), qdn.to(torch.float64), cond).to(torch.float64)  # [P, dX, 2n]
         Fx = torch.zeros(J.shape[0], dX, dX, dtype=torch.float64, device=x.device)
         Fx[:, :, : 2 * n] = J @ A
         Fu = J @ B

@@ -1,0 +1,111 @@
+"""Fitted against analytic linearization on the same samples:
+`python -m dgps.compare_linearization task=planar3 [samples=6 horizon=500 seed=0]`.
+
+Collects samples from the initial controller, fits `dynamics=fitted` (GMM + NIW) and
+`dynamics=analytic` (Warp autodiff) on them, and reports per time step the relative error
+||F_fit - F_an||_F / ||F_an||_F and the one-step prediction error of each model on held-out samples
+(drawn with other noise). Writes comparison.csv and comparison.png into the Hydra run directory.
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from dgps.train import CONF_DIR
+
+log = logging.getLogger("dgps.compare_linearization")
+
+
+def one_step_error(dyn, samples) -> torch.Tensor:
+    """Mean over conditions and usable samples of ||x_{t+1} - (F_t z_t + f_t)|| per t: [T-1]."""
+    x = samples.x.to(torch.float64)
+    z = torch.cat([x, samples.u.to(torch.float64)], -1)[:, :, :-1]
+    pred = (dyn.F[:, None, :-1] @ z.unsqueeze(-1)).squeeze(-1) + dyn.f[:, None, :-1]
+    err = (x[:, :, 1:] - pred).norm(dim=-1)  # [M, N, T-1]
+    ok = samples.usable()
+    return (err * ok[..., None]).sum((0, 1)) / ok.sum().clamp_min(1)
+
+
+def compare(cfg) -> dict[str, np.ndarray]:
+    from dgps.config import DynamicsConfig
+    from dgps.mdgps import build, initial_state, sample_local
+
+    cfg.dynamics = DynamicsConfig(kind="fitted", **{k: v for k, v in vars(cfg.dynamics).items() if k != "kind"})
+    comp = build(cfg)
+    from dgps.dynamics_analytic import AnalyticDynamics
+
+    analytic = AnalyticDynamics(comp.sim, lambda q, qd, c: comp.task.state_jacobian(q, qd, c), comp.robot.n_joints,
+                                comp.train_ids, cov_floor=cfg.dynamics.cov_floor)
+    local = initial_state(comp).local
+    train, _ = sample_local(comp, local, iteration=0)
+    held, _ = sample_local(comp, local, iteration=1)  # other noise
+    fitted_dyn = comp.dynamics_model.update(train)
+    analytic_dyn = analytic.update(train)
+    Fa, Ff = analytic_dyn.F[:, :-1], fitted_dyn.F[:, :-1]
+    rel = ((Ff - Fa).flatten(-2).norm(dim=-1) / Fa.flatten(-2).norm(dim=-1).clamp_min(1e-12)).mean(0)
+    return {
+        "t": np.arange(Fa.shape[1]),
+        "rel_F_error": rel.cpu().numpy(),
+        "pred_error_fitted": one_step_error(fitted_dyn, held).cpu().numpy(),
+        "pred_error_analytic": one_step_error(analytic_dyn, held).cpu().numpy(),
+    }
+
+
+def report(res: dict[str, np.ndarray], out_dir: Path, rows: int = 10) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    T1 = len(res["t"])
+    print(f"{'t':>6}{'|F_fit-F_an|/|F_an|':>22}{'pred err fitted':>18}{'pred err analytic':>20}")
+    for t in np.unique(np.linspace(0, T1 - 1, rows).astype(int)):
+        print(f"{t:>6}{res['rel_F_error'][t]:>22.3e}{res['pred_error_fitted'][t]:>18.3e}"
+              f"{res['pred_error_analytic'][t]:>20.3e}")
+    print(f"{'mean':>6}{res['rel_F_error'].mean():>22.3e}{res['pred_error_fitted'].mean():>18.3e}"
+          f"{res['pred_error_analytic'].mean():>20.3e}")
+    with open(out_dir / "comparison.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(list(res))
+        w.writerows(zip(*res.values()))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
+    ax[0].semilogy(res["t"], res["rel_F_error"])
+    ax[0].set_title("relative error of fitted F_t against analytic")
+    ax[1].semilogy(res["t"], res["pred_error_fitted"], label="fitted (GMM + NIW)")
+    ax[1].semilogy(res["t"], res["pred_error_analytic"], label="analytic (Warp autodiff)")
+    ax[1].set_title("one-step prediction error on held-out samples")
+    ax[1].legend()
+    for a in ax:
+        a.set_xlabel("time step t")
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "comparison.png", dpi=90)
+    plt.close(fig)
+
+
+@hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from dgps.config import ConfigError, to_typed
+
+    try:
+        typed = to_typed(cfg)
+    except ConfigError as e:
+        print(str(e), file=sys.stderr)
+        sys.exit(2)
+    out = Path(HydraConfig.get().runtime.output_dir)
+    report(compare(typed), out)
+    print(f"wrote {out / 'comparison.csv'} and {out / 'comparison.png'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""Analytic dynamics: F_t equals central finite differences of the full state map (float64)."""
+import torch
+
+from dgps.compare_linearization import compare, one_step_error
+from dgps.dynamics_analytic import AnalyticDynamics
+from dgps.mdgps import build, initial_state, sample_local
+from tests.loop_helpers import small_config
+
+
+def _full_map(comp, x, u, cond):
+    """x_{t+1} = phi(step(s(x_t), u_t)) for one state."""
+    n = comp.robot.n_joints
+    q, qd = comp.sim.step(x[None, :n], x[None, n:2 * n], u[None])
+    return comp.task.state(q, qd, torch.tensor([cond]))[0]
+
+
+def _check(task_name):
+    comp = build(small_config(f"task={task_name}", "horizon=6", "samples=2"))
+    samples, _ = sample_local(comp, initial_state(comp).local, 0)
+    an = AnalyticDynamics(comp.sim, lambda q, qd, c: comp.task.state_jacobian(q, qd, c), comp.robot.n_joints,
+                          comp.train_ids)
+    Fx, Fu = an.jacobians(samples)
+    n, dX = comp.robot.n_joints, comp.task.dX
+    h = 1e-6
+    for m, j, t in [(0, 0, 0), (1, 1, 3), (comp.task.n_train - 1, 0, 4)]:
+        x, u = samples.x[m, j, t].clone(), samples.u[m, j, t].clone()
+        lim = comp.sim.torque_limit.cpu()
+        u = u.clamp(-0.8 * lim, 0.8 * lim)  # stay off the clipping kink for the finite differences
+        an_c = AnalyticDynamics(comp.sim, lambda q, qd, c: comp.task.state_jacobian(q, qd, torch.full_like(c, m)),
+                                n, torch.tensor([m]))
+        Fx_s, Fu_s = an_c.jacobians(type(samples)(x[None, None, None].expand(1, 1, 2, dX).clone(),
+                                                  u[None, None, None].expand(1, 1, 2, -1).clone(),
+                                                  torch.zeros(1, 1, 2)))
+        fd_x = torch.zeros(dX, dX, dtype=torch.float64)
+        for i in range(2 * n):
+            e = torch.zeros(dX, dtype=torch.float64)
+            e[i] = h
+            fd_x[:, i] = (_full_map(comp, x + e, u, m) - _full_map(comp, x - e, u, m)) / (2 * h)
+        fd_u = torch.zeros(dX, n, dtype=torch.float64)
+        for i in range(n):
+            e = torch.zeros(n, dtype=torch.float64)
+            e[i] = h
+            fd_u[:, i] = (_full_map(comp, x, u + e, m) - _full_map(comp, x, u - e, m)) / (2 * h)
+        scale = fd_x.abs().max()
+        assert (Fx_s[0, 0, 0] - fd_x).abs().max() < 1e-6 * scale, task_name
+        assert (Fu_s[0, 0, 0] - fd_u).abs().max() < 1e-6 * fd_u.abs().max(), task_name
+        assert torch.equal(Fx_s[0, 0, 0, :, 2 * n:], torch.zeros(dX, dX - 2 * n, dtype=torch.float64))
+    assert Fx.shape == (comp.task.n_train, 2, 5, dX, dX)
+
+
+def test_analytic_F_equals_finite_differences_planar3():
+    _check("planar3")
+
+
+def test_analytic_F_equals_finite_differences_arm7():
+    _check("arm7")
+
+
+def test_analytic_update_well_formed_and_predicts():
+    comp = build(small_config("horizon=20", "samples=3", "dynamics=analytic"))
+    samples, _ = sample_local(comp, initial_state(comp).local, 0)
+    dyn = comp.dynamics_model.update(samples)
+    assert dyn.F.shape == (4, 20, 12, 15)
+    assert torch.isfinite(dyn.F).all() and torch.isfinite(dyn.f).all()
+    assert (torch.linalg.eigvalsh(dyn.cov) > 0).all()
+    # the model passes through the sample means and predicts held-out samples better than "no change"
+    held, _ = sample_local(comp, initial_state(comp).local, 5)
+    err = one_step_error(dyn, held)
+    still = (held.x[:, :, 1:] - held.x[:, :, :-1]).norm(dim=-1).mean((0, 1))
+    assert err.mean() < still.mean()
+
+
+def test_compare_tool_reports_finite_errors():
+    res = compare(small_config("horizon=15", "samples=3"))
+    for k in ("rel_F_error", "pred_error_fitted", "pred_error_analytic"):
+        assert res[k].shape == (14,) and (res[k] >= 0).all() and torch.isfinite(torch.as_tensor(res[k])).all()
