@@ -1,0 +1,206 @@
+"""dgps.plots on a synthetic sweep whose answers are worked out by hand below."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from dgps import plots
+
+T975_DF1 = 12.706204736  # Student-t 97.5 % quantiles from tables
+T975_DF2 = 4.302652730
+
+# final_dist_train per seed for MDGPS: first <= 0.1 at iteration 3 (equality), 2, never.
+MDGPS_DIST = {0: [1.0, 0.5, 0.2, 0.1, 0.05], 1: [1.0, 0.5, 0.08, 0.09, 0.07],
+              2: [1.0, 0.5, 0.3, 0.2, 0.15]}
+MDGPS_TEST = {0: [1.1, 0.6, 0.3, 0.2, 0.09], 1: [1.1, 0.6, 0.3, 0.2, 0.12],
+              2: [1.1, 0.09, 0.3, 0.2, 0.11]}
+DMDGPS_LAST = {0: 0.06, 1: 0.05, 2: 0.19}  # D - M final distance: +0.01, -0.02, +0.04
+
+
+def _write_run(root, num, task, algo, dyn, seed, rows, *, safe, touch, dist, test, secs,
+               drop_worst=0, samples=6):
+    d = root / f"{num}_{task}_{algo}_{dyn}_s{seed}"
+    d.mkdir(parents=True)
+    (d / "config_resolved.yaml").write_text(
+        f"task:\n  name: {task}\nalgo:\n  name: {algo}\n  drop_worst: {drop_worst}\n"
+        f"dynamics:\n  kind: {dyn}\nseed: {seed}\nsamples: {samples}\niterations: 5\n")
+    with open(d / "metrics.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["iteration", "safe_cost_total", "n_touch", "final_dist_train",
+                    "final_dist_test", "fallback_c0", "seconds_iteration"])
+        for i in range(rows):
+            w.writerow([i, safe[i], touch[i], dist[i], test[i], "none", secs[i]])
+
+
+def _make_sweep(root):
+    num = 0
+    for seed in range(3):
+        common = dict(touch=[seed, 1, 0, 0, 0], dist=MDGPS_DIST[seed], test=MDGPS_TEST[seed])
+        _write_run(root, num, "planar3", "mdgps", "fitted", seed, 5, safe=[seed + 1.0] * 5,
+                   secs=[10, 12, 14, 16, 18], **common)
+        _write_run(root, num + 1, "planar3", "mdgps_drop_worst", "fitted", seed, 5,
+                   safe=[seed + 2.0] * 5, secs=[1] * 5, drop_worst=1, **common)
+        d_dist = MDGPS_DIST[seed][:4] + [DMDGPS_LAST[seed]]
+        _write_run(root, num + 2, "planar3", "dmdgps", "fitted", seed, 5,
+                   safe=[0.5 * (seed + 1)] * 5, touch=[0] * 5, dist=d_dist,
+                   test=MDGPS_TEST[seed], secs=[20] * 5)
+        # seed 2 of B-MDGPS was killed after 3 iterations
+        _write_run(root, num + 3, "planar3", "bmdgps", "fitted", seed, 3 if seed == 2 else 5,
+                   safe=[0.1 * (seed + 1)] * 5, secs=[2] * 5, **common)
+        num += 4
+    for seed in range(2):
+        _write_run(root, num, "planar3", "dmdgps", "analytic", seed, 5,
+                   safe=[0.3 * (seed + 1)] * 5, touch=[0] * 5, dist=MDGPS_DIST[seed],
+                   test=MDGPS_TEST[seed], secs=[5] * 5)
+        num += 1
+    _write_run(root, num, "arm7", "mdgps", "fitted", 0, 5, safe=[2.0] * 5, touch=[1] * 5,
+               dist=MDGPS_DIST[0], test=MDGPS_TEST[0], secs=[3] * 5)
+    # a run with a header and no rows: excluded, and does not join the MDGPS group
+    _write_run(root, num + 1, "planar3", "mdgps", "fitted", 9, 0, safe=[], touch=[], dist=[],
+               test=[], secs=[])
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    _make_sweep(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def summary(sweep):
+    plots.summarize(sweep)
+    return json.loads((sweep / "figures" / "summary.json").read_text())
+
+
+def test_groups_and_names(summary):
+    assert set(summary["groups"]) == {
+        "planar3 | MDGPS | fitted", "planar3 | B-MDGPS | fitted", "planar3 | D-MDGPS | fitted",
+        "planar3 | MDGPS no 1/6 worst | fitted", "planar3 | D-MDGPS | analytic",
+        "arm7 | MDGPS | fitted"}
+    assert summary["n_runs"] == 15  # 3 x 4 + 2 analytic + 1 arm7; the empty run excluded
+    assert len(summary["excluded_runs"]) == 1 and "no rows" in summary["excluded_runs"][0]["reason"]
+    g = summary["groups"]["planar3 | MDGPS | fitted"]
+    assert g["seeds"] == [0, 1, 2] and g["n_seeds"] == 3 and g["n_iterations"] == 5
+
+
+def test_means_and_t_interval(summary):
+    m = summary["groups"]["planar3 | MDGPS | fitted"]["metrics"]
+    cum = m["cum_safe_cost"]  # 5, 10, 15: mean 10, s = 5
+    assert cum["values"] == [5.0, 10.0, 15.0]
+    assert cum["mean"] == pytest.approx(10.0)
+    hw = T975_DF2 * 5.0 / math.sqrt(3)
+    assert cum["half_width"] == pytest.approx(hw, rel=1e-8)
+    assert cum["ci95"] == pytest.approx([10.0 - hw, 10.0 + hw], rel=1e-8)
+    assert m["n_touch_total"]["values"] == [1.0, 2.0, 3.0]
+    assert m["n_touch_total"]["mean"] == pytest.approx(2.0)
+    assert m["final_dist_train"]["mean"] == pytest.approx((0.05 + 0.07 + 0.15) / 3)
+    assert m["final_dist_test"]["values"] == pytest.approx([0.09, 0.12, 0.11])
+    sec = m["seconds_per_iteration"]
+    assert sec["mean"] == pytest.approx(14.0) and sec["half_width"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_first_iteration_within_threshold(summary):
+    m = summary["groups"]["planar3 | MDGPS | fitted"]["metrics"]
+    tr = m["iters_to_0.1_train"]
+    assert tr["values"] == [3, 2, None]  # 0.1 itself counts; seed 2 never gets there
+    assert tr["n_never_reached"] == 1 and tr["n"] == 2
+    assert tr["mean"] == pytest.approx(2.5)
+    assert tr["half_width"] == pytest.approx(T975_DF1 * math.sqrt(0.5) / math.sqrt(2), rel=1e-8)
+    te = m["iters_to_0.1_test"]
+    assert te["values"] == [4, None, 1] and te["n_never_reached"] == 1
+
+
+def test_incomplete_run_cuts_group(summary, sweep, tmp_path):
+    g = summary["groups"]["planar3 | B-MDGPS | fitted"]
+    assert g["n_iterations"] == 3 and g["max_iterations"] == 5
+    assert [(t["seed"], t["n_rows"]) for t in g["truncated_runs"]] == [(2, 3)]
+    # cut to 3 iterations: 0.1*(s+1)*3
+    assert g["metrics"]["cum_safe_cost"]["values"] == pytest.approx([0.3, 0.6, 0.9])
+    # final distance is read at the last common row (iteration 2)
+    assert g["metrics"]["final_dist_train"]["values"] == pytest.approx([0.2, 0.08, 0.3])
+    s = plots.summarize(sweep, out=tmp_path / "drop", drop_incomplete=True, figures=False)
+    g2 = s["groups"]["planar3 | B-MDGPS | fitted"]
+    assert g2["seeds"] == [0, 1] and g2["n_iterations"] == 5
+    assert g2["metrics"]["cum_safe_cost"]["mean"] == pytest.approx(0.75)
+
+
+def test_single_seed_has_no_interval(summary):
+    cum = summary["groups"]["arm7 | MDGPS | fitted"]["metrics"]["cum_safe_cost"]
+    assert cum["mean"] == pytest.approx(10.0) and cum["ci95"] is None and cum["half_width"] is None
+
+
+def test_paired_dmdgps_vs_mdgps(summary):
+    (p,) = summary["paired"]
+    assert (p["task"], p["dynamics"], p["a"], p["b"]) == ("planar3", "fitted", "D-MDGPS", "MDGPS")
+    assert p["seeds"] == [0, 1, 2]
+    c = p["cum_safe_cost"]
+    assert c["differences"] == pytest.approx([-2.5, -5.0, -7.5])
+    assert c["mean_difference"] == pytest.approx(-5.0)
+    # by hand: t = -5 / (2.5 / sqrt 3), two-sided, 2 degrees of freedom
+    assert c["t_pvalue"] == pytest.approx(2 * stats.t.sf(5 / (2.5 / math.sqrt(3)), 2), rel=1e-8)
+    assert c["t_pvalue"] == pytest.approx(
+        stats.ttest_rel([2.5, 5.0, 7.5], [5.0, 10.0, 15.0]).pvalue, rel=1e-10)
+    # bootstrap of 3 values: the extreme means -7.5 and -2.5 each have probability 1/27 > 2.5 %,
+    # so the percentile interval is exactly [min, max]
+    assert c["bootstrap_ci95"] == pytest.approx([-7.5, -2.5])
+    f = p["final_dist_train"]
+    assert f["differences"] == pytest.approx([0.01, -0.02, 0.04])
+    assert f["t_pvalue"] == pytest.approx(2 * stats.t.sf(0.01 / (0.03 / math.sqrt(3)), 2), rel=1e-6)
+    assert f["bootstrap_ci95"] == pytest.approx([-0.02, 0.04])  # same argument
+
+
+def test_figures_written(summary, sweep):
+    fig_dir = sweep / "figures"
+    expected = {"fig2_drop_worst_planar3.png", "fig3_safe_cost_planar3.png",
+                "fig4_final_distance_planar3.png", "fig6_safe_cost_arm7.png",
+                "fig7_final_distance_arm7.png", "fitted_vs_analytic_planar3.png",
+                "fig3_safe_cost_planar3_analytic.png", "fig4_final_distance_planar3_analytic.png"}
+    assert set(summary["figures"]) == expected
+    for name in expected:
+        path = fig_dir / name
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert path.stat().st_size < 400_000
+    assert any("drop_worst_arm7" in s for s in summary["figures_skipped"])
+    assert (fig_dir / "summary.md").read_text().startswith("| task |")
+
+
+def test_cli_table_and_empty_dir(sweep, tmp_path, capsys):
+    assert plots.main([str(sweep), "--out", str(tmp_path / "o"), "--no-figures"]) == 0
+    out = capsys.readouterr().out
+    assert "| planar3 | fitted | MDGPS | 3 | 5 | 10 ± 12 |" in out
+    assert "D-MDGPS - MDGPS" in out
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no runs"):
+        plots.summarize(empty)
+    assert plots.main([str(empty)]) == 2
+    assert "no runs" in capsys.readouterr().err
+
+
+def test_t_interval_against_monte_carlo():
+    """The t interval covers the true mean ~95 % of the time for normal samples of size 4."""
+    rng = np.random.default_rng(1)
+    hits = 0
+    for _ in range(2000):
+        ci = plots.t_interval(rng.normal(3.0, 2.0, size=4))["ci95"]
+        hits += ci[0] <= 3.0 <= ci[1]
+    assert 0.93 < hits / 2000 < 0.97
+
+
+def test_folder_name_fallback_and_duplicate_seed(tmp_path):
+    """Without config_resolved.yaml the identity comes from <num>_<task>_<algo>_<dyn>_s<seed>."""
+    kw = dict(safe=[1.0] * 2, touch=[0] * 2, dist=[0.5, 0.05], test=[0.5, 0.5], secs=[1] * 2)
+    _write_run(tmp_path, 0, "planar3", "dmdgps", "analytic", 4, 2, **kw)
+    (tmp_path / "0_planar3_dmdgps_analytic_s4" / "config_resolved.yaml").unlink()
+    s = plots.summarize(tmp_path, out=tmp_path / "o", figures=False)
+    g = s["groups"]["planar3 | D-MDGPS | analytic"]
+    assert g["seeds"] == [4] and g["metrics"]["iters_to_0.1_train"]["values"] == [1]
+    _write_run(tmp_path, 1, "planar3", "dmdgps", "analytic", 4, 2, **kw)
+    with pytest.raises(ValueError, match="seed"):
+        plots.summarize(tmp_path, out=tmp_path / "o", figures=False)
