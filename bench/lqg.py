@@ -1,0 +1,194 @@
+"""Benchmark: batched `dualist_update` against a sequential reference of the original scheme.
+
+    python -m bench.lqg [--device cpu] [--sizes 4,64,1024] [--threads 1] [--repeats 3]
+
+Problem (documented generator `dgps.lqg.testing.random_problem`, seed 0): the paper's planar size
+M = 4, T = 500, dX = 12, dU = 3, float64; random stable time-varying dynamics, PSD costs (scaled by
+0.003), prior a random TVLG, good / bad the prior with perturbed gains and offsets (covariance
+2 I). At the eta-only (MDGPS) solution KL_bad is about 25 percent below xi, so omega and nu matter.
+The bounds come from a known multiplier triple per condition: eps, chi, xi are the KLs of the
+Lagrangian minimizer at (eta0, omega0, nu0) below, so the problem is feasible with all three
+constraints active (eta is doubled for a condition whose Q_uu is not PD at the planted triple).
+
+Sequential reference (written here, after the authors' scheme): per condition, one LQG pass at a
+time (backward pass + forward pass + KLs for C = 1): log-space bisection of eta over
+[1e-8, 1e16] with omega = nu = 0 until |KL_prior - eps| < 0.1 eps, then projected Adam ascent on
+(log eta, omega, nu) with the dual gradient until all three constraints hold to 10 percent, at most
+500 passes. Both methods share the same backward/forward code, threads and device.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import torch
+
+from dgps.lqg import dualist_update, evaluate_multipliers
+from dgps.lqg.testing import random_problem
+
+TOL = 0.1
+ETA0 = [1.0, 1.5, 0.8, 1.2]
+OMEGA0 = [0.1, 0.05, 0.08, 0.1]
+NU0 = [0.4, 0.6, 0.3, 0.5]
+
+
+def make_problem(M: int, device: str, T: int = 500, dX: int = 12, dU: int = 3, seed: int = 0):
+    """(dynamics, cost, prior, good, bad), eps, chi, xi for M conditions (see module docstring)."""
+    prob = random_problem(M=M, T=T, dX=dX, dU=dU, seed=seed, good_shift=0.3, bad_shift=0.3,
+                          cost_scale=0.003, ref_var=2.0)
+    prob = tuple(o.to(device) for o in prob)
+    rep = lambda v: torch.tensor([v[i % len(v)] for i in range(M)], dtype=torch.float64,  # noqa
+                                 device=device)[:, None]
+    eta = rep(ETA0)
+    for _ in range(20):  # a condition whose Q_uu is not PD at the planted triple: raise its eta
+        st, _ = evaluate_multipliers(*prob, eta, rep(OMEGA0), rep(NU0))
+        if bool(st["ok"].all()):
+            break
+        eta = torch.where(st["ok"], eta, 2 * eta)
+    else:
+        raise RuntimeError("bench problem: Q_uu not positive definite at the planted multipliers")
+    return prob, st["kl_prior"][:, 0], st["kl_good"][:, 0], st["kl_bad"][:, 0]
+
+
+def _pass(prob, m, eta, omega, nu):
+    """One LQG pass for condition m (C = 1)."""
+    one = lambda v: torch.tensor([[v]], dtype=torch.float64, device=prob[0].device)  # noqa
+    st, _ = evaluate_multipliers(*(o.select(m) for o in prob), one(eta), one(omega), one(nu))
+    return {n: float(v[0, 0]) for n, v in st.items()}
+
+
+def _satisfied(st, eps, chi, xi):
+    return (abs(st["kl_prior"] - eps) <= TOL * eps and st["kl_good"] <= chi * (1 + TOL)
+            and st["kl_bad"] >= xi * (1 - TOL))
+
+
+def reference_update(prob, eps, chi, xi, max_omega=0.1, max_nu=2.0, max_passes=500,
+                     lr=(0.1, 0.005, 0.05)):
+    """Sequential reference: per condition bisection of log eta, then projected Adam."""
+    M = prob[0].M
+    out = {n: [] for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "passes")}
+    for m in range(M):
+        e, c, x = float(eps[m]), float(chi[m]), float(xi[m])
+        lo, hi = math.log(1e-8), math.log(1e16)
+        passes = 0
+        st = None
+        while passes < max_passes:
+            mid = 0.5 * (lo + hi)
+            st = _pass(prob, m, math.exp(mid), 0.0, 0.0)
+            passes += 1
+            if not st["ok"] or st["kl_prior"] > e:
+                lo = mid
+            else:
+                hi = mid
+            if st["ok"] and abs(st["kl_prior"] - e) < TOL * e:
+                break
+        theta = [mid, 0.0, 0.0]  # log eta, omega, nu
+        mom, vel = [0.0] * 3, [0.0] * 3
+        b1, b2, k = 0.9, 0.999, 0
+        while passes < max_passes and not (st["ok"] and _satisfied(st, e, c, x)):
+            if not st["ok"]:
+                theta[0] += math.log(2.0)  # Q_uu not PD: eta too small
+            else:
+                eta = math.exp(theta[0])
+                grad = [eta * (st["kl_prior"] - e), st["kl_good"] - c, x - st["kl_bad"]]
+                k += 1
+                for i in range(3):
+                    mom[i] = b1 * mom[i] + (1 - b1) * grad[i]
+                    vel[i] = b2 * vel[i] + (1 - b2) * grad[i] ** 2
+                    step = lr[i] * (mom[i] / (1 - b1**k)) / (math.sqrt(vel[i] / (1 - b2**k)) + 1e-8)
+                    theta[i] += step  # ascent on the dual
+            theta[0] = min(max(theta[0], math.log(1e-8)), math.log(1e16))
+            theta[1] = min(max(theta[1], 0.0), max_omega)
+            theta[2] = min(max(theta[2], 0.0), max_nu)
+            st = _pass(prob, m, math.exp(theta[0]), theta[1], theta[2])
+            passes += 1
+        for n, v in (("eta", math.exp(theta[0])), ("omega", theta[1]), ("nu", theta[2]),
+                     ("kl_prior", st["kl_prior"]), ("kl_good", st["kl_good"]),
+                     ("kl_bad", st["kl_bad"]), ("passes", passes)):
+            out[n].append(v)
+    return out
+
+
+def _violation(kp, kg, kb, eps, chi, xi):
+    """Worst relative violation over conditions: max(KLp/eps - 1, KLg/chi - 1, 1 - KLb/xi)."""
+    v = [max(kp[i] / eps[i] - 1, kg[i] / chi[i] - 1, 1 - kb[i] / xi[i]) for i in range(len(kp))]
+    return max(v)
+
+
+def _timed(fn, repeats):
+    times, res = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = fn()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--sizes", default="4,64,1024")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads (1: the small batched ops gain nothing from more)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--ref-repeats", type=int, default=3)
+    ap.add_argument("--skip-reference", action="store_true")
+    ap.add_argument("--max-candidates", type=int, default=4096,
+                    help="memory bound of one chunk of a sweep (raise it on a large GPU)")
+    a, _ = ap.parse_known_args(argv)  # tolerate options meant for other benches of `python -m bench`
+    if a.device.startswith("cuda") and not torch.cuda.is_available():
+        print("(skipped: CUDA not available)")
+        return 0
+    torch.set_num_threads(a.threads)
+    dev = a.device
+    name = torch.cuda.get_device_name() if dev.startswith("cuda") else "cpu"
+    print(f"# bench.lqg  torch {torch.__version__}  device {dev} ({name})  threads "
+          f"{torch.get_num_threads()}  float64")
+    prob, eps, chi, xi = make_problem(4, dev)
+    el = lambda t: [float(v) for v in t]  # noqa: E731
+    E, Cc, X = el(eps), el(chi), el(xi)
+    print(f"# planar size M=4 T=500 dX=12 dU=3; bounds eps={[round(v, 2) for v in E]} "
+          f"chi={[round(v, 2) for v in Cc]} xi={[round(v, 2) for v in X]}")
+    fn = lambda: dualist_update(*prob, eps=eps, chi=chi, xi=xi)  # noqa: E731
+    fn()  # warm-up (allocator, CUDA context)
+    tb, rb = _timed(fn, a.repeats)
+    rows = [("batched dualist_update", tb, rb.n_passes, el(rb.kl_prior), el(rb.kl_good),
+             el(rb.kl_bad))]
+    if not a.skip_reference:
+        tr, rr = _timed(lambda: reference_update(prob, eps, chi, xi), a.ref_repeats)
+        rows.append(("sequential reference", tr, sum(rr["passes"]), rr["kl_prior"],
+                     rr["kl_good"], rr["kl_bad"]))
+    print(f"{'method':24s} {'wall s':>8s} {'passes':>7s} {'max viol':>9s}  KLp/eps  KLg/chi  "
+          f"KLb/xi (per condition)")
+    for nm, t, n, kp, kg, kb in rows:
+        ratios = " ".join(f"({kp[i] / E[i]:.3f},{kg[i] / Cc[i]:.3f},{kb[i] / X[i]:.3f})"
+                          for i in range(4))
+        print(f"{nm:24s} {t:8.3f} {n:7d} {_violation(kp, kg, kb, E, Cc, X):9.4f}  {ratios}")
+    print(f"# batched multipliers eta={[round(v, 3) for v in el(rb.eta)]} "
+          f"omega={[round(v, 4) for v in el(rb.omega)]} nu={[round(v, 3) for v in el(rb.nu)]} "
+          f"feasible={rb.feasible.tolist()}")
+    if not a.skip_reference:
+        print(f"# reference passes per condition {rr['passes']}; eta="
+              f"{[round(v, 3) for v in rr['eta']]} omega={[round(v, 4) for v in rr['omega']]} "
+              f"nu={[round(v, 3) for v in rr['nu']]}")
+        print(f"# speed ratio (reference / batched): {tr / tb:.1f}x")
+    print("\n# scaling of the batched dualist_update over M (same generator, bounds from the "
+          f"planted multipliers; chunks of <= {a.max_candidates} candidates)")
+    print(f"{'M':>6s} {'wall s':>8s} {'passes':>7s} {'s / cond':>9s} {'feasible':>9s} "
+          f"{'max viol':>9s}")
+    for M in [int(s) for s in a.sizes.split(",") if s]:
+        p, e, c, x = make_problem(M, dev)
+        t, r = _timed(lambda: dualist_update(*p, eps=e, chi=c, xi=x,
+                                            max_candidates=a.max_candidates), 1)
+        v = _violation(el(r.kl_prior), el(r.kl_good), el(r.kl_bad), el(e), el(c), el(x))
+        print(f"{M:6d} {t:8.3f} {r.n_passes:7d} {t / M:9.4f} {int(r.feasible.sum()):5d}/{M:<3d} "
+              f"{v:9.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    main()

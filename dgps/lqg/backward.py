@@ -1,0 +1,152 @@
+"""Batched max-entropy LQG backward pass for the augmented cost (DESIGN.md section 3).
+
+For multipliers of shape [M, C] (C candidates per condition) the augmented cost
+    L~ = (L + eta P_prior + omega P_good - nu P_bad) / D,  D = eta + omega - nu
+is assembled per step inside the sweep (never stored for all t), so the M*C candidate problems
+share one Python loop over t. Per candidate, from t = T-1 down to 0 with V = 0, v = 0:
+    Q_zz = L~ + F' V F,  Q_z = l~ + F' (V f + v),
+    K = -Q_uu^{-1} Q_ux,  k = -Q_uu^{-1} Q_u,  C_new = Q_uu^{-1},
+    V = Q_xx + Q_xu K (symmetrized),  v = Q_x + Q_xu k.
+A candidate whose Q_uu is not positive definite at some t (torch.linalg.cholesky_ex status) or whose
+D <= 0 is flagged `ok = False`; its outputs are replaced by finite placeholders (K = 0, k = 0,
+C = I), never an exception or NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
+
+__all__ = ["backward_pass", "backward_pass_batched", "BatchedPolicy", "stack_terms"]
+
+
+@dataclass(frozen=True)
+class BatchedPolicy:
+    """Candidate TVLG policies: K [M, C, T, dU, dX], k [M, C, T, dU], cov [M, C, T, dU, dU],
+    prec_chol [M, C, T, dU, dU] (lower Cholesky factor of Q_uu = cov^{-1}), logdet [M, C, T]
+    (log det cov), ok [M, C]."""
+
+    K: torch.Tensor
+    k: torch.Tensor
+    cov: torch.Tensor
+    prec_chol: torch.Tensor
+    logdet: torch.Tensor
+    ok: torch.Tensor
+
+    def pick(self, c: torch.Tensor) -> LinearGaussianPolicy:
+        """Policy [M] made of candidate c[m] of each condition m (c: long [M])."""
+        m = torch.arange(self.K.shape[0], device=self.K.device)
+        cov = self.cov[m, c]
+        return LinearGaussianPolicy(self.K[m, c], self.k[m, c], cov, validate=False,
+                                    inv_cov=_prec(self.prec_chol[m, c]))
+
+
+def _prec(prec_chol: torch.Tensor) -> torch.Tensor:
+    return prec_chol @ prec_chol.mT
+
+
+def _perm(dX: int, dZ: int) -> list[int]:
+    """Index order [x, 1, u] of the augmented vector z_bar, from [x, u, 1]."""
+    return list(range(dX)) + [dZ] + list(range(dX, dZ))
+
+
+def stack_terms(cost: QuadraticCost, terms: list[tuple[torch.Tensor, torch.Tensor]],
+                dX: int) -> torch.Tensor:
+    """Stacks the cost and the extra quadratic terms as augmented matrices.
+
+    Each term 0.5 z'Lz + l'z becomes 0.5 z_bar' L_bar z_bar with z_bar = [x; 1; u] and
+    L_bar = [[Lxx, lx, Lxu], [lx', 0, lu'], [Lux, lu, Luu]]. Returns [M, T, n, (dZ+1)^2],
+    n = 1 + len(terms).
+    """
+    M, T, dZ = cost.M, cost.T, cost.dZ
+    p = _perm(dX, dZ)
+    rows = []
+    for L, l in [(cost.L, cost.l)] + list(terms):
+        top = torch.cat([L, l.unsqueeze(-1)], -1)
+        bot = torch.cat([l, torch.zeros_like(l[..., :1])], -1).unsqueeze(-2)
+        A = torch.cat([top, bot], -2)[..., p, :][..., :, p]
+        rows.append(A.reshape(M, T, (dZ + 1) ** 2))
+    return torch.stack(rows, dim=2)
+
+
+def augmented_dynamics(dynamics: LinearGaussianDynamics) -> torch.Tensor:
+    """F_bar [M, T, dX+1, dZ+1] with x_bar' = F_bar z_bar, x_bar = [x; 1], z_bar = [x; 1; u]."""
+    M, T, dX = dynamics.M, dynamics.T, dynamics.dX
+    F, f = dynamics.F, dynamics.f
+    top = torch.cat([F[..., :dX], f.unsqueeze(-1), F[..., dX:]], -1)
+    bot = torch.zeros(M, T, 1, dynamics.dZ + 1, dtype=F.dtype, device=F.device)
+    bot[..., 0, dX] = 1.0
+    return torch.cat([top, bot], -2)
+
+
+def backward_pass_batched(dynamics: LinearGaussianDynamics, stacked: torch.Tensor,
+                          weights: torch.Tensor, valid: torch.Tensor | None = None
+                          ) -> BatchedPolicy:
+    """Backward pass for the costs sum_j weights[m, c, j] * term_j (term 0 is the task cost).
+
+    dynamics [M]; stacked [M, T, n, (dZ+1)^2] from `stack_terms`; weights [M, C, n] (already
+    divided by D); valid [M, C] bool marks candidates allowed at all (e.g. D > 0).
+    The value function is carried in augmented form V_bar = [[V, v], [v', const]] so that each
+    step is two batched products with F_bar (the C candidates of a condition are stacked as rows
+    of one matrix product with that condition's F_bar).
+    """
+    M, T, dX, dU, dZ = dynamics.M, dynamics.T, dynamics.dX, dynamics.dU, dynamics.dZ
+    a, n = dX + 1, dZ + 1
+    C = weights.shape[1]
+    dev, dt = weights.device, weights.dtype
+    Fb = augmented_dynamics(dynamics).to(dt).transpose(0, 1).contiguous()  # [T, M, a, n]
+    St = stacked.transpose(0, 1).contiguous()  # [T, M, n_terms, n*n]
+    G_all = torch.empty(T, M, C, dU, a, dtype=dt, device=dev)  # -[K, k]
+    R_all = torch.empty(T, M, C, dU, dU, dtype=dt, device=dev)
+    fail = torch.zeros(M, C, dtype=torch.bool, device=dev)
+    eye = torch.eye(dU, dtype=dt, device=dev)
+    V = None
+    for t in range(T - 1, -1, -1):
+        Q = (weights @ St[t]).view(M, C, n, n)
+        if V is not None:  # V_T = 0: the last step has no future
+            Ft = Fb[t]
+            VF = (V.reshape(M, C * a, a) @ Ft).view(M, C, a, n)
+            Q = Q + (VF.mT.reshape(M, C * n, a) @ Ft).view(M, C, n, n)  # F'VF (V symmetric)
+        R, info = torch.linalg.cholesky_ex(Q[..., a:, a:])
+        bad = info != 0
+        fail |= bad
+        R = torch.where(bad[..., None, None], eye, R)
+        sol = torch.cholesky_solve(Q[..., a:, :a], R)  # Q_uu^{-1} [Q_ux, Q_u1] = -[K, k]
+        V = Q[..., :a, :a] - Q[..., :a, a:] @ sol
+        V = 0.5 * (V + V.mT)
+        G_all[t] = sol
+        R_all[t] = R
+    ok = ~fail
+    if valid is not None:
+        ok &= valid
+    ok &= torch.isfinite(G_all).all(0).flatten(2).all(-1)
+    ok &= torch.isfinite(R_all).all(0).flatten(2).all(-1)
+    # finite placeholders for failed candidates; layout back to [M, C, T, ...]
+    G_all = torch.where(ok[:, :, None, None], G_all, 0.0).permute(1, 2, 0, 3, 4)
+    R_all = torch.where(ok[:, :, None, None], R_all, eye).permute(1, 2, 0, 3, 4)
+    K_all = -G_all[..., :dX]
+    k_all = -G_all[..., dX]
+    cov = torch.cholesky_inverse(R_all)
+    cov = 0.5 * (cov + cov.mT)
+    logdet = -2.0 * torch.diagonal(R_all, dim1=-2, dim2=-1).log().sum(-1)
+    return BatchedPolicy(K_all, k_all, cov, R_all, logdet, ok)
+
+
+def backward_pass(dynamics: LinearGaussianDynamics, cost_augmented: QuadraticCost
+                  ) -> tuple[LinearGaussianPolicy, torch.Tensor]:
+    """Max-entropy LQG solution of one (already augmented) cost per condition.
+
+    Returns the policy [M] (C = Q_uu^{-1}) and ok [M] (False where Q_uu was not positive definite;
+    that condition's policy is the placeholder K = 0, k = 0, C = I).
+    """
+    if cost_augmented.M != dynamics.M or cost_augmented.T != dynamics.T or \
+            cost_augmented.dZ != dynamics.dZ:
+        raise ValueError("cost_augmented: (M, T, dZ) must match the dynamics, got "
+                         f"{(cost_augmented.M, cost_augmented.T, cost_augmented.dZ)} vs "
+                         f"{(dynamics.M, dynamics.T, dynamics.dZ)}")
+    stacked = stack_terms(cost_augmented, [], dynamics.dX)
+    w = torch.ones(dynamics.M, 1, 1, dtype=stacked.dtype, device=stacked.device)
+    bp = backward_pass_batched(dynamics, stacked, w)
+    return bp.pick(torch.zeros(dynamics.M, dtype=torch.long, device=stacked.device)), bp.ok[:, 0]

@@ -1,0 +1,497 @@
+"""Batched dual solver for the dualist LQG update (paper eqs. 6-12, DESIGN.md section 3).
+
+Problem, per condition m:  min_p E_p[sum l]  s.t.  KL(p||prior) <= eps,  KL(p||good) <= chi,
+KL(p||bad) >= xi, with multipliers eta >= 0, 0 <= omega <= max_omega, 0 <= nu <= max_nu. For given
+multipliers the Lagrangian minimizer is the max-entropy LQG solution of the augmented cost
+(backward.py); the dual function
+    g(eta, omega, nu) = E_p[l] + eta (KL_prior - eps) + omega (KL_good - chi) + nu (xi - KL_bad)
+is concave with gradient (KL_prior - eps, KL_good - chi, xi - KL_bad).
+
+Algorithm (every step evaluates many candidates in one batched sweep; `n_passes` counts sweeps):
+1. eta-search (the MDGPS update). KL_prior is non-increasing in eta (concavity of g in eta). Each
+   sweep evaluates E candidates per (condition, (omega, nu) pair) in a log-eta bracket: the first
+   sweep a log-spaced grid (full range [min_eta, max_eta], or +-3 decades around the warm start),
+   later sweeps E points around the regula-falsi root of log KL vs log eta inside the bracket.
+   A pair is converged when some candidate has |KL_prior - eps| <= kl_tol * eps, or when
+   eta = min_eta already gives KL_prior <= eps (slack: eta stays at its lower bound). A candidate
+   with a non-PD Q_uu or D <= 0 counts as KL = inf (eta too small).
+2. If good/bad are given and the eta-only solution violates KL_good <= chi or KL_bad >= xi, a zooming
+   grid over (omega, nu): each round evaluates a `grid` x `grid` set of pairs (default 2 x 2, the
+   box corners; `grid` x 1 / 1 x `grid` when only one of good/bad is given) spanning the current
+   box, each pair with its own eta-search (step 1 with `n_eta_pair` candidates, first bracket
+   +-`pair_eta_decades` around a predicted eta: the best eta so far shifted to keep
+   D = eta + omega - nu unchanged). The profile dual h(omega, nu) = max_eta g is
+   concave; the box is re-centred on the usable pair of largest h and its half-width halved
+   (round 1 spans [0, max_omega] x [0, max_nu]). Among all evaluated pairs whose three
+   constraints hold to kl_tol (relative), the one with the largest h is kept (frozen once the
+   condition is done). A condition is done when that pair satisfies the KKT conditions to
+   tolerance (each of omega, nu at 0 or with its constraint active within kl_tol);
+   rounds stop when all are done or after max_rounds.
+3. Infeasible (no candidate satisfies all three): fall back deterministically, logged, per
+   condition: drop the bad constraint (xi) and solve again (fallback "drop_bad"); if that is still
+   infeasible, drop the good constraint too (fallback "drop_good_bad": the plain MDGPS solution of
+   step 1). `feasible` is False for such conditions and `fallback` names the step used.
+4. One final sweep at the chosen multipliers returns the policy and its exact KLs.
+
+Missing good or bad: its multiplier is fixed at 0 and its KL reported as 0.
+Warm start: `eta_init` (the previous iteration's eta) narrows the first eta bracket to +-3 decades;
+omega and nu are always searched over their whole box (cheap, and never stuck at a stale value).
+Per-condition results do not depend on the other conditions of the batch (frozen once converged),
+so a batched call equals calls one condition at a time.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from dgps.lqg.backward import backward_pass_batched, stack_terms
+from dgps.lqg.forward import _check_pair, expected_cost_batched, state_marginals
+from dgps.lqg.kl import kl_terms, policy_log_density_quadratic
+from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
+
+__all__ = ["dualist_update", "DualistResult", "evaluate_multipliers"]
+
+log = logging.getLogger(__name__)
+
+FALLBACKS = ("none", "drop_bad", "drop_good_bad")
+
+
+@dataclass
+class DualistResult:
+    """Per-condition result of `dualist_update` (all tensors [M] unless stated).
+
+    kl_good / kl_bad are zeros when good / bad is not given. `fallback[m]` is one of
+    "none", "drop_bad", "drop_good_bad"; `feasible[m]` is False whenever a fallback was used.
+    `status[m]` says how the solution was reached. n_passes: sequential batched sweeps.
+    """
+
+    policy: LinearGaussianPolicy
+    eta: torch.Tensor
+    omega: torch.Tensor
+    nu: torch.Tensor
+    kl_prior: torch.Tensor
+    kl_good: torch.Tensor
+    kl_bad: torch.Tensor
+    expected_cost: torch.Tensor
+    feasible: torch.Tensor
+    n_passes: int
+    fallback: list[str] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    ok: torch.Tensor | None = None  # backward pass succeeded at the chosen multipliers
+
+
+class _Problem:
+    """The fixed data of one update for a subset of conditions."""
+
+    def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi):
+        self.dyn, self.cost, self.prior, self.good, self.bad = dyn, cost, prior, good, bad
+        self.eps, self.chi, self.xi = eps, chi, xi
+        refs = [prior] + [q for q in (good, bad) if q is not None]
+        self.stacked = stack_terms(cost, [policy_log_density_quadratic(q) for q in refs], dyn.dX)
+        self.counter = [0]  # sweeps, shared with the subsets made by `select`
+
+    def select(self, idx: torch.Tensor, drop_bad: bool = False) -> "_Problem":
+        s = lambda o: None if o is None else o.select(idx)  # noqa: E731
+        out = _Problem(s(self.dyn), s(self.cost), s(self.prior), s(self.good),
+                       None if drop_bad else s(self.bad), self.eps[idx],
+                       None if self.chi is None else self.chi[idx],
+                       None if (self.xi is None or drop_bad) else self.xi[idx])
+        out.counter = self.counter
+        return out
+
+    def evaluate(self, eta, omega, nu, want_policy: bool = True, max_candidates: int = 0):
+        """One sweep for multipliers [M, C]. Returns (dict of [M, C] tensors, BatchedPolicy or
+        None). With max_candidates > 0 the conditions are processed in consecutive chunks of at
+        most that many candidates (bounded memory; still one logical sweep)."""
+        self.counter[0] += 1
+        M, C = eta.shape
+        step = M if max_candidates <= 0 else max(1, max_candidates // C)
+        if step >= M:
+            return self._evaluate(eta, omega, nu, slice(None), want_policy)
+        parts = [self._evaluate(eta[a:a + step], omega[a:a + step], nu[a:a + step],
+                                slice(a, a + step), False)[0] for a in range(0, M, step)]
+        out = {n: torch.cat([p[n] for p in parts]) for n in parts[0]}
+        return out, None
+
+    def _evaluate(self, eta, omega, nu, rows: slice, want_policy: bool):
+        view = lambda o: None if o is None else o._rebuild(lambda t: t[rows])  # noqa: E731
+        dyn, prior, good, bad, cost = (view(o) for o in (self.dyn, self.prior, self.good,
+                                                          self.bad, self.cost))
+        D = eta + omega - nu
+        valid = D > 0
+        Ds = torch.where(valid, D, torch.ones_like(D))
+        cols = [torch.ones_like(eta), eta]
+        if good is not None:
+            cols.append(omega)
+        if bad is not None:
+            cols.append(-nu)
+        w = torch.stack(cols, -1) / Ds.unsqueeze(-1)
+        bp = backward_pass_batched(dyn, self.stacked[rows], w, valid)
+        mu, S = state_marginals(bp.K, bp.k, bp.cov, dyn, batch_dims=1)
+        args = (bp.K, bp.k, bp.cov, bp.logdet, mu, S)
+        zero = torch.zeros_like(eta)
+        out = {"kl_prior": kl_terms(*args, prior, batch_dims=1).sum(-1),
+               "kl_good": zero if good is None else kl_terms(*args, good, 1).sum(-1),
+               "kl_bad": zero if bad is None else kl_terms(*args, bad, 1).sum(-1),
+               "cost": expected_cost_batched(bp.K, bp.k, bp.cov, mu, S, cost, 1)}
+        del mu, S, args
+        ok = bp.ok & torch.isfinite(out["kl_prior"]) & torch.isfinite(out["kl_good"]) & \
+            torch.isfinite(out["kl_bad"]) & torch.isfinite(out["cost"])
+        out["ok"] = ok
+        for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
+            out[n] = torch.where(ok, out[n], torch.zeros_like(out[n]))
+        dual = out["cost"] + eta * (out["kl_prior"] - self.eps[rows, None])
+        if good is not None:
+            dual = dual + omega * (out["kl_good"] - self.chi[rows, None])
+        if bad is not None:
+            dual = dual + nu * (self.xi[rows, None] - out["kl_bad"])
+        out["dual"] = torch.where(ok, dual, torch.full_like(dual, -math.inf))
+        return out, (bp if want_policy else None)
+
+
+def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = True):
+    """Per (condition, pair) eta-search, pairs [M, P]; lo/hi log-eta brackets [M, P].
+
+    Returns dict of [M, P] tensors for the chosen eta of each pair: log_eta, kl_*, cost, dual,
+    ok (a usable candidate was found), converged.
+    """
+    M, P = omega.shape
+    E = opt["n_eta"]
+    eps = prob.eps[:, None]
+    tol = opt["kl_tol"]
+    lmin, lmax = math.log(opt["min_eta"]), math.log(opt["max_eta"])
+    dt, dev = omega.dtype, omega.device
+    inf = torch.full((M, P), math.inf, dtype=dt, device=dev)
+    # bracket state: lo has KL > eps (or failed: KL = inf), hi has KL <= eps
+    lo_x, lo_kl, hi_x, hi_kl = lo.clone(), inf.clone(), hi.clone(), inf.clone()
+    have_lo = torch.zeros(M, P, dtype=torch.bool, device=dev)
+    have_hi = torch.zeros_like(have_lo)
+    names = ("kl_prior", "kl_good", "kl_bad", "cost", "dual")
+    best = {n: torch.zeros(M, P, dtype=dt, device=dev) for n in names}
+    best_x = hi.clone()
+    best_err = inf.clone()
+    hi_stats = {n: torch.zeros(M, P, dtype=dt, device=dev) for n in names}
+    conv = torch.zeros(M, P, dtype=torch.bool, device=dev)
+    frac = torch.linspace(0.0, 1.0, E, dtype=dt, device=dev)
+    unif = torch.full((M, P), first_uniform, dtype=torch.bool, device=dev)
+    for sweep in range(opt["max_eta_sweeps"]):
+        a, b = lo_x.unsqueeze(-1), hi_x.unsqueeze(-1)
+        x_unif = a + (b - a) * frac
+        w = b - a
+        # regula falsi in (log eta, log KL) when both ends are finite, else bisection grid
+        lk_lo = torch.log(lo_kl.clamp_min(1e-300)).unsqueeze(-1)
+        lk_hi = torch.log(hi_kl.clamp_min(1e-300)).unsqueeze(-1)
+        le = torch.log(eps.clamp_min(1e-300)).unsqueeze(-1)
+        finite = torch.isfinite(lo_kl).unsqueeze(-1) & (hi_kl > 0).unsqueeze(-1) & (
+            lk_lo > lk_hi)
+        r = torch.where(finite, (lk_lo - le) / (lk_lo - lk_hi).clamp_min(1e-300),
+                        torch.full_like(a, 0.5))
+        r = r.clamp(0.1, 0.9)
+        spread = torch.where(finite, torch.full_like(a, 0.08), torch.full_like(a, 0.4))
+        off = (frac - 0.5) * 2 * spread  # [-spread, spread]
+        x = a + w * (r + off).clamp(0.02, 0.98)
+        x = torch.where(unif.unsqueeze(-1), x_unif, x)
+        flat = lambda z: z.reshape(M, P * E)  # noqa: E731
+        ev, _ = prob.evaluate(flat(x.exp()), flat(omega.unsqueeze(-1).expand_as(x)),
+                              flat(nu.unsqueeze(-1).expand_as(x)), want_policy=False,
+                              max_candidates=opt["max_candidates"])
+        ev = {n: v.reshape(M, P, E) for n, v in ev.items()}
+        kl = torch.where(ev["ok"], ev["kl_prior"], torch.full_like(x, math.inf))
+        above = kl > eps.unsqueeze(-1)
+        # new lo: largest x with KL > eps; new hi: smallest x with KL <= eps
+        xa = torch.where(above, x, torch.full_like(x, -math.inf)).max(-1)
+        xb = torch.where(~above, x, torch.full_like(x, math.inf)).min(-1)
+        upd_lo = torch.isfinite(xa.values) & (~have_lo | (xa.values > lo_x))
+        upd_hi = torch.isfinite(xb.values) & (~have_hi | (xb.values < hi_x))
+        lo_x = torch.where(upd_lo, xa.values, lo_x)
+        lo_kl = torch.where(upd_lo, kl.gather(-1, xa.indices[..., None]).squeeze(-1), lo_kl)
+        hi_x = torch.where(upd_hi, xb.values, hi_x)
+        hi_kl = torch.where(upd_hi, kl.gather(-1, xb.indices[..., None]).squeeze(-1), hi_kl)
+        for n in names:
+            hv = ev[n].gather(-1, xb.indices[..., None]).squeeze(-1)
+            hi_stats[n] = torch.where(upd_hi, hv, hi_stats[n])
+        have_lo |= upd_lo
+        have_hi |= upd_hi
+        # accepted candidates: |KL - eps| <= tol eps, or eta at its floor with KL <= eps
+        err = (kl - eps.unsqueeze(-1)).abs()
+        at_floor = (x <= lmin + 1e-9) & ~above
+        err = torch.where(at_floor, torch.zeros_like(err), err)
+        acc = (err <= tol * eps.unsqueeze(-1)) & ev["ok"]
+        err = torch.where(acc, err, torch.full_like(err, math.inf))
+        e_min = err.min(-1)
+        better = (e_min.values < best_err) & ~conv  # frozen once converged: per-pair results
+        # do not depend on how long other pairs of the batch keep the loop running
+        best_err = torch.where(better, e_min.values, best_err)
+        best_x = torch.where(better, x.gather(-1, e_min.indices[..., None]).squeeze(-1), best_x)
+        for n in names:
+            bv = ev[n].gather(-1, e_min.indices[..., None]).squeeze(-1)
+            best[n] = torch.where(better, bv, best[n])
+        conv |= torch.isfinite(best_err)
+        # root outside the bracket: move past the evaluated end, 4x wider, within the bounds
+        no_hi = ~have_hi & ~conv
+        no_lo = ~have_lo & ~conv
+        width = (hi_x - lo_x).clamp(min=math.log(10.0))
+        new_lo = torch.where(no_hi, hi_x, (lo_x - 4 * width).clamp(min=lmin))
+        new_hi = torch.where(no_hi, (hi_x + 4 * width).clamp(max=lmax), lo_x)
+        lo_x = torch.where(no_hi | no_lo, new_lo, lo_x)
+        hi_x = torch.where(no_hi | no_lo, new_hi, hi_x)
+        if bool(conv.all()):
+            break
+        unif = no_hi | no_lo  # re-grid uniformly on a widened bracket
+    # unconverged pairs: use the smallest eta known to satisfy KL <= eps (feasible for the prior)
+    use_hi = ~conv & have_hi
+    out = {n: torch.where(use_hi, hi_stats[n], best[n]) for n in names}
+    out["log_eta"] = torch.where(use_hi, hi_x, best_x)
+    out["ok"] = conv | have_hi
+    out["converged"] = conv
+    out["dual"] = torch.where(out["ok"], out["dual"], torch.full_like(out["dual"], -math.inf))
+    return out
+
+
+def _as_bound(v, M: int, name: str, like: torch.Tensor) -> torch.Tensor:
+    t = torch.as_tensor(v, dtype=like.dtype, device=like.device)
+    if t.dim() == 0:
+        t = t.expand(M)
+    if t.shape != (M,):
+        raise ValueError(f"{name}: expected a float or a tensor of shape [M] = [{M}], got "
+                         f"{list(t.shape)}")
+    if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
+        raise ValueError(f"{name}: must be finite and >= 0")
+    return t.clone()
+
+
+def _feasible(ev, prob: _Problem, tol: float) -> torch.Tensor:
+    eps = prob.eps[:, None]
+    f = ev["ok"] & (ev["kl_prior"] <= eps * (1 + tol))
+    if prob.good is not None:
+        f &= ev["kl_good"] <= prob.chi[:, None] * (1 + tol)
+    if prob.bad is not None:
+        f &= ev["kl_bad"] >= prob.xi[:, None] * (1 - tol)
+    return f
+
+
+def _grid(center, half, cap, n):
+    """n points spanning [center - half, center + half] clipped to [0, cap]: [m, n]."""
+    lo = (center - half).clamp(min=0.0)
+    hi = (center + half).clamp(max=cap)
+    if n == 1:
+        return torch.zeros_like(center)[:, None]
+    frac = torch.linspace(0, 1, n, dtype=center.dtype, device=center.device)
+    return lo[:, None] + (hi - lo)[:, None] * frac
+
+
+def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
+    """Step 2 of the module docstring on a subset of m conditions; returns [m] tensors."""
+    m = prob.eps.shape[0]
+    dt, dev = prob.eps.dtype, prob.eps.device
+    tol = opt["kl_tol"]
+    use_g, use_b = prob.good is not None, prob.bad is not None
+    cap_w = opt["max_omega"] if use_g else 0.0
+    cap_n = opt["max_nu"] if use_b else 0.0
+    nw = opt["grid"] if use_g else 1
+    nn = opt["grid"] if use_b else 1
+    cw = torch.full((m,), cap_w / 2, dtype=dt, device=dev)
+    cn = torch.full((m,), cap_n / 2, dtype=dt, device=dev)
+    hw, hn = cap_w / 2, cap_n / 2
+    best = {"dual": torch.full((m,), -math.inf, dtype=dt, device=dev)}
+    for n in ("log_eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+        best[n] = torch.zeros(m, dtype=dt, device=dev)
+    found = torch.zeros(m, dtype=torch.bool, device=dev)
+    done = torch.zeros_like(found)
+    center_eta = log_eta0.clone()
+    ref_w = torch.zeros_like(cw)  # (omega, nu) at which center_eta was found
+    ref_n = torch.zeros_like(cn)
+    span = opt["pair_eta_decades"] * math.log(10.0)
+    for _ in range(opt["max_rounds"]):
+        W = _grid(cw, hw, cap_w, nw)  # [m, nw]
+        N = _grid(cn, hn, cap_n, nn)
+        omega = W[:, :, None].expand(m, nw, nn).reshape(m, nw * nn)
+        nu = N[:, None, :].expand(m, nw, nn).reshape(m, nw * nn)
+        # predicted eta of each pair: keep D = eta + omega - nu of the reference point
+        e_ref = center_eta.exp()[:, None]
+        guess = (e_ref + (nu - ref_n[:, None]) - (omega - ref_w[:, None])).clamp(min=0.1 * e_ref)
+        lo = (guess.log() - span).clamp(min=math.log(opt["min_eta"]))
+        hi = (guess.log() + span).clamp(max=math.log(opt["max_eta"]))
+        o = dict(opt, n_eta=opt["n_eta_pair"])
+        r = _eta_search(prob, omega, nu, lo, hi, o)
+        feas = _feasible(r, prob, tol)
+        h = torch.where(feas, r["dual"], torch.full_like(r["dual"], -math.inf))
+        j = h.argmax(-1, keepdim=True)
+        hb = h.gather(-1, j).squeeze(-1)
+        better = torch.isfinite(hb) & (hb > best["dual"]) & ~done  # frozen once done
+        vals = {"log_eta": r["log_eta"], "omega": omega, "nu": nu, "kl_prior": r["kl_prior"],
+                "kl_good": r["kl_good"], "kl_bad": r["kl_bad"], "dual": r["dual"]}
+        for n, v in vals.items():
+            best[n] = torch.where(better, v.gather(-1, j).squeeze(-1), best[n])
+        found |= better
+        # re-centre on the largest profile dual among usable pairs (feasible or not), halve the box
+        hall = torch.where(r["ok"], r["dual"], torch.full_like(r["dual"], -math.inf))
+        ja = hall.argmax(-1, keepdim=True)
+        cw, cn = omega.gather(-1, ja).squeeze(-1), nu.gather(-1, ja).squeeze(-1)
+        okj = r["ok"].gather(-1, ja).squeeze(-1)
+        center_eta = torch.where(okj, r["log_eta"].gather(-1, ja).squeeze(-1), center_eta)
+        ref_w = torch.where(okj, cw, ref_w)
+        ref_n = torch.where(okj, cn, ref_n)
+        hw, hn = hw / 2, hn / 2
+        done |= found & _kkt(best, prob, cap_w, cap_n, tol)
+        if bool(done.all()):
+            break
+    best["found"] = found
+    return best
+
+
+def _kkt(best, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torch.Tensor:
+    """Complementary slackness to tolerance for omega and nu ([m] bool) at a feasible pair: each
+    multiplier is 0 or its constraint is active within tol (at the cap too: a capped multiplier
+    whose constraint is slack is not optimal, a smaller one has a larger dual value)."""
+    ok = torch.ones_like(best["omega"], dtype=torch.bool)
+    if prob.good is not None:
+        w, chi = best["omega"], prob.chi
+        ok &= (w <= 0) | ((best["kl_good"] - chi).abs() <= tol * chi)
+    if prob.bad is not None:
+        n, xi = best["nu"], prob.xi
+        ok &= (n <= 0) | ((best["kl_bad"] - xi).abs() <= tol * xi)
+    return ok
+
+
+def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, omega=None,
+                         nu=None):
+    """Lagrangian minimizers for multipliers [M, C] (one sweep): (stats dict of [M, C], BatchedPolicy).
+
+    Stats: kl_prior, kl_good, kl_bad, cost (expected cost), dual (dual function value, with
+    eps = chi = xi = 0, i.e. the Lagrangian without the constant terms), ok.
+    """
+    M = dynamics.M
+    z = torch.zeros(M, dtype=dynamics.F.dtype, device=dynamics.F.device)
+    prob = _Problem(dynamics, cost, prior, good, bad, z, z if good is not None else None,
+                    z if bad is not None else None)
+    zero = torch.zeros_like(eta)
+    return prob.evaluate(eta, zero if omega is None else omega, zero if nu is None else nu)
+
+
+def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
+                   prior: LinearGaussianPolicy, good: LinearGaussianPolicy | None = None,
+                   bad: LinearGaussianPolicy | None = None, eps=None, chi=None, xi=None, *,
+                   max_omega: float = 0.1, max_nu: float = 2.0, min_eta: float = 1e-8,
+                   max_eta: float = 1e16, kl_tol: float = 0.1, eta_init=None,
+                   n_eta: int = 8, n_eta_pair: int = 3, max_eta_sweeps: int = 12,
+                   max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
+                   max_candidates: int = 4096) -> DualistResult:
+    """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
+
+    dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
+    or [M]); chi is required with good, xi with bad. eta_init ([M] or float): warm start from the
+    previous iteration's eta. See the module docstring for the algorithm and the fallbacks.
+    Options: max_omega / max_nu caps (the authors' 0.1 / 2.0), min_eta / max_eta, kl_tol (relative
+    tolerance of every constraint), n_eta (eta candidates per sweep in step 1), n_eta_pair (per
+    (omega, nu) pair in step 2), max_eta_sweeps, max_rounds, grid (points per axis of the
+    (omega, nu) grid), pair_eta_decades (half-width of a pair's first eta bracket), max_candidates
+    (memory bound: conditions are swept in chunks of at most this many candidates).
+    """
+    _check_pair(prior, dynamics)
+    for n, q in (("good", good), ("bad", bad)):
+        if q is not None:
+            try:
+                _check_pair(q, dynamics)
+            except ValueError as e:
+                raise ValueError(f"{n}: {e}") from None
+    if (cost.M, cost.T, cost.dZ) != (dynamics.M, dynamics.T, dynamics.dZ):
+        raise ValueError(f"cost: (M, T, dZ) must be {(dynamics.M, dynamics.T, dynamics.dZ)}, "
+                         f"got {(cost.M, cost.T, cost.dZ)}")
+    if eps is None:
+        raise ValueError("eps: required (total KL bound to the prior over the horizon)")
+    if (good is None) != (chi is None):
+        raise ValueError("chi: must be given exactly when good is given")
+    if (bad is None) != (xi is None):
+        raise ValueError("xi: must be given exactly when bad is given")
+    if not (max_omega >= 0 and max_nu >= 0 and 0 < min_eta < max_eta):
+        raise ValueError("max_omega, max_nu: must be >= 0; min_eta/max_eta: 0 < min < max")
+    M = dynamics.M
+    like = dynamics.F
+    eps_t = _as_bound(eps, M, "eps", like)
+    if bool((eps_t <= 0).any()):
+        raise ValueError("eps: must be > 0")
+    chi_t = None if chi is None else _as_bound(chi, M, "chi", like)
+    xi_t = None if xi is None else _as_bound(xi, M, "xi", like)
+    opt = dict(max_omega=float(max_omega), max_nu=float(max_nu), min_eta=float(min_eta),
+               max_eta=float(max_eta), kl_tol=float(kl_tol), n_eta=int(n_eta),
+               n_eta_pair=int(n_eta_pair), max_eta_sweeps=int(max_eta_sweeps),
+               max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
+               max_candidates=int(max_candidates))
+    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t)
+    dt, dev = like.dtype, like.device
+    lmin, lmax = math.log(min_eta), math.log(max_eta)
+
+    # step 1: eta only
+    if eta_init is None:
+        lo = torch.full((M, 1), lmin, dtype=dt, device=dev)
+        hi = torch.full((M, 1), lmax, dtype=dt, device=dev)
+    else:
+        e0 = torch.as_tensor(eta_init, dtype=dt, device=dev).expand(M).clamp(min_eta, max_eta)
+        lo = (e0.log() - 3 * math.log(10.0)).clamp(min=lmin)[:, None]
+        hi = (e0.log() + 3 * math.log(10.0)).clamp(max=lmax)[:, None]
+    z = torch.zeros(M, 1, dtype=dt, device=dev)
+    r1 = _eta_search(prob, z, z, lo, hi, opt)
+    r1 = {n: v[:, 0] for n, v in r1.items()}
+    log_eta = r1["log_eta"].clone()
+    omega = torch.zeros(M, dtype=dt, device=dev)
+    nu = torch.zeros(M, dtype=dt, device=dev)
+    fallback = ["none"] * M
+    status = ["eta_only" if r1["converged"][m] else "eta_unconverged" for m in range(M)]
+    feas1 = _feasible({n: v[:, None] for n, v in r1.items()}, prob, kl_tol)[:, 0]
+
+    # step 2: omega/nu zoom where the eta-only solution violates good/bad
+    if good is not None or bad is not None:
+        need = torch.nonzero(~feas1).reshape(-1)
+        if need.numel():
+            sub = prob.select(need)
+            res = _zoom(sub, r1["log_eta"][need], opt)
+            fnd = res["found"]
+            idx_ok = need[fnd]
+            log_eta[idx_ok] = res["log_eta"][fnd]
+            omega[idx_ok] = res["omega"][fnd]
+            nu[idx_ok] = res["nu"][fnd]
+            for m in idx_ok.tolist():
+                status[m] = "dualist"
+            # step 3: fallbacks, deterministic
+            bad_idx = need[~fnd]
+            if bad_idx.numel():
+                if bad is not None and good is not None:
+                    sub_g = prob.select(bad_idx, drop_bad=True)
+                    g_ok = _feasible({n: v[bad_idx, None] for n, v in r1.items()}, sub_g,
+                                     kl_tol)[:, 0]
+                    zi = bad_idx[~g_ok]
+                    res2 = None
+                    if zi.numel():
+                        res2 = _zoom(prob.select(zi, drop_bad=True), r1["log_eta"][zi], opt)
+                    for m in bad_idx[g_ok].tolist():
+                        fallback[m] = "drop_bad"
+                    if res2 is not None:
+                        for i, m in enumerate(zi.tolist()):
+                            if bool(res2["found"][i]):
+                                fallback[m] = "drop_bad"
+                                log_eta[m] = res2["log_eta"][i]
+                                omega[m] = res2["omega"][i]
+                            else:
+                                fallback[m] = "drop_good_bad"
+                else:
+                    for m in bad_idx.tolist():
+                        fallback[m] = "drop_bad" if good is None else "drop_good_bad"
+                for m in bad_idx.tolist():
+                    status[m] = "infeasible"
+                    log.warning("dualist_update: condition %d infeasible (no multipliers within "
+                                "caps satisfy all constraints); fallback %s", m, fallback[m])
+
+    # step 4: final sweep at the chosen multipliers
+    eta = log_eta.exp()
+    ev, bp = prob.evaluate(eta[:, None], omega[:, None], nu[:, None])
+    policy = bp.pick(torch.zeros(M, dtype=torch.long, device=dev))
+    feasible = torch.tensor([f == "none" for f in fallback], device=dev) & ev["ok"][:, 0]
+    return DualistResult(policy=policy, eta=eta, omega=omega, nu=nu,
+                         kl_prior=ev["kl_prior"][:, 0], kl_good=ev["kl_good"][:, 0],
+                         kl_bad=ev["kl_bad"][:, 0], expected_cost=ev["cost"][:, 0],
+                         feasible=feasible, n_passes=prob.counter[0], fallback=fallback,
+                         status=status, ok=ev["ok"][:, 0])

@@ -1,0 +1,163 @@
+"""dualist_update: constraints met to tolerance with complementary slackness, infeasibility
+reported per condition with a finite fallback, MDGPS / B-MDGPS modes, batched == one at a time."""
+import logging
+
+import pytest
+import torch
+
+from dgps.lqg import dualist_update, evaluate_multipliers, kl_divergence
+from dgps.lqg.testing import random_problem
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny batched ops: intra-op threads only add contention on the shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+TOL = 0.1
+PROB = dict(T=30, dX=4, dU=2, good_shift=0.3, bad_shift=0.3, cost_scale=0.01)
+
+
+def _kkt_problem(seed, eta0, omega0, nu0, slack_good=(), slack_bad=()):
+    """Bounds built from a known multiplier triple: eps, chi, xi are the KLs of its Lagrangian
+    minimizer, so that triple is the dual optimum; conditions in slack_good / slack_bad get a
+    loose bound (x3 / x1/3) and a zero multiplier, so that constraint must end slack."""
+    M = len(eta0)
+    prob = random_problem(M=M, seed=seed, **PROB)
+    t = lambda v: torch.tensor(v, dtype=torch.float64)[:, None]  # noqa: E731
+    st, _ = evaluate_multipliers(*prob, t(eta0), t(omega0), t(nu0))
+    assert bool(st["ok"].all())
+    eps, chi, xi = (st[n][:, 0].clone() for n in ("kl_prior", "kl_good", "kl_bad"))
+    for m in slack_good:
+        chi[m] *= 3
+    for m in slack_bad:
+        xi[m] /= 3
+    return prob, eps, chi, xi
+
+
+def _check_constraints(r, eps, chi, xi):
+    assert bool((r.kl_prior <= eps * (1 + TOL)).all()), (r.kl_prior, eps)
+    assert bool((r.kl_good <= chi * (1 + TOL)).all()), (r.kl_good, chi)
+    assert bool((r.kl_bad >= xi * (1 - TOL)).all()), (r.kl_bad, xi)
+    # KL to the prior active when eta is above its floor
+    act = r.eta > 1e-6
+    assert bool(((r.kl_prior - eps).abs()[act] <= TOL * eps[act]).all())
+    # complementary slackness: a positive multiplier has an active constraint
+    pos_w = r.omega > 0
+    assert bool(((r.kl_good - chi).abs()[pos_w] <= TOL * chi[pos_w]).all())
+    pos_n = r.nu > 0
+    assert bool(((r.kl_bad - xi).abs()[pos_n] <= TOL * xi[pos_n]).all())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_dualist_meets_constraints_with_complementary_slackness(seed):
+    eta0 = [2.0, 3.0, 4.0, 2.5]
+    omega0 = [0.05, 0.0, 0.08, 0.0]
+    nu0 = [0.3, 0.4, 0.0, 0.0]
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        seed, eta0, omega0, nu0, slack_good=(1, 3), slack_bad=(2, 3))
+    r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi)
+    assert r.feasible.all() and r.fallback == ["none"] * 4
+    _check_constraints(r, eps, chi, xi)
+    # slack constraints: multiplier exactly at zero
+    assert r.omega[1] == 0 and r.omega[3] == 0
+    assert r.nu[2] == 0 and r.nu[3] == 0
+    # active ones: multiplier away from zero
+    assert r.omega[0] > 0 and r.nu[0] > 0 and r.nu[1] > 0
+    # the reported KLs are those of the returned policy
+    torch.testing.assert_close(r.kl_good, kl_divergence(r.policy, good, dyn))
+    assert r.n_passes >= 2
+
+
+def test_mdgps_and_bmdgps_modes():
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        2, [2.0, 3.0, 1.0], [0.0, 0.0, 0.0], [0.3, 0.0, 0.2], slack_bad=(1,))
+    r = dualist_update(dyn, cost, prior, eps=eps)
+    assert r.feasible.all() and bool((r.omega == 0).all()) and bool((r.nu == 0).all())
+    assert bool(((r.kl_prior - eps).abs() <= TOL * eps).all())
+    assert bool((r.kl_good == 0).all()) and bool((r.kl_bad == 0).all())  # not given: zeros
+    assert r.n_passes <= 6
+    rb = dualist_update(dyn, cost, prior, bad=bad, eps=eps, xi=xi)
+    assert rb.feasible.all() and bool((rb.omega == 0).all())
+    _check_constraints(rb, eps, torch.full_like(eps, float("inf")), xi)
+    assert rb.nu[1] == 0 and rb.nu[0] > 0 and rb.nu[2] > 0
+
+
+def test_warm_start_reaches_same_eta_in_fewer_passes():
+    (dyn, cost, prior, *_), eps, _, _ = _kkt_problem(3, [2.0, 5.0], [0.0, 0.0], [0.0, 0.0])
+    cold = dualist_update(dyn, cost, prior, eps=eps)
+    warm = dualist_update(dyn, cost, prior, eps=eps, eta_init=cold.eta)
+    assert warm.n_passes <= cold.n_passes
+    assert bool(((warm.kl_prior - eps).abs() <= TOL * eps).all())
+    torch.testing.assert_close(warm.eta, cold.eta, rtol=0.2, atol=0)
+
+
+def test_infeasible_conditions_reported_exactly(caplog):
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        4, [2.0, 3.0, 4.0], [0.05, 0.0, 0.0], [0.3, 0.2, 0.0], slack_good=(1, 2), slack_bad=(2,))
+    xi = xi.clone()
+    xi[1] = 1e6  # KL to bad can never reach this with nu <= 2
+    with caplog.at_level(logging.WARNING, logger="dgps.lqg.dual"):
+        r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi)
+    assert r.feasible.tolist() == [True, False, True]
+    assert r.fallback == ["none", "drop_bad", "none"]
+    assert "condition 1 infeasible" in caplog.text
+    for v in (r.eta, r.omega, r.nu, r.kl_prior, r.kl_good, r.kl_bad, r.policy.K, r.policy.cov):
+        assert bool(torch.isfinite(v).all())
+    # the fallback for condition 1 keeps the prior and good constraints
+    assert r.kl_prior[1] <= eps[1] * (1 + TOL) and r.kl_good[1] <= chi[1] * (1 + TOL)
+    assert r.nu[1] == 0
+
+
+def test_batched_equals_one_at_a_time():
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        5, [2.0, 3.0, 4.0], [0.05, 0.0, 0.08], [0.3, 0.2, 0.0], slack_good=(1,), slack_bad=(2,))
+    r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi)
+    for m in range(3):
+        s = lambda o: o.select(m)  # noqa: E731
+        r1 = dualist_update(s(dyn), s(cost), s(prior), s(good), s(bad), eps=eps[m:m + 1],
+                            chi=chi[m:m + 1], xi=xi[m:m + 1])
+        for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+            torch.testing.assert_close(getattr(r1, n), getattr(r, n)[m:m + 1], rtol=1e-7,
+                                       atol=1e-10)
+        torch.testing.assert_close(r1.policy.K, r.policy.K[m:m + 1], rtol=1e-7, atol=1e-10)
+        assert r1.fallback == [r.fallback[m]]
+
+
+def test_bad_arguments_raise():
+    dyn, cost, prior, good, bad = random_problem(M=2, **PROB)
+    with pytest.raises(ValueError, match="^chi:"):
+        dualist_update(dyn, cost, prior, good, eps=1.0)
+    with pytest.raises(ValueError, match="^eps:"):
+        dualist_update(dyn, cost, prior, eps=torch.ones(3))
+    with pytest.raises(ValueError, match="^eps:"):
+        dualist_update(dyn, cost, prior, eps=0.0)
+    with pytest.raises(ValueError, match="^good:"):
+        dualist_update(dyn, cost, prior, good.select([0]), eps=1.0, chi=1.0)
+
+
+def test_chunked_sweeps_equal_one_batch():
+    """max_candidates splits a sweep over conditions (bounded memory) without changing results."""
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        6, [2.0, 3.0, 4.0], [0.05, 0.0, 0.0], [0.3, 0.2, 0.0], slack_good=(1,))
+    r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi)
+    rc = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi, max_candidates=10)
+    assert rc.n_passes == r.n_passes
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+        torch.testing.assert_close(getattr(rc, n), getattr(r, n), rtol=1e-7, atol=1e-10)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu():
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        7, [2.0, 3.0], [0.05, 0.0], [0.3, 0.2], slack_good=(1,))
+    r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi)
+    g = [o.to("cuda") for o in (dyn, cost, prior, good, bad)]
+    rg = dualist_update(*g, eps=eps.cuda(), chi=chi.cuda(), xi=xi.cuda())
+    assert rg.policy.K.is_cuda and rg.fallback == r.fallback
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+        torch.testing.assert_close(getattr(rg, n).cpu(), getattr(r, n), rtol=1e-6, atol=1e-9)
