@@ -20,6 +20,7 @@ record_stride: 5
 figures: true
 progress: true
 checkpoint_every: 1
+threads: 1         # torch CPU threads (small batched ops run best on one)
 resume: null
 
 # Shared by every algorithm variant (the authors' values); algo/*.yaml set what differs.
@@ -38,6 +39,7 @@ algo:
   max_step_mult: 3.0
   adapt_dualist_bounds: false
   pbar_method: regression
+  dual_fallback: cap   # infeasible bounds: best dual within the caps (cap) or drop xi, then chi (relax)
 
 dynamics:
   n_clusters: 20

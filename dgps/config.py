@@ -1,12 +1,18 @@
 """Typed configuration: the schema Hydra's YAML (conf/) is merged into, and its validation.
 
-OmegaConf checks types against these dataclasses; `validate` checks ranges and relations and
-raises `ConfigError` with one line naming the field, the value and what is allowed.
+OmegaConf checks types against these dataclasses; `validate` checks ranges and relations, then
+`validate_task` loads the robot and checks the conditions against it (lengths, joint limits, reach,
+an obstacle already overlapping the arm). Every failure raises `ConfigError` with one line naming
+the field, the value and what is allowed. `resume_config` rebuilds the config of a run being
+resumed (its checkpointed config, with only RUN_CONTROL_FIELDS taken from the new one).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Optional
+import functools
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Optional
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -93,6 +99,7 @@ class AlgoConfig:
     max_step_mult: float = 3.0
     adapt_dualist_bounds: bool = False
     pbar_method: str = "regression"  # or "jacobian"
+    dual_fallback: str = "cap"  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
 
 
 @dataclass
@@ -121,11 +128,18 @@ class Config:
     figures: bool = True
     progress: bool = True
     checkpoint_every: int = 1
+    threads: int = 1  # torch CPU threads: the solver's many small batched ops run best on one
     resume: Optional[str] = None
 
 
-def to_typed(cfg: DictConfig | dict) -> Config:
-    """Merge a composed config into the schema (type errors become ConfigError) and validate."""
+# fields that may change when a run is resumed: they do not change the numbers of the run
+RUN_CONTROL_FIELDS = ("iterations", "device", "record", "spawn_viewer", "record_stride", "figures", "progress",
+                      "checkpoint_every", "resume")
+
+
+def to_typed(cfg: DictConfig | dict, check_task: bool = True) -> Config:
+    """Merge a composed config into the schema (type errors become ConfigError) and validate
+    (check_task: also `validate_task`, which loads the robot)."""
     try:
         merged = OmegaConf.merge(OmegaConf.structured(Config), cfg)
         typed: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
@@ -134,7 +148,39 @@ def to_typed(cfg: DictConfig | dict) -> Config:
         msg = str(e).splitlines()[0]
         raise ConfigError(f"config error: {key}: {msg}") from None
     validate(typed)
+    if check_task:
+        validate_task(typed)
     return typed
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """{'a': {'b': 1}} -> {'a.b': 1} (lists are leaves)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def resume_config(new: Config, saved: dict, explicit: Iterable[str] = ()) -> Config:
+    """The config of a resumed run: the checkpoint's `saved` config (a dict, as `asdict(Config)`) with
+    RUN_CONTROL_FIELDS from `new`. `explicit`: keys given on the command line ('samples', 'algo',
+    'task.policy.lr', ...); one that would change any other field of the run is a ConfigError."""
+    merged = {**saved, **{k: getattr(new, k) for k in RUN_CONTROL_FIELDS}}
+    old_flat, new_flat = flatten(saved), flatten(asdict(new))
+    for e in explicit:
+        e = e.lstrip("+~")
+        if e.split(".")[0] in RUN_CONTROL_FIELDS or e.startswith("hydra"):
+            continue
+        for k in sorted(new_flat):
+            if (k == e or k.startswith(e + ".")) and new_flat[k] != old_flat.get(k):
+                raise ConfigError(f"config error: {k} = {new_flat[k]!r}: this run was started with {k} = "
+                                  f"{old_flat.get(k)!r}; a resumed run keeps its config (only "
+                                  f"{', '.join(RUN_CONTROL_FIELDS[:-1])} may change)")
+    return to_typed(merged)
 
 
 def _fail(name: str, value: Any, allowed: str) -> None:
@@ -142,13 +188,13 @@ def _fail(name: str, value: Any, allowed: str) -> None:
 
 
 def _positive(name: str, v: float) -> None:
-    if not v > 0:
-        _fail(name, v, "must be > 0")
+    if not (v > 0 and math.isfinite(v)):
+        _fail(name, v, "must be finite and > 0")
 
 
 def _nonneg(name: str, v: float) -> None:
-    if not v >= 0:
-        _fail(name, v, "must be >= 0")
+    if not (v >= 0 and math.isfinite(v)):
+        _fail(name, v, "must be finite and >= 0")
 
 
 def validate(c: Config) -> None:
@@ -164,15 +210,19 @@ def validate(c: Config) -> None:
         _fail("horizon", c.horizon, "must be >= 2")
     if c.seed < 0:
         _fail("seed", c.seed, "must be >= 0")
-    if not (c.device == "cpu" or c.device == "cuda" or c.device.startswith("cuda:")):
-        _fail("device", c.device, "allowed: cpu, cuda, cuda:N")
+    _check_device(c.device)
     if c.record_stride < 1:
         _fail("record_stride", c.record_stride, "must be >= 1")
+    if c.threads < 1:
+        _fail("threads", c.threads, "must be >= 1")
     if c.checkpoint_every < 1:
         _fail("checkpoint_every", c.checkpoint_every, "must be >= 1")
     robots = available_robots()
-    if t.robot not in robots:
-        _fail("task.robot", t.robot, f"allowed: {', '.join(robots)}")
+    if t.robot.endswith(".urdf") or "/" in t.robot:
+        if not Path(t.robot).expanduser().is_file():
+            _fail("task.robot", t.robot, "URDF file not found (give a registered robot or an existing .urdf path)")
+    elif t.robot not in robots:
+        _fail("task.robot", t.robot, f"allowed: {', '.join(robots)} or a path to a .urdf file")
     _positive("task.dt", t.dt)
     if t.substeps < 1:
         _fail("task.substeps", t.substeps, "must be >= 1")
@@ -189,6 +239,9 @@ def validate(c: Config) -> None:
     _positive("task.cost.gamma2", t.cost.gamma2)
     _positive("task.cost.d_safe", t.cost.d_safe)
     _nonneg("task.cost.w7_final", t.cost.w7_final)
+    if t.cost.g_weights is not None:
+        if any(not (math.isfinite(w) and w >= 0) for w in t.cost.g_weights):
+            _fail("task.cost.g_weights", t.cost.g_weights, "finite weights >= 0")
     if t.cost.hinge_length is not None:
         _nonneg("task.cost.hinge_length", t.cost.hinge_length)
     if t.cost.curvature not in ("auto", "exact", "psd"):
@@ -214,8 +267,10 @@ def validate(c: Config) -> None:
     _nonneg("algo.xi", a.xi)
     _nonneg("algo.max_omega", a.max_omega)
     _nonneg("algo.max_nu", a.max_nu)
-    if a.n_good < 1 or a.n_bad < 1:
-        _fail("algo.n_good/n_bad", (a.n_good, a.n_bad), "must be >= 1")
+    if a.n_good < 1:
+        _fail("algo.n_good", a.n_good, "must be >= 1")
+    if a.n_bad < 1:
+        _fail("algo.n_bad", a.n_bad, "must be >= 1")
     if (a.use_good or a.use_bad) and a.n_good * a.use_good + a.n_bad * a.use_bad > c.samples:
         _fail("algo.n_good + algo.n_bad", a.n_good + a.n_bad, f"must be <= samples = {c.samples}")
     _positive("algo.good_bad_cov", a.good_bad_cov)
@@ -224,6 +279,8 @@ def validate(c: Config) -> None:
         _fail("algo.max_step_mult", a.max_step_mult, f"must be >= algo.min_step_mult = {a.min_step_mult}")
     if not a.min_step_mult <= a.init_step_mult <= a.max_step_mult:
         _fail("algo.init_step_mult", a.init_step_mult, f"must be in [{a.min_step_mult}, {a.max_step_mult}]")
+    if a.dual_fallback not in ("cap", "relax"):
+        _fail("algo.dual_fallback", a.dual_fallback, "allowed: cap, relax")
     if a.pbar_method not in ("regression", "jacobian"):
         _fail("algo.pbar_method", a.pbar_method, "allowed: regression, jacobian")
     if d.kind not in ("fitted", "analytic"):
@@ -236,3 +293,100 @@ def validate(c: Config) -> None:
         _fail("dynamics.em_iters", d.em_iters, "must be >= 1")
     _positive("dynamics.prior_strength", d.prior_strength)
     _positive("dynamics.cov_floor", d.cov_floor)
+
+
+def _check_device(dev: str) -> None:
+    import torch
+
+    if dev == "cpu":
+        return
+    if not (dev == "cuda" or (dev.startswith("cuda:") and dev[5:].isdigit())):
+        _fail("device", dev, "allowed: cpu, cuda, cuda:N")
+    if not torch.cuda.is_available():
+        _fail("device", dev, "CUDA is not available on this machine; use device=cpu")
+    idx = int(dev[5:]) if ":" in dev else 0
+    if idx >= torch.cuda.device_count():
+        _fail("device", dev, f"this machine has {torch.cuda.device_count()} CUDA device(s)")
+
+
+@functools.lru_cache(maxsize=8)
+def _robot(name: str, mtime: float):  # mtime: reload when the file changes
+    from robots import load_robot
+
+    return load_robot(name)
+
+
+def _load_robot(name: str):
+    from robots import resolve_urdf
+
+    try:
+        path = resolve_urdf(name)
+        return _robot(name, path.stat().st_mtime)
+    except Exception as e:  # noqa: BLE001 - any parse/build error of a robot file is a user error
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        _fail("task.robot", name, f"cannot be loaded: {msg}")
+
+
+def validate_task(c: Config) -> None:
+    """Checks that need the robot: condition lengths, finite values, joint limits, reach, initial overlap."""
+    import torch
+
+    from dgps.task import ReachingTask
+    from physics.distance import CylinderObstacle, signed_distance_links
+
+    t = c.task
+    robot = _load_robot(t.robot)
+    for split in ("train", "test"):
+        for i, cond in enumerate(getattr(t, split)):
+            for f in ("q0", "target", "obstacle"):
+                vals = getattr(cond, f)
+                if any(not math.isfinite(v) for v in vals):
+                    _fail(f"task.{split}[{i}].{f}", vals, "values must be finite")
+    try:
+        task = ReachingTask.from_config(t, robot)
+    except ValueError as e:
+        _fail_from_task(str(e), t)
+    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in (robot.joint_lower, robot.joint_upper))
+    reach, base = _reach(robot)
+    for i, cond in enumerate(task.conditions):
+        split, j = ("train", i) if i < task.n_train else ("test", i - task.n_train)
+        name = f"task.{split}[{j}]"
+        q0 = cond.q0
+        if bool(((q0 < lo - 1e-9) | (q0 > hi + 1e-9)).any()):
+            _fail(f"{name}.q0", getattr(t, split)[j].q0,
+                  f"outside the joint limits [{', '.join(f'{math.degrees(a):.1f}..{math.degrees(b):.1f}' for a, b in zip(lo.tolist(), hi.tolist()))}] deg")
+        dist = float((cond.target_position - base).norm())
+        if dist > reach:
+            _fail(f"{name}.target", getattr(t, split)[j].target,
+                  f"out of reach: {dist:.3f} m from the first joint, the arm reaches {reach:.3f} m")
+        if robot.collision_shapes:
+            ob = CylinderObstacle(cond.obstacle_position.numpy(), t.obstacle_radius, t.obstacle_height)
+            d = float(signed_distance_links(robot, q0[None], ob).min())
+            if d <= 0:
+                _fail(f"{name}.obstacle", getattr(t, split)[j].obstacle,
+                      f"overlaps the arm at its initial joints q0 (signed distance {d:.3f} m); move it away")
+
+
+def _reach(robot) -> tuple[float, "torch.Tensor"]:
+    """(Sum of the link lengths from the first joint to the end effector, the first joint's position)."""
+    import numpy as np
+    import torch
+
+    offs = [np.linalg.norm(robot.joint_origin[i][:3, 3]) for i in range(1, robot.n_joints)]
+    reach = float(sum(offs) + np.linalg.norm(robot.ee_offset[:3, 3]))
+    base = torch.as_tensor(robot.joint_origin[0][:3, 3], dtype=torch.float64)
+    return reach, base
+
+
+def _fail_from_task(msg: str, t: TaskConfig) -> None:
+    """ReachingTask's 'train[0].q0: expected 3 ...' -> a ConfigError naming task.train[0].q0."""
+    head, _, rest = msg.partition(": ")
+    field_name = f"task.{head}" if head.startswith(("train[", "test[")) else "task"
+    value: Any = None
+    try:
+        split, rest_name = head.split("[", 1)
+        idx, attr = rest_name.split("].", 1)
+        value = getattr(getattr(t, split)[int(idx)], attr)
+    except (ValueError, IndexError, AttributeError):
+        value = head
+    raise ConfigError(f"config error: {field_name} = {value!r}: {rest or msg}")

@@ -161,3 +161,21 @@ def test_cuda_matches_cpu():
     assert rg.policy.K.is_cuda and rg.fallback == r.fallback
     for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
         torch.testing.assert_close(getattr(rg, n).cpu(), getattr(r, n), rtol=1e-6, atol=1e-9)
+
+
+def test_cap_fallback_maximizes_dual_within_caps():
+    """An unreachable chi: "cap" keeps omega at its cap (the dual keeps rising in omega), finite, feasible=False."""
+    from dgps.lqg.testing import random_problem
+
+    dyn, cost, prior, good, _ = random_problem(M=2, T=8, dX=3, dU=2, seed=11)
+    chi = torch.tensor([1e-6, 1e-6], dtype=torch.float64)  # no distribution is that close to good
+    kw = dict(eps=2.0, chi=chi, max_omega=0.1)
+    capped = dualist_update(dyn, cost, prior, good=good, infeasible="cap", **kw)
+    relaxed = dualist_update(dyn, cost, prior, good=good, infeasible="relax", **kw)
+    assert capped.fallback == ["capped", "capped"] and not capped.feasible.any()
+    assert torch.allclose(capped.omega, torch.full_like(capped.omega, 0.1), rtol=0.3)
+    assert relaxed.omega.eq(0).all() and relaxed.fallback == ["drop_good_bad"] * 2
+    # pushing towards good lowers KL(p||good) relative to ignoring it
+    assert (capped.kl_good < relaxed.kl_good).all()
+    for t in (capped.policy.K, capped.policy.k, capped.policy.cov, capped.kl_prior, capped.kl_good):
+        assert torch.isfinite(t).all()

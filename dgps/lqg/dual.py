@@ -31,6 +31,10 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    condition: drop the bad constraint (xi) and solve again (fallback "drop_bad"); if that is still
    infeasible, drop the good constraint too (fallback "drop_good_bad": the plain MDGPS solution of
    step 1). `feasible` is False for such conditions and `fallback` names the step used.
+   With infeasible="cap" the condition instead keeps the usable pair of largest profile dual
+   found in step 2 (omega and nu pushed towards their caps by the violated constraints, eta
+   re-solved for the eps bound): fallback "capped", the penalty solution that the authors'
+   projected dual ascent reaches when the bounds cannot be met.
 4. One final sweep at the chosen multipliers returns the policy and its exact KLs.
 
 Missing good or bad: its multiplier is fixed at 0 and its KL reported as 0.
@@ -56,7 +60,7 @@ __all__ = ["dualist_update", "DualistResult", "evaluate_multipliers"]
 
 log = logging.getLogger(__name__)
 
-FALLBACKS = ("none", "drop_bad", "drop_good_bad")
+FALLBACKS = ("none", "drop_bad", "drop_good_bad", "capped")
 
 
 @dataclass
@@ -301,6 +305,10 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         best[n] = torch.zeros(m, dtype=dt, device=dev)
     found = torch.zeros(m, dtype=torch.bool, device=dev)
     done = torch.zeros_like(found)
+    # the usable pair of largest profile dual, feasible or not: the box maximizer of the dual,
+    # used by the "cap" fallback when no pair is feasible
+    any_best = {n: torch.zeros(m, dtype=dt, device=dev) for n in ("log_eta", "omega", "nu")}
+    any_best["dual"] = torch.full((m,), -math.inf, dtype=dt, device=dev)
     center_eta = log_eta0.clone()
     ref_w = torch.zeros_like(cw)  # (omega, nu) at which center_eta was found
     ref_n = torch.zeros_like(cn)
@@ -330,6 +338,10 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         # re-centre on the largest profile dual among usable pairs (feasible or not), halve the box
         hall = torch.where(r["ok"], r["dual"], torch.full_like(r["dual"], -math.inf))
         ja = hall.argmax(-1, keepdim=True)
+        ha = hall.gather(-1, ja).squeeze(-1)
+        up = torch.isfinite(ha) & (ha > any_best["dual"])
+        for n, v in (("log_eta", r["log_eta"]), ("omega", omega), ("nu", nu), ("dual", hall)):
+            any_best[n] = torch.where(up, v.gather(-1, ja).squeeze(-1), any_best[n])
         cw, cn = omega.gather(-1, ja).squeeze(-1), nu.gather(-1, ja).squeeze(-1)
         okj = r["ok"].gather(-1, ja).squeeze(-1)
         center_eta = torch.where(okj, r["log_eta"].gather(-1, ja).squeeze(-1), center_eta)
@@ -340,6 +352,7 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         if bool(done.all()):
             break
     best["found"] = found
+    best["any"] = any_best
     return best
 
 
@@ -379,7 +392,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    max_eta: float = 1e16, kl_tol: float = 0.1, eta_init=None,
                    n_eta: int = 8, n_eta_pair: int = 3, max_eta_sweeps: int = 12,
                    max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
-                   max_candidates: int = 4096) -> DualistResult:
+                   max_candidates: int = 4096, infeasible: str = "relax") -> DualistResult:
     """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
 
     dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
@@ -390,6 +403,10 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     (omega, nu) pair in step 2), max_eta_sweeps, max_rounds, grid (points per axis of the
     (omega, nu) grid), pair_eta_decades (half-width of a pair's first eta bracket), max_candidates
     (memory bound: conditions are swept in chunks of at most this many candidates).
+    infeasible: what an infeasible condition falls back to: "relax" (drop xi, then chi; module
+    docstring step 3) or "cap" (the multipliers of largest dual value within the caps, i.e. the
+    penalty solution the authors' projected dual ascent converges to when the bounds cannot be
+    met; fallback "capped"). Both are deterministic and set feasible=False.
     """
     _check_pair(prior, dynamics)
     for n, q in (("good", good), ("bad", bad)):
@@ -407,6 +424,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         raise ValueError("chi: must be given exactly when good is given")
     if (bad is None) != (xi is None):
         raise ValueError("xi: must be given exactly when bad is given")
+    if infeasible not in ("relax", "cap"):
+        raise ValueError(f"infeasible: expected 'relax' or 'cap', got {infeasible!r}")
     if not (max_omega >= 0 and max_nu >= 0 and 0 < min_eta < max_eta):
         raise ValueError("max_omega, max_nu: must be >= 0; min_eta/max_eta: 0 < min < max")
     M = dynamics.M
@@ -458,7 +477,14 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                 status[m] = "dualist"
             # step 3: fallbacks, deterministic
             bad_idx = need[~fnd]
-            if bad_idx.numel():
+            if bad_idx.numel() and infeasible == "cap":
+                anyb = res["any"]
+                for i in torch.nonzero(~fnd).reshape(-1).tolist():
+                    m = int(need[i])
+                    fallback[m] = "capped"
+                    if bool(torch.isfinite(anyb["dual"][i])):
+                        log_eta[m], omega[m], nu[m] = anyb["log_eta"][i], anyb["omega"][i], anyb["nu"][i]
+            elif bad_idx.numel():
                 if bad is not None and good is not None:
                     sub_g = prob.select(bad_idx, drop_bad=True)
                     g_ok = _feasible({n: v[bad_idx, None] for n, v in r1.items()}, sub_g,
@@ -480,10 +506,10 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                 else:
                     for m in bad_idx.tolist():
                         fallback[m] = "drop_bad" if good is None else "drop_good_bad"
-                for m in bad_idx.tolist():
-                    status[m] = "infeasible"
-                    log.warning("dualist_update: condition %d infeasible (no multipliers within "
-                                "caps satisfy all constraints); fallback %s", m, fallback[m])
+            for m in bad_idx.tolist():
+                status[m] = "infeasible"
+                log.warning("dualist_update: condition %d infeasible (no multipliers within "
+                            "caps satisfy all constraints); fallback %s", m, fallback[m])
 
     # step 4: final sweep at the chosen multipliers
     eta = log_eta.exp()
