@@ -1,0 +1,65 @@
+"""The MDGPS loop end to end on tiny problems: outputs, recordings, identical noise, determinism."""
+import csv
+
+import pytest
+import torch
+
+from dgps.mdgps import build, initial_state, run, sample_local
+from dgps.recording import read_summary
+from tests.loop_helpers import small_config
+
+
+@pytest.mark.parametrize("algo", ["mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst"])
+def test_short_run_writes_every_output(tmp_path, algo):
+    cfg = small_config(f"algo={algo}")
+    rows = run(cfg, tmp_path)
+    assert len(rows) == cfg.iterations
+    for name in ("metrics.csv", "rollouts.rrd", "checkpoints/last.pt", "figures/learning.png",
+                 "figures/constraints.png"):
+        assert (tmp_path / name).exists(), name
+    with open(tmp_path / "metrics.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert [int(r["iteration"]) for r in table] == list(range(cfg.iterations))
+    for key in ("safe_cost_total", "n_touch", "n_unsafe", "mean_sample_cost", "final_dist_train",
+                "final_dist_test", "kl_prior_c0", "eta_c0", "omega_c0", "nu_c0", "feasible_c0",
+                "seconds_dual_solve", "seconds_sampling"):
+        assert key in table[0], key
+        assert all(r[key] not in ("", "nan", "inf") for r in table), key
+    summary = read_summary(tmp_path / "rollouts.rrd")
+    assert set(summary["/world/train_0/sample_0/arm"]) >= {"iteration", "sim_time"}
+    assert "/world/train_0/obstacle" in summary and "/world/train_0/target" in summary
+    assert "/world/test_0/policy/arm" in summary
+    assert "iteration" in summary["/metrics/safe_cost_total"]
+
+
+def test_first_iteration_samples_identical_across_variants():
+    xs = []
+    for algo in ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst"):
+        comp = build(small_config(f"algo={algo}"))
+        samples, _ = sample_local(comp, initial_state(comp).local, 0)
+        xs.append((samples.x, samples.u))
+    for x, u in xs[1:]:
+        assert torch.equal(x, xs[0][0]) and torch.equal(u, xs[0][1])
+
+
+def test_same_seed_same_metrics_other_seed_differs(tmp_path):
+    def metrics(seed, d):
+        rows = run(small_config(f"seed={seed}", "record=false", "figures=false"), d)
+        return [{k: v for k, v in r.items() if not k.startswith("seconds")} for r in rows]
+
+    a = metrics(0, tmp_path / "a")
+    b = metrics(0, tmp_path / "b")
+    c = metrics(1, tmp_path / "c")
+    assert a == b
+    assert a != c
+
+
+def test_local_cost_falls_without_obstacle(tmp_path):
+    """On an obstacle-free condition (obstacle far away) MDGPS lowers the mean sample cost."""
+    far = "{q0:[-90.0,20.0,2.0],target:[0.369,0.651,83.9],obstacle:[5.0,5.0]}"
+    cfg = small_config("algo=mdgps", f"task.train=[{far}]", "task.test=[]", "iterations=5", "horizon=40",
+                       "samples=5", "record=false", "figures=false", "task.policy.iterations=100")
+    rows = run(cfg, tmp_path)
+    costs = [r["mean_sample_cost"] for r in rows]
+    assert all(r["safe_cost_total"] == 0.0 for r in rows)  # the obstacle is out of reach
+    assert costs[-1] < 0.8 * costs[0], costs
