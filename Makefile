@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 export PYTHONHASHSEED := 0
 
-.PHONY: setup run test test-slow test-all bench demo clean
+.PHONY: setup run test test-slow test-all bench demo figures clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,10 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# make figures SWEEP=runs/multirun/<date>/<time> [OUT=results]
+figures: $(STAMP)
+	$(PY) -m dgps.plots $(SWEEP) $(if $(OUT),--out $(OUT))
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

@@ -379,14 +379,23 @@ def _reach(robot) -> tuple[float, "torch.Tensor"]:
 
 
 def _fail_from_task(msg: str, t: TaskConfig) -> None:
-    """ReachingTask's 'train[0].q0: expected 3 ...' -> a ConfigError naming task.train[0].q0."""
+    """ReachingTask's 'train[0].q0: expected 3 ...' / 'CostConfig.g_weights: ...' -> a ConfigError
+    naming task.train[0].q0 / task.cost.g_weights with its value."""
     head, _, rest = msg.partition(": ")
-    field_name = f"task.{head}" if head.startswith(("train[", "test[")) else "task"
     value: Any = None
-    try:
-        split, rest_name = head.split("[", 1)
-        idx, attr = rest_name.split("].", 1)
-        value = getattr(getattr(t, split)[int(idx)], attr)
-    except (ValueError, IndexError, AttributeError):
-        value = head
+    if head.startswith(("train[", "test[")):
+        field_name = f"task.{head}"
+        try:
+            split, rest_name = head.split("[", 1)
+            idx, attr = rest_name.split("].", 1)
+            value = getattr(getattr(t, split)[int(idx)], attr)
+        except (ValueError, IndexError, AttributeError):
+            value = head
+    elif head.startswith("CostConfig."):
+        attr = head.split(".", 1)[1]
+        field_name, value = f"task.cost.{attr}", getattr(t.cost, attr, None)
+    elif hasattr(t, head):
+        field_name, value = f"task.{head}", getattr(t, head)
+    else:
+        field_name, value, rest = "task", t.name, msg
     raise ConfigError(f"config error: {field_name} = {value!r}: {rest or msg}")

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from dgps.config import Config
+from dgps.guards import mean_expansion_over_usable
 from dgps.lqg import LinearGaussianPolicy, dualist_update, expected_cost, forward_pass
 from dgps.noise import exploration_noise
 from dgps.samples import SampleBatch
@@ -201,7 +202,7 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     with timer("dynamics_fit"):  # step 4
         dyn = comp.dynamics_model.update(samples)
     with timer("cost_expansion"):
-        cost = task.cost.expand(samples.x, samples.u)
+        cost = mean_expansion_over_usable(task.cost, samples)
     if k == 0:  # catch pi_theta up to the initial controllers before linearizing it
         with timer("supervised"):
             supervised_update(comp, samples, st.local, optimizer, generator)
@@ -270,6 +271,7 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"nu_c{i}"] = float(res.nu[i])
         m[f"feasible_c{i}"] = int(bool(res.feasible[i]))
         m[f"fallback_c{i}"] = res.fallback[i] if res.fallback else "none"
+        m[f"status_c{i}"] = res.status[i] if res.status else "none"
         m[f"update_ok_c{i}"] = int(bool(ok[i]))
     new = AlgoState(k + 1, new_local, step_mult, torch.where(ok, res.eta, st.eta),
                     prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost})
@@ -542,7 +544,7 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
             table.append(m)
             rows = table.rows
             test_hook("metrics_write", k)
-            if st.iteration % cfg.checkpoint_every == 0 or st.iteration == cfg.iterations:
+            if st.iteration % cfg.checkpoint_every == 0 or st.iteration == cfg.iterations or stop.requested:
                 state = checkpoint_state(comp, st, optimizer, generator, rows)
                 bad = find_nonfinite(state)
                 if bad:

@@ -22,27 +22,50 @@ ActionFn = Callable[[int, torch.Tensor], torch.Tensor]
 @dataclass(frozen=True)
 class Rollouts:
     """x [B, T, dX], u [B, T, dU], q/qd [B, T+1, n] (joint state before each step and after the last),
-    finite [B] bool (False if the simulation went non-finite)."""
+    finite [B] bool (False if the simulation went non-finite), fail_step [B] long (the control step
+    at which it went non-finite, -1 if it never did)."""
 
     x: torch.Tensor
     u: torch.Tensor
     q: torch.Tensor
     qd: torch.Tensor
     finite: torch.Tensor
+    fail_step: torch.Tensor | None = None
+
+    def failures(self) -> list[tuple[int, int, str]]:
+        """(batch index, step, reason) of every failed trajectory, for the log."""
+        if self.fail_step is None:
+            return [(int(b), -1, "non-finite") for b in torch.nonzero(~self.finite).flatten().tolist()]
+        out = []
+        for b in torch.nonzero(~self.finite).flatten().tolist():
+            out.append((b, int(self.fail_step[b]), "non-finite state or action"))
+        return out
 
 
 def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
             action: ActionFn) -> Rollouts:
     """Run `horizon` control steps. q0, qd0 [B, n]; action(t, x [B, dX]) -> u [B, dU]."""
+    if q0.dim() != 2 or tuple(qd0.shape) != tuple(q0.shape):
+        raise ValueError(f"q0, qd0: expected two tensors of shape [B, n], got {list(q0.shape)} and {list(qd0.shape)}")
+    if horizon < 1:
+        raise ValueError(f"horizon: must be >= 1, got {horizon}")
     B, n = q0.shape
     q, qd = q0.clone(), qd0.clone()
     finite = torch.ones(B, dtype=torch.bool, device=q0.device)
+    fail_step = torch.full((B,), -1, dtype=torch.long, device=q0.device)
     qs, qds, xs, us = [q], [qd], [], []
+    from dgps.guards import test_hook_step
+
     for t in range(horizon):
+        test_hook_step(t)  # crash-test hook (dgps.guards); no-op unless DGPS_TEST_KILL_AT is set
         x = state(q, qd)
         u = action(t, x)
         ok = torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1)
         if not bool(ok.all()):
+            if bool((finite & ~ok).any()):
+                log.warning("rollout: %d trajectories had a non-finite state or action at step %d; they are "
+                            "excluded", int((finite & ~ok).sum()), t)
+            fail_step = torch.where(finite & ~ok, torch.full_like(fail_step, t), fail_step)
             finite &= ok
             x = torch.where(finite[:, None], x, torch.zeros_like(x))
             u = torch.where(finite[:, None], u, torch.zeros_like(u))
@@ -53,6 +76,7 @@ def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, h
             newly = finite & ~ok
             log.warning("rollout: %d trajectories went non-finite at step %d; they are excluded",
                         int(newly.sum()), t)
+            fail_step = torch.where(newly, torch.full_like(fail_step, t), fail_step)
             finite &= ok
         q = torch.where(finite[:, None], q, torch.zeros_like(q))
         qd = torch.where(finite[:, None], qd, torch.zeros_like(qd))
@@ -60,11 +84,17 @@ def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, h
         us.append(u)
         qs.append(q)
         qds.append(qd)
-    return Rollouts(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(qs, 1), torch.stack(qds, 1), finite)
+    return Rollouts(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(qs, 1), torch.stack(qds, 1), finite,
+                    fail_step)
 
 
 def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> ActionFn:
     """u_t = K_t x_t + k_t + chol(C_t) n_t. K [B, T, dU, dX], k [B, T, dU], chol [B, T, dU, dU], noise [B, T, dU]."""
+    B, T, dU, dX = K.shape if K.dim() == 4 else (None,) * 4
+    if K.dim() != 4 or tuple(k.shape) != (B, T, dU) or tuple(chol.shape) != (B, T, dU, dU) \
+            or tuple(noise.shape) != (B, T, dU):
+        raise ValueError(f"K, k, chol, noise: expected [B, T, dU, dX], [B, T, dU], [B, T, dU, dU], [B, T, dU]; "
+                         f"got {list(K.shape)}, {list(k.shape)}, {list(chol.shape)}, {list(noise.shape)}")
     offset = k + (chol @ noise.unsqueeze(-1)).squeeze(-1)  # all time steps at once, [B, T, dU]
 
     def act(t: int, x: torch.Tensor) -> torch.Tensor:
