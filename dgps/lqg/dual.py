@@ -508,8 +508,11 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                         fallback[m] = "drop_bad" if good is None else "drop_good_bad"
             for m in bad_idx.tolist():
                 status[m] = "infeasible"
-                log.warning("dualist_update: condition %d infeasible (no multipliers within "
-                            "caps satisfy all constraints); fallback %s", m, fallback[m])
+                # "capped" is the expected regime of the authors' bounds (chi unreachable with
+                # omega <= 0.1): logged at INFO; relaxing constraints is logged as a warning
+                log.log(logging.INFO if fallback[m] == "capped" else logging.WARNING,
+                        "dualist_update: condition %d infeasible (no multipliers within caps "
+                        "satisfy all constraints); fallback %s", m, fallback[m])
 
     # step 4: final sweep at the chosen multipliers
     eta = log_eta.exp()
