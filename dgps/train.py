@@ -27,7 +27,11 @@ log = logging.getLogger("dgps.train")
 
 
 def _isolate_warp_cache() -> None:
-    """Parallel launchers run jobs in separate processes: give each its own Warp kernel cache."""
+    """Parallel launchers run jobs in separate processes: give each its own Warp kernel cache.
+
+    Warp reads the path once, at initialization, so a reused worker process keeps the cache of its
+    first job: one cache per worker process, never shared by two processes at once.
+    """
     from hydra.core.hydra_config import HydraConfig
 
     hc = HydraConfig.get()
