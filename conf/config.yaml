@@ -56,3 +56,8 @@ hydra:
     subdir: ${hydra.job.num}_${task.name}_${algo.name}_${dynamics.kind}_s${seed}
   job:
     chdir: false
+  # the console keeps to warnings (the progress bar shows the metrics); train.log gets everything
+  job_logging:
+    handlers:
+      console:
+        level: WARNING

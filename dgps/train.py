@@ -97,6 +97,7 @@ def main(cfg: DictConfig) -> float:
         print(f"numerical error: {e}", file=sys.stderr)
         sys.exit(3)
     log.info("run directory: %s", run_dir)
+    print(f"run directory: {run_dir}")
     if getattr(rows, "stopped_by", None):
         sys.exit(128 + int(rows.stopped_by))
     last = rows[-1].get("final_dist_train") if rows else None
