@@ -9,14 +9,6 @@ from dgps.lqg import dualist_update, evaluate_multipliers, kl_divergence
 from dgps.lqg.testing import random_problem
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny batched ops: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 TOL = 0.1
 PROB = dict(T=30, dX=4, dU=2, good_shift=0.3, bad_shift=0.3, cost_scale=0.01)
 

@@ -9,14 +9,6 @@ from dgps.lqg import (LinearGaussianPolicy, expected_cost, forward_pass, kl_dive
 from dgps.lqg.testing import random_problem
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny batched ops: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _log_density(pol, t, x, u):
     """log N(u; K x + k, C) for samples x [M, N, dX], u [M, N, dU] (direct formula)."""

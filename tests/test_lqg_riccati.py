@@ -9,14 +9,6 @@ from dgps.lqg.kl import policy_log_density_quadratic
 from dgps.lqg.testing import random_problem
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny batched ops: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _riccati_affine(A, B, f, L, l, T):
     """Independent numpy reference: standard Riccati on the augmented state [x; 1]."""

@@ -7,14 +7,6 @@ from dgps.lqg import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 from dgps.lqg.testing import random_problem
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny batched ops: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _policy(M=2, T=3, dU=2, dX=3, seed=0):
     g = torch.Generator().manual_seed(seed)
