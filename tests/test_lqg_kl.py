@@ -1,7 +1,6 @@
 """KL divergence, forward pass and expected cost against Monte-Carlo trajectories."""
 import math
 
-import pytest
 import torch
 
 from dgps.lqg import (LinearGaussianPolicy, expected_cost, forward_pass, kl_divergence,

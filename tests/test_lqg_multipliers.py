@@ -1,6 +1,5 @@
 """Signs and optimality of the augmented backward pass: monotone KLs in each multiplier, the prior
 limit, and the dual gradient (Danskin) equal to the KLs by finite differences."""
-import pytest
 import torch
 
 from dgps.lqg import evaluate_multipliers, kl_divergence

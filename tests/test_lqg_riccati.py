@@ -1,6 +1,5 @@
 """With eta = omega = nu = 0 the backward pass is the finite-horizon LQR (discrete Riccati)."""
 import numpy as np
-import pytest
 import torch
 
 from dgps.lqg import QuadraticCost, backward_pass
