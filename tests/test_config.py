@@ -68,3 +68,19 @@ def test_cli_rejects_bad_value_without_traceback(tmp_path):
     assert p.returncode == 2
     err = p.stderr.strip().splitlines()
     assert "algo.chi" in p.stderr and "Traceback" not in p.stderr and len(err) <= 2
+
+
+@pytest.mark.parametrize("task", ["planar3", "arm7"])
+def test_yaml_task_matches_the_task_module_defaults(task):
+    """conf/task/*.yaml and dgps.task's programmatic defaults are two spellings of one task: keep them equal."""
+    from dgps.task import arm7_task_config, planar3_task_config
+
+    c = to_typed(compose_cfg([f"task={task}"])).task
+    ref = planar3_task_config() if task == "planar3" else arm7_task_config()
+    assert c.robot == ref.robot
+    assert c.obstacle_radius == ref.obstacle_radius and c.obstacle_height == ref.obstacle_height
+    for got, want in ((c.train, ref.train), (c.test, ref.test)):
+        assert [(list(x.q0), list(x.target), list(x.obstacle)) for x in got] == \
+               [(list(map(float, x.q0)), list(map(float, x.target)), list(map(float, x.obstacle))) for x in want]
+    for w in ("kind", "w1", "w2", "w3", "w4", "w5", "w6", "w7", "gamma1", "gamma2", "d_safe"):
+        assert getattr(c.cost, w) == getattr(ref.cost, w), w
