@@ -171,3 +171,23 @@ def test_cap_fallback_maximizes_dual_within_caps():
     assert (capped.kl_good < relaxed.kl_good).all()
     for t in (capped.policy.K, capped.policy.k, capped.policy.cov, capped.kl_prior, capped.kl_good):
         assert torch.isfinite(t).all()
+
+
+def test_cap_fallback_batched_equals_one_at_a_time_and_satisfies_box_kkt():
+    """Mixed batch: conditions stop at different rounds; each result is that of its own solve."""
+    from dgps.lqg.testing import random_problem
+
+    dyn, cost, prior, good, bad = random_problem(M=3, T=8, dX=3, dU=2, seed=5)
+    chi = torch.tensor([1e-6, 1e-6, 1e-6], dtype=torch.float64)
+    xi = torch.tensor([1e-3, 1e6, 1e-3], dtype=torch.float64)  # condition 1: bad bound unreachable too
+    kw = dict(eps=2.0, max_omega=0.1, max_nu=2.0, infeasible="cap")
+    full = dualist_update(dyn, cost, prior, good, bad, chi=chi, xi=xi, **kw)
+    for m in range(3):
+        one = dualist_update(dyn.select([m]), cost.select([m]), prior.select([m]), good.select([m]),
+                             bad.select([m]), chi=chi[m:m + 1], xi=xi[m:m + 1], **kw)
+        for a in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+            assert torch.allclose(getattr(full, a)[m:m + 1], getattr(one, a), rtol=1e-9, atol=0), (m, a)
+    # box KKT: omega pushed to its cap (KL_good > chi), nu at its cap only where xi is unreachable
+    assert torch.equal(full.omega, torch.full((3,), 0.1, dtype=torch.float64))
+    assert full.nu[1] == 2.0 and full.kl_bad[1] < xi[1]
+    assert (full.nu[[0, 2]] == 0).all() and (full.kl_bad[[0, 2]] >= xi[[0, 2]]).all()

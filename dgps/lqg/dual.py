@@ -307,7 +307,8 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
     done = torch.zeros_like(found)
     # the usable pair of largest profile dual, feasible or not: the box maximizer of the dual,
     # used by the "cap" fallback when no pair is feasible
-    any_best = {n: torch.zeros(m, dtype=dt, device=dev) for n in ("log_eta", "omega", "nu")}
+    any_best = {n: torch.zeros(m, dtype=dt, device=dev)
+                for n in ("log_eta", "omega", "nu", "kl_good", "kl_bad")}
     any_best["dual"] = torch.full((m,), -math.inf, dtype=dt, device=dev)
     center_eta = log_eta0.clone()
     ref_w = torch.zeros_like(cw)  # (omega, nu) at which center_eta was found
@@ -339,8 +340,9 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         hall = torch.where(r["ok"], r["dual"], torch.full_like(r["dual"], -math.inf))
         ja = hall.argmax(-1, keepdim=True)
         ha = hall.gather(-1, ja).squeeze(-1)
-        up = torch.isfinite(ha) & (ha > any_best["dual"])
-        for n, v in (("log_eta", r["log_eta"]), ("omega", omega), ("nu", nu), ("dual", hall)):
+        up = torch.isfinite(ha) & (ha > any_best["dual"]) & ~done  # frozen once done
+        for n, v in (("log_eta", r["log_eta"]), ("omega", omega), ("nu", nu), ("dual", hall),
+                     ("kl_good", r["kl_good"]), ("kl_bad", r["kl_bad"])):
             any_best[n] = torch.where(up, v.gather(-1, ja).squeeze(-1), any_best[n])
         cw, cn = omega.gather(-1, ja).squeeze(-1), nu.gather(-1, ja).squeeze(-1)
         okj = r["ok"].gather(-1, ja).squeeze(-1)
@@ -349,6 +351,8 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         ref_n = torch.where(okj, cn, ref_n)
         hw, hn = hw / 2, hn / 2
         done |= found & _kkt(best, prob, cap_w, cap_n, tol)
+        if opt.get("infeasible") == "cap":  # nothing feasible, but the box-constrained dual is solved
+            done |= ~found & _box_kkt(any_best, prob, cap_w, cap_n, tol)
         if bool(done.all()):
             break
     best["found"] = found
@@ -368,6 +372,26 @@ def _kkt(best, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torch.
         n, xi = best["nu"], prob.xi
         ok &= (n <= 0) | ((best["kl_bad"] - xi).abs() <= tol * xi)
     return ok
+
+
+def _box_kkt(pt, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torch.Tensor:
+    """KKT conditions of the dual maximized over the box [0, cap_w] x [0, cap_n] ([m] bool).
+
+    The dual is concave with d/d omega = KL_good - chi and d/d nu = xi - KL_bad, so a pair is the
+    box maximizer when each multiplier sits at a bound its gradient pushes against, or inside with
+    its gradient zero (to tol). Used by the "cap" fallback: once this holds no later zoom round can
+    find a larger dual value, so the search may stop.
+    """
+    ok = torch.ones_like(pt["omega"], dtype=torch.bool)
+    if prob.good is not None:
+        w, g = pt["omega"], pt["kl_good"] - prob.chi
+        band = tol * prob.chi
+        ok &= ((w <= 0) & (g <= band)) | ((w >= cap_w) & (g >= -band)) | (g.abs() <= band)
+    if prob.bad is not None:
+        n, g = pt["nu"], prob.xi - pt["kl_bad"]
+        band = tol * prob.xi
+        ok &= ((n <= 0) & (g <= band)) | ((n >= cap_n) & (g >= -band)) | (g.abs() <= band)
+    return ok & torch.isfinite(pt["dual"])
 
 
 def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, omega=None,
@@ -439,7 +463,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                max_eta=float(max_eta), kl_tol=float(kl_tol), n_eta=int(n_eta),
                n_eta_pair=int(n_eta_pair), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
-               max_candidates=int(max_candidates))
+               max_candidates=int(max_candidates), infeasible=infeasible)
     prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t)
     dt, dev = like.dtype, like.device
     lmin, lmax = math.log(min_eta), math.log(max_eta)
