@@ -498,6 +498,7 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
         st = restore_state(comp, ck, optimizer, generator)
         rows = list(ck["metrics"])
         log.info("resumed from %s at iteration %d", last, st.iteration)
+        print(f"resumed from {last} at iteration {st.iteration}", flush=True)  # the console shows warnings only
     table = MetricsTable(run_dir / "metrics.csv", rows)
     if resumed and rows:
         table.write()  # drop rows of an iteration that finished after its checkpoint was taken
