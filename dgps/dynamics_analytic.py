@@ -66,7 +66,6 @@ class AnalyticDynamics:
 
     def update(self, samples: SampleBatch) -> LinearGaussianDynamics:
         M, N, T, dX = samples.x.shape
-        dU = samples.dU
         ok = samples.usable()  # [M, N]
         w = ok.to(torch.float64)
         cnt = w.sum(1).clamp_min(1.0)  # [M]

@@ -2,7 +2,6 @@
 `step` in float64, plus batch-size/order independence and the clipped-torque convention."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
