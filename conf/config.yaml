@@ -47,6 +47,7 @@ dynamics:
   em_iters: 100
   prior_strength: 1.0
   cov_floor: 1.0e-6
+  analytic_task_rows: full   # analytic F task-space rows: full (d x'/d x) or delta (increments)
 
 hydra:
   run:

@@ -42,7 +42,8 @@ def compare(cfg) -> dict[str, np.ndarray]:
     from dgps.dynamics_analytic import AnalyticDynamics
 
     analytic = AnalyticDynamics(comp.sim, lambda q, qd, c: comp.task.state_jacobian(q, qd, c), comp.robot.n_joints,
-                                comp.train_ids, cov_floor=cfg.dynamics.cov_floor)
+                                comp.train_ids, cov_floor=cfg.dynamics.cov_floor,
+                                task_rows=cfg.dynamics.analytic_task_rows)
     local = initial_state(comp).local
     train, _ = sample_local(comp, local, iteration=0)
     held, _ = sample_local(comp, local, iteration=1)  # other noise

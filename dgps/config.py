@@ -110,6 +110,7 @@ class DynamicsConfig:
     em_iters: int = 100
     prior_strength: float = 1.0
     cov_floor: float = 1.0e-6
+    analytic_task_rows: str = "full"  # analytic F's task-space rows: "full" (d x'/d x) or "delta" (increments)
 
 
 @dataclass
@@ -283,6 +284,8 @@ def validate(c: Config) -> None:
         _fail("algo.dual_fallback", a.dual_fallback, "allowed: cap, relax")
     if a.pbar_method not in ("regression", "jacobian"):
         _fail("algo.pbar_method", a.pbar_method, "allowed: regression, jacobian")
+    if d.analytic_task_rows not in ("full", "delta"):
+        _fail("dynamics.analytic_task_rows", d.analytic_task_rows, "allowed: full, delta")
     if d.kind not in ("fitted", "analytic"):
         _fail("dynamics.kind", d.kind, "allowed: fitted, analytic")
     if d.n_clusters < 1:

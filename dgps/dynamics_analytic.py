@@ -10,6 +10,12 @@ these per-sample Jacobians over the N samples of a condition, f_t = mean(x_{t+1}
 (so the model passes through the sample means) and W_t the covariance of the one-step residuals
 plus a floor. The initial state distribution is the sample mean and covariance of x_0 plus the
 floor. Output type and shapes equal those of `FittedDynamics.update`.
+
+task_rows="delta" writes the task-space rows as increments instead,
+x_task' = x_task + phi(step(s, u)) - phi(s), linearized as [J(s') A - J(s), I] and J(s') B. On the
+samples (where x_task = phi(s)) both are first-order exact; the delta form keeps the strong
+correlation of x_task' with x_task across the sample spread, which the "full" form (zero columns
+for x_task) discards. See `python -m dgps.compare_linearization dynamics.analytic_task_rows=delta`.
 """
 from __future__ import annotations
 
@@ -33,9 +39,12 @@ class AnalyticDynamics:
     """
 
     def __init__(self, sim, state_jacobian: StateJacobianFn, n_joints: int, condition_ids: torch.Tensor,
-                 cov_floor: float = 1e-6):
+                 cov_floor: float = 1e-6, task_rows: str = "full"):
         if cov_floor <= 0:
             raise ValueError(f"cov_floor: must be > 0, got {cov_floor}")
+        if task_rows not in ("full", "delta"):
+            raise ValueError(f"task_rows: expected 'full' or 'delta', got {task_rows!r}")
+        self.task_rows = task_rows
         self.sim = sim
         self.state_jacobian = state_jacobian
         self.n = int(n_joints)
@@ -61,6 +70,10 @@ class AnalyticDynamics:
         J = self.state_jacobian(qn.to(torch.float64), qdn.to(torch.float64), cond).to(torch.float64)  # [P, dX, 2n]
         Fx = torch.zeros(J.shape[0], dX, dX, dtype=torch.float64, device=x.device)
         Fx[:, :, : 2 * n] = J @ A
+        if self.task_rows == "delta":
+            J0 = self.state_jacobian(q, qd, cond).to(torch.float64)
+            Fx[:, 2 * n:, : 2 * n] -= J0[:, 2 * n:]
+            Fx[:, 2 * n:, 2 * n:] = torch.eye(dX - 2 * n, dtype=torch.float64, device=x.device)
         Fu = J @ B
         return Fx.view(M, N, T - 1, dX, dX), Fu.view(M, N, T - 1, dX, dU)
 

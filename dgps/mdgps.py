@@ -87,7 +87,7 @@ def build(cfg: Config) -> Components:
             em_iters=d.em_iters, strength=d.prior_strength, reg=d.cov_floor, seed=cfg.seed))
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
-                                 cov_floor=d.cov_floor)
+                                 cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)
     torch.manual_seed(cfg.seed)
     policy = GlobalPolicy(task.dX, task.dU, hidden=tuple(cfg.task.policy.hidden)).to(device)
     return Components(cfg, robot, task, sim, model, policy, device, train_ids, test_ids)

@@ -1,4 +1,5 @@
 """Analytic dynamics: F_t equals central finite differences of the full state map (float64)."""
+import pytest
 import torch
 
 from dgps.compare_linearization import compare, one_step_error
@@ -74,3 +75,36 @@ def test_compare_tool_reports_finite_errors():
     res = compare(small_config("horizon=15", "samples=3"))
     for k in ("rel_F_error", "pred_error_fitted", "pred_error_analytic"):
         assert res[k].shape == (14,) and (res[k] >= 0).all() and torch.isfinite(torch.as_tensor(res[k])).all()
+
+
+def test_delta_task_rows_equal_finite_differences_of_the_increment_map():
+    """task_rows="delta": task rows linearize x_task + phi(step(s, u)) - phi(s); state rows unchanged."""
+    comp = build(small_config("horizon=6", "samples=2"))
+    samples, _ = sample_local(comp, initial_state(comp).local, 0)
+    n, dX, m = comp.robot.n_joints, comp.task.dX, 1
+    x, u = samples.x[m, 0, 2].clone(), samples.u[m, 0, 2].clamp(-2.0, 2.0)
+    one = type(samples)(x[None, None, None].expand(1, 1, 2, dX).clone(), u[None, None, None].expand(1, 1, 2, -1).clone(),
+                        torch.zeros(1, 1, 2))
+    jac = lambda q, qd, c: comp.task.state_jacobian(q, qd, torch.full_like(c, m))  # noqa: E731
+    full = AnalyticDynamics(comp.sim, jac, n, torch.tensor([m])).jacobians(one)
+    delta = AnalyticDynamics(comp.sim, jac, n, torch.tensor([m]), task_rows="delta").jacobians(one)
+    cond = torch.tensor([m])
+
+    def incr(xv, uv):
+        nxt = _full_map(comp, xv, uv, m)
+        now = comp.task.state(xv[None, :n], xv[None, n:2 * n], cond)[0]
+        out = nxt.clone()
+        out[2 * n:] = xv[2 * n:] + nxt[2 * n:] - now[2 * n:]
+        return out
+
+    h = 1e-6
+    fd = torch.zeros(dX, dX, dtype=torch.float64)
+    for i in range(dX):
+        e = torch.zeros(dX, dtype=torch.float64)
+        e[i] = h
+        fd[:, i] = (incr(x + e, u) - incr(x - e, u)) / (2 * h)
+    assert (delta[0][0, 0, 0] - fd).abs().max() < 1e-6 * fd.abs().max()
+    assert torch.equal(delta[0][0, 0, 0, : 2 * n], full[0][0, 0, 0, : 2 * n])
+    assert torch.equal(delta[1], full[1])
+    with pytest.raises(ValueError, match="task_rows"):
+        AnalyticDynamics(comp.sim, jac, n, cond, task_rows="half")
