@@ -54,13 +54,9 @@ def timed(fn, device, repeats: int, warmup=None) -> float:
 
 
 def states(robot, B: int, device, seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    n = robot.n_joints
-    lo = torch.as_tensor(robot.joint_lower) + 0.4
-    hi = torch.as_tensor(robot.joint_upper) - 0.4
-    q = lo + (hi - lo) * torch.rand(B, n, generator=g, dtype=F64)
-    qd = 0.5 * torch.randn(B, n, generator=g, dtype=F64)
-    tau = 0.5 * torch.as_tensor(robot.torque_limit_np) * (2 * torch.rand(B, n, generator=g, dtype=F64) - 1)
+    from physics.testing import interior_states
+
+    q, qd, tau = interior_states(robot, B, seed, torque_fraction=0.5)
     return q.to(device), qd.to(device), tau.to(device)
 
 

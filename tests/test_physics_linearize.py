@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from physics import ArmDynamics
+from physics.testing import interior_states
 from robots import load_robot
 
 F64 = torch.float64
@@ -18,16 +19,6 @@ def setup(request):
     return robot, dyn
 
 
-def interior_states(robot, B, seed):
-    """States away from joint limits (0.4 rad margin), moderate velocities, torques at <= 60 % of the limit."""
-    g = torch.Generator().manual_seed(seed)
-    n = robot.n_joints
-    lo = torch.as_tensor(robot.joint_lower) + 0.4
-    hi = torch.as_tensor(robot.joint_upper) - 0.4
-    q = lo + (hi - lo) * torch.rand(B, n, generator=g, dtype=F64)
-    qd = 0.5 * torch.randn(B, n, generator=g, dtype=F64)
-    tau = 0.6 * torch.as_tensor(robot.torque_limit_np) * (2 * torch.rand(B, n, generator=g, dtype=F64) - 1)
-    return q, qd, tau
 
 
 def fd_jacobians(dyn, q, qd, tau, eps=1e-6):
