@@ -198,26 +198,30 @@ def _nonneg(name: str, v: float) -> None:
         _fail(name, v, "must be finite and >= 0")
 
 
+def _at_least(name: str, v: int, lo: int) -> None:
+    if not v >= lo:
+        _fail(name, v, f"must be >= {lo}")
+
+
+def _choice(name: str, v: Any, allowed: tuple) -> None:
+    if v not in allowed:
+        _fail(name, v, "allowed: " + ", ".join(map(str, allowed)))
+
+
 def validate(c: Config) -> None:
     """Ranges and relations of every field; the first violation raises ConfigError."""
     from robots import available_robots  # local: keep config importable without the robot registry
 
     t, a, d = c.task, c.algo, c.dynamics
-    if c.iterations < 1:
-        _fail("iterations", c.iterations, "must be >= 1")
+    _at_least("iterations", c.iterations, 1)
     if c.samples < 2:
         _fail("samples", c.samples, "must be >= 2 (dynamics and good/bad fits need two samples)")
-    if c.horizon < 2:
-        _fail("horizon", c.horizon, "must be >= 2")
-    if c.seed < 0:
-        _fail("seed", c.seed, "must be >= 0")
+    _at_least("horizon", c.horizon, 2)
+    _at_least("seed", c.seed, 0)
     _check_device(c.device)
-    if c.record_stride < 1:
-        _fail("record_stride", c.record_stride, "must be >= 1")
-    if c.threads < 1:
-        _fail("threads", c.threads, "must be >= 1")
-    if c.checkpoint_every < 1:
-        _fail("checkpoint_every", c.checkpoint_every, "must be >= 1")
+    _at_least("record_stride", c.record_stride, 1)
+    _at_least("threads", c.threads, 1)
+    _at_least("checkpoint_every", c.checkpoint_every, 1)
     robots = available_robots()
     if t.robot.endswith(".urdf") or "/" in t.robot:
         if not Path(t.robot).expanduser().is_file():
@@ -225,15 +229,13 @@ def validate(c: Config) -> None:
     elif t.robot not in robots:
         _fail("task.robot", t.robot, f"allowed: {', '.join(robots)} or a path to a .urdf file")
     _positive("task.dt", t.dt)
-    if t.substeps < 1:
-        _fail("task.substeps", t.substeps, "must be >= 1")
+    _at_least("task.substeps", t.substeps, 1)
     _positive("task.obstacle_radius", t.obstacle_radius)
     _positive("task.obstacle_height", t.obstacle_height)
     if len(t.train) < 1:
         _fail("task.train", len(t.train), "needs at least one training condition")
     _nonneg("task.noise_smooth_sigma", t.noise_smooth_sigma)
-    if t.cost.kind not in ("sqrt", "lorentzian"):
-        _fail("task.cost.kind", t.cost.kind, "allowed: sqrt, lorentzian")
+    _choice("task.cost.kind", t.cost.kind, ("sqrt", "lorentzian"))
     for w in ("w1", "w2", "w3", "w4", "w5", "w6", "w7"):
         _nonneg(f"task.cost.{w}", getattr(t.cost, w))
     _positive("task.cost.gamma1", t.cost.gamma1)
@@ -245,22 +247,17 @@ def validate(c: Config) -> None:
             _fail("task.cost.g_weights", t.cost.g_weights, "finite weights >= 0")
     if t.cost.hinge_length is not None:
         _nonneg("task.cost.hinge_length", t.cost.hinge_length)
-    if t.cost.curvature not in ("auto", "exact", "psd"):
-        _fail("task.cost.curvature", t.cost.curvature, "allowed: auto, exact, psd")
-    if t.cost.distance not in ("analytic", "fcl"):
-        _fail("task.cost.distance", t.cost.distance, "allowed: analytic, fcl")
+    _choice("task.cost.curvature", t.cost.curvature, ("auto", "exact", "psd"))
+    _choice("task.cost.distance", t.cost.distance, ("analytic", "fcl"))
     if not t.policy.hidden or any(h < 1 for h in t.policy.hidden):
         _fail("task.policy.hidden", t.policy.hidden, "a non-empty list of positive layer widths")
-    if t.policy.iterations < 0:
-        _fail("task.policy.iterations", t.policy.iterations, "must be >= 0")
-    if t.policy.batch_size < 1:
-        _fail("task.policy.batch_size", t.policy.batch_size, "must be >= 1")
+    _at_least("task.policy.iterations", t.policy.iterations, 0)
+    _at_least("task.policy.batch_size", t.policy.batch_size, 1)
     _positive("task.policy.lr", t.policy.lr)
     _nonneg("task.init.kp", t.init.kp)
     _nonneg("task.init.kd", t.init.kd)
     _positive("task.init.variance", t.init.variance)
-    if a.name not in ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst"):
-        _fail("algo.name", a.name, "allowed: mdgps, bmdgps, dmdgps, mdgps_drop_worst")
+    _choice("algo.name", a.name, ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst"))
     if not 0 <= a.drop_worst < c.samples:
         _fail("algo.drop_worst", a.drop_worst, f"must be in [0, samples-1] = [0, {c.samples - 1}]")
     _positive("algo.base_kl_step", a.base_kl_step)
@@ -268,10 +265,8 @@ def validate(c: Config) -> None:
     _nonneg("algo.xi", a.xi)
     _nonneg("algo.max_omega", a.max_omega)
     _nonneg("algo.max_nu", a.max_nu)
-    if a.n_good < 1:
-        _fail("algo.n_good", a.n_good, "must be >= 1")
-    if a.n_bad < 1:
-        _fail("algo.n_bad", a.n_bad, "must be >= 1")
+    _at_least("algo.n_good", a.n_good, 1)
+    _at_least("algo.n_bad", a.n_bad, 1)
     if (a.use_good or a.use_bad) and a.n_good * a.use_good + a.n_bad * a.use_bad > c.samples:
         _fail("algo.n_good + algo.n_bad", a.n_good + a.n_bad, f"must be <= samples = {c.samples}")
     _positive("algo.good_bad_cov", a.good_bad_cov)
@@ -280,20 +275,13 @@ def validate(c: Config) -> None:
         _fail("algo.max_step_mult", a.max_step_mult, f"must be >= algo.min_step_mult = {a.min_step_mult}")
     if not a.min_step_mult <= a.init_step_mult <= a.max_step_mult:
         _fail("algo.init_step_mult", a.init_step_mult, f"must be in [{a.min_step_mult}, {a.max_step_mult}]")
-    if a.dual_fallback not in ("cap", "relax"):
-        _fail("algo.dual_fallback", a.dual_fallback, "allowed: cap, relax")
-    if a.pbar_method not in ("regression", "jacobian"):
-        _fail("algo.pbar_method", a.pbar_method, "allowed: regression, jacobian")
-    if d.analytic_task_rows not in ("full", "delta"):
-        _fail("dynamics.analytic_task_rows", d.analytic_task_rows, "allowed: full, delta")
-    if d.kind not in ("fitted", "analytic"):
-        _fail("dynamics.kind", d.kind, "allowed: fitted, analytic")
-    if d.n_clusters < 1:
-        _fail("dynamics.n_clusters", d.n_clusters, "must be >= 1")
-    if d.max_buffer_samples < 1:
-        _fail("dynamics.max_buffer_samples", d.max_buffer_samples, "must be >= 1")
-    if d.em_iters < 1:
-        _fail("dynamics.em_iters", d.em_iters, "must be >= 1")
+    _choice("algo.dual_fallback", a.dual_fallback, ("cap", "relax"))
+    _choice("algo.pbar_method", a.pbar_method, ("regression", "jacobian"))
+    _choice("dynamics.analytic_task_rows", d.analytic_task_rows, ("full", "delta"))
+    _choice("dynamics.kind", d.kind, ("fitted", "analytic"))
+    _at_least("dynamics.n_clusters", d.n_clusters, 1)
+    _at_least("dynamics.max_buffer_samples", d.max_buffer_samples, 1)
+    _at_least("dynamics.em_iters", d.em_iters, 1)
     _positive("dynamics.prior_strength", d.prior_strength)
     _positive("dynamics.cov_floor", d.cov_floor)
 
@@ -370,7 +358,7 @@ def validate_task(c: Config) -> None:
                       f"overlaps the arm at its initial joints q0 (signed distance {d:.3f} m); move it away")
 
 
-def _reach(robot) -> tuple[float, "torch.Tensor"]:
+def _reach(robot) -> tuple[float, Any]:
     """(Sum of the link lengths from the first joint to the end effector, the first joint's position)."""
     import numpy as np
     import torch
