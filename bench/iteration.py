@@ -29,6 +29,7 @@ def main(argv=None) -> int:
 
     from dgps.config import to_typed
     from dgps.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.policy import make_optimizer
     from dgps.train import CONF_DIR
 
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
@@ -36,7 +37,7 @@ def main(argv=None) -> int:
             f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}", f"device={args.device}",
             f"horizon={args.horizon}", "progress=false", "record=false", *args.overrides]))
     comp = build(cfg)
-    opt = torch.optim.Adam(comp.policy.parameters(), lr=cfg.task.policy.lr)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     gen = torch.Generator().manual_seed(0)
     st = initial_state(comp)
     per_iter = []

@@ -14,7 +14,9 @@ Sequential reference (written here, after the authors' scheme): per condition, o
 time (backward pass + forward pass + KLs for C = 1): log-space bisection of eta over
 [1e-8, 1e16] with omega = nu = 0 until |KL_prior - eps| < 0.1 eps, then projected Adam ascent on
 (log eta, omega, nu) with the dual gradient until all three constraints hold to 10 percent, at most
-500 passes. Both methods share the same backward/forward code, threads and device.
+500 passes. The reference runs on the torch sweep (a Python loop over t per pass, as the authors'
+numpy code did); it is also timed on the fused Warp sweep, so that the table separates what the
+search scheme gains from what the kernel gains. The batched solver is timed with both backends.
 """
 from __future__ import annotations
 
@@ -52,10 +54,46 @@ def make_problem(M: int, device: str, T: int = 500, dX: int = 12, dU: int = 3, s
     return prob, st["kl_prior"][:, 0], st["kl_good"][:, 0], st["kl_bad"][:, 0]
 
 
-def _pass(prob, m, eta, omega, nu):
+def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"):
+    """The dual solve's inputs at iteration `iterations` of a real D-MDGPS run (seed 0, paper
+    settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options)."""
+    from hydra import compose, initialize_config_dir
+
+    import dgps.mdgps as mdgps
+    from dgps.policy import make_optimizer
+    from dgps.config import to_typed
+    from dgps.train import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        cfg = to_typed(compose(config_name="config", overrides=[
+            f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"]))
+    comp = mdgps.build(cfg)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    gen = torch.Generator().manual_seed(0)
+    st = mdgps.initial_state(comp)
+    captured = {}
+    real = mdgps.dualist_update
+
+    def spy(*args, **kw):
+        captured["args"], captured["kw"] = args, dict(kw)
+        return real(*args, **kw)
+
+    mdgps.dualist_update = spy
+    try:
+        for _ in range(iterations):
+            st, _ = mdgps.iteration(comp, st, opt, gen, mdgps.PhaseTimer())
+    finally:
+        mdgps.dualist_update = real
+    kw = captured["kw"]
+    eps, chi, xi, eta_init = kw.pop("eps"), kw.pop("chi"), kw.pop("xi"), kw.pop("eta_init")
+    return captured["args"], eps, chi, xi, eta_init, kw
+
+
+def _pass(prob, m, eta, omega, nu, backend="torch"):
     """One LQG pass for condition m (C = 1)."""
     one = lambda v: torch.tensor([[v]], dtype=torch.float64, device=prob[0].device)  # noqa
-    st, _ = evaluate_multipliers(*(o.select(m) for o in prob), one(eta), one(omega), one(nu))
+    st, _ = evaluate_multipliers(*(o.select(m) for o in prob), one(eta), one(omega), one(nu),
+                                 backend=backend)
     return {n: float(v[0, 0]) for n, v in st.items()}
 
 
@@ -65,7 +103,7 @@ def _satisfied(st, eps, chi, xi):
 
 
 def reference_update(prob, eps, chi, xi, max_omega=0.1, max_nu=2.0, max_passes=500,
-                     lr=(0.1, 0.005, 0.05)):
+                     lr=(0.1, 0.005, 0.05), backend="torch"):
     """Sequential reference: per condition bisection of log eta, then projected Adam."""
     M = prob[0].M
     out = {n: [] for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "passes")}
@@ -76,7 +114,7 @@ def reference_update(prob, eps, chi, xi, max_omega=0.1, max_nu=2.0, max_passes=5
         st = None
         while passes < max_passes:
             mid = 0.5 * (lo + hi)
-            st = _pass(prob, m, math.exp(mid), 0.0, 0.0)
+            st = _pass(prob, m, math.exp(mid), 0.0, 0.0, backend)
             passes += 1
             if not st["ok"] or st["kl_prior"] > e:
                 lo = mid
@@ -102,7 +140,7 @@ def reference_update(prob, eps, chi, xi, max_omega=0.1, max_nu=2.0, max_passes=5
             theta[0] = min(max(theta[0], math.log(1e-8)), math.log(1e16))
             theta[1] = min(max(theta[1], 0.0), max_omega)
             theta[2] = min(max(theta[2], 0.0), max_nu)
-            st = _pass(prob, m, math.exp(theta[0]), theta[1], theta[2])
+            st = _pass(prob, m, math.exp(theta[0]), theta[1], theta[2], backend)
             passes += 1
         for n, v in (("eta", math.exp(theta[0])), ("omega", theta[1]), ("nu", theta[2]),
                      ("kl_prior", st["kl_prior"]), ("kl_good", st["kl_good"]),
@@ -153,29 +191,44 @@ def main(argv=None):
     E, Cc, X = el(eps), el(chi), el(xi)
     print(f"# planar size M=4 T=500 dX=12 dU=3; bounds eps={[round(v, 2) for v in E]} "
           f"chi={[round(v, 2) for v in Cc]} xi={[round(v, 2) for v in X]}")
-    fn = lambda: dualist_update(*prob, eps=eps, chi=chi, xi=xi)  # noqa: E731
-    fn()  # warm-up (allocator, CUDA context)
-    tb, rb = _timed(fn, a.repeats)
-    rows = [("batched dualist_update", tb, rb.n_passes, el(rb.kl_prior), el(rb.kl_good),
-             el(rb.kl_bad))]
+    rows = []
+    rb = None
+    for backend in ("warp", "torch"):
+        fn = lambda: dualist_update(*prob, eps=eps, chi=chi, xi=xi, backend=backend)  # noqa: E731
+        fn()  # warm-up (allocator, CUDA context, kernel compile)
+        tb_, rb_ = _timed(fn, a.repeats)
+        rows.append((f"batched, {backend} sweep", tb_, rb_.n_passes, rb_.n_candidates,
+                     el(rb_.kl_prior), el(rb_.kl_good), el(rb_.kl_bad)))
+        if rb is None:
+            tb, rb = tb_, rb_
+    refs = {}
     if not a.skip_reference:
-        tr, rr = _timed(lambda: reference_update(prob, eps, chi, xi), a.ref_repeats)
-        rows.append(("sequential reference", tr, sum(rr["passes"]), rr["kl_prior"],
-                     rr["kl_good"], rr["kl_bad"]))
-    print(f"{'method':24s} {'wall s':>8s} {'passes':>7s} {'max viol':>9s}  KLp/eps  KLg/chi  "
-          f"KLb/xi (per condition)")
-    for nm, t, n, kp, kg, kb in rows:
+        for backend in ("torch", "warp"):
+            tr_, rr_ = _timed(lambda: reference_update(prob, eps, chi, xi, backend=backend),
+                              a.ref_repeats)
+            refs[backend] = (tr_, rr_)
+            rows.append((f"reference, {backend} sweep", tr_, sum(rr_["passes"]),
+                         sum(rr_["passes"]), rr_["kl_prior"], rr_["kl_good"], rr_["kl_bad"]))
+    print(f"{'method':26s} {'wall s':>8s} {'sweeps':>7s} {'passes':>7s} {'max viol':>9s}  "
+          f"KLp/eps  KLg/chi  KLb/xi (per condition)")
+    for nm, t, n, nc, kp, kg, kb in rows:
         ratios = " ".join(f"({kp[i] / E[i]:.3f},{kg[i] / Cc[i]:.3f},{kb[i] / X[i]:.3f})"
                           for i in range(4))
-        print(f"{nm:24s} {t:8.3f} {n:7d} {_violation(kp, kg, kb, E, Cc, X):9.4f}  {ratios}")
+        print(f"{nm:26s} {t:8.3f} {n:7d} {nc:7d} {_violation(kp, kg, kb, E, Cc, X):9.4f}  "
+              f"{ratios}")
+    print("# sweeps: sequential batched sweeps; passes: LQG passes (candidates) in all sweeps")
     print(f"# batched multipliers eta={[round(v, 3) for v in el(rb.eta)]} "
           f"omega={[round(v, 4) for v in el(rb.omega)]} nu={[round(v, 3) for v in el(rb.nu)]} "
           f"feasible={rb.feasible.tolist()}")
-    if not a.skip_reference:
+    if refs:
+        tr, rr = refs["torch"]
         print(f"# reference passes per condition {rr['passes']}; eta="
               f"{[round(v, 3) for v in rr['eta']]} omega={[round(v, 4) for v in rr['omega']]} "
               f"nu={[round(v, 3) for v in rr['nu']]}")
-        print(f"# speed ratio (reference / batched): {tr / tb:.1f}x")
+        print(f"# speed ratio, original scheme (reference on the torch sweep) / batched on the warp "
+              f"sweep: {tr / tb:.1f}x")
+        print(f"# speed ratio, same sweep code (both warp): {refs['warp'][0] / tb:.1f}x; "
+              f"(both torch): {tr / rows[1][1]:.1f}x")
     print("\n# scaling of the batched dualist_update over M (same generator, bounds from the "
           f"planted multipliers; chunks of <= {a.max_candidates} candidates)")
     print(f"{'M':>6s} {'wall s':>8s} {'passes':>7s} {'s / cond':>9s} {'feasible':>9s} "
@@ -184,6 +237,7 @@ def main(argv=None):
         p, e, c, x = make_problem(M, dev)
         t, r = _timed(lambda: dualist_update(*p, eps=e, chi=c, xi=x,
                                             max_candidates=a.max_candidates), 1)
+        # (default backend: the fused warp sweep where available)
         v = _violation(el(r.kl_prior), el(r.kl_good), el(r.kl_bad), el(e), el(c), el(x))
         print(f"{M:6d} {t:8.3f} {r.n_passes:7d} {t / M:9.4f} {int(r.feasible.sum()):5d}/{M:<3d} "
               f"{v:9.4f}")

@@ -28,6 +28,7 @@ from dgps.config import Config
 from dgps.guards import mean_expansion_over_usable
 from dgps.lqg import LinearGaussianPolicy, dualist_update, expected_cost, forward_pass
 from dgps.noise import exploration_noise
+from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
 from dgps.sampling import Rollouts, linear_gaussian_action, rollout
 from dgps.step_size import adapted_dualist_bounds, update_step_mult
@@ -77,6 +78,7 @@ def build(cfg: Config) -> Components:
     robot = load_robot(cfg.task.robot)
     task = ReachingTask.from_config(cfg.task, robot)
     sim = ArmDynamics(robot, cfg.task.dt, cfg.task.substeps, device=str(device), dtype=torch.float64)
+    task = task.with_fk(sim.ee_pose, sim.device)
     M, n = task.n_train, robot.n_joints
     train_ids = torch.arange(M)
     test_ids = torch.arange(M, len(task.conditions))
@@ -486,7 +488,7 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
     for p in remove_stale_temporaries(ck_dir) + remove_stale_temporaries(run_dir):
         log.info("removed %s left by an interrupted write", p)
     comp = build(cfg)
-    optimizer = torch.optim.Adam(comp.policy.parameters(), lr=cfg.task.policy.lr)
+    optimizer = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     generator = torch.Generator().manual_seed(cfg.seed)
     st = initial_state(comp)
     rows: list[dict] = []

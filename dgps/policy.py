@@ -19,7 +19,7 @@ from dgps.lqg import LinearGaussianPolicy
 from dgps.samples import SampleBatch
 
 __all__ = ["GlobalPolicy", "eq13_loss", "supervised_step", "closed_form_covariance",
-           "supervised_targets"]
+           "supervised_targets", "make_optimizer"]
 
 
 class GlobalPolicy(nn.Module):
@@ -112,32 +112,85 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
         raise ValueError(f"x, iterations: need S >= 1 and iterations >= 0, got {S}, {iterations}")
     policy.set_standardization(x)
     dt, dev = policy.param_dtype, policy.x_mean.device
-    # P = R' R (R = upper Cholesky factor^T): the loss is ||R (mu_theta - mu)||^2, one bmm per step
-    R = torch.linalg.cholesky(precision.to(dev, torch.float64)).mT.to(dt)
-    xs, mus = x.to(dev, dt), mu_target.to(dev, dt)
-    # fused Adam on CUDA: one kernel per step instead of several per parameter
-    opt = optimizer or torch.optim.Adam(policy.parameters(), lr=lr, weight_decay=weight_decay,
-                                        fused=(dev.type == "cuda"))
+    P = precision.to(dev, torch.float64)
+    P = (0.5 * (P + P.mT)).to(dt)
+    with torch.no_grad():  # the standardization is fixed during the step: apply it once
+        xs = ((x.to(dev, dt) - policy.x_mean) / policy.x_std).contiguous()
+    mus = mu_target.to(dev, dt)
+    opt = optimizer or make_optimizer(policy, lr=lr, weight_decay=weight_decay)
     full = batch_size is None or batch_size >= S
+    B = S if full else int(batch_size)
     if not full:
         gdev = generator.device if generator is not None else torch.device("cpu")
-        idx_all = torch.randint(S, (iterations, batch_size), generator=generator, device=gdev).to(dev)
+        idx_all = torch.randint(S, (iterations, B), generator=generator, device=gdev).to(dev)
+    linears = _linear_layers(policy)
+    params = [p for lin in linears for p in (lin.weight, lin.bias)]
+    for p in params:
+        p.grad = torch.zeros_like(p)
     losses = torch.empty(iterations, dtype=dt, device=dev)
+    chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + policy.dU * (1 + policy.dU)))))
     policy.train()
-    for it in range(iterations):
-        if full:
-            xb, mb, rb = xs, mus, R
-        else:
-            i = idx_all[it]
-            xb, mb, rb = xs[i], mus[i], R[i]
-        d = policy(xb) - mb
-        loss = torch.einsum("sij,sj->si", rb, d).square().sum(-1).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses[it] = loss.detach()
+    with torch.no_grad():
+        for start in range(0, iterations, chunk):
+            stop = min(iterations, start + chunk)
+            if not full:  # gather a chunk of minibatches at once (one index op, not 3 per step)
+                i = idx_all[start:stop]
+                Xc, Mc, Pc = xs[i], mus[i], P[i]
+            for it in range(start, stop):
+                if full:
+                    xb, mb, pb = xs, mus, P
+                else:
+                    xb, mb, pb = Xc[it - start], Mc[it - start], Pc[it - start]
+                losses[it] = _eq13_step_grads(linears, xb, mb, pb)
+                opt.step()
     policy.eval()
+    for p in params:
+        p.grad = None
     return losses
+
+
+def make_optimizer(policy: nn.Module, lr: float = 1e-3, weight_decay: float = 0.0
+                   ) -> torch.optim.Optimizer:
+    """Adam for the supervised step: the fused implementation (one kernel per step for all
+    parameters, CPU and CUDA) instead of several ops per parameter tensor."""
+    return torch.optim.Adam(policy.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def _linear_layers(policy: GlobalPolicy) -> list[nn.Linear]:
+    """The Linear layers of the policy's Linear-ReLU-...-Linear stack (checked)."""
+    mods = list(policy.net)
+    lins = mods[0::2]
+    if not (all(isinstance(m, nn.Linear) for m in lins)
+            and all(isinstance(m, nn.ReLU) for m in mods[1::2]) and len(mods) % 2 == 1):
+        raise ValueError("policy.net: the supervised step expects Linear, ReLU, ..., Linear layers")
+    return lins
+
+
+def _eq13_step_grads(linears: list[nn.Linear], x: torch.Tensor, mu: torch.Tensor,
+                     P: torch.Tensor) -> torch.Tensor:
+    """Minibatch eq. 13 mean term mean_s d_s' P_s d_s (d = mu_theta - mu) and its gradient,
+    written into the layers' .grad: the MLP's backward pass by hand (a dozen ops per step instead
+    of autograd's graph; tests/test_policy.py checks it against autograd).
+
+    x [B, dX] standardized inputs, mu [B, dU], P [B, dU, dU] symmetric. Returns the loss (0-d).
+    """
+    B = x.shape[0]
+    acts = [x]
+    h = x
+    for lin in linears[:-1]:
+        h = torch.addmm(lin.bias, h, lin.weight.t()).relu_()
+        acts.append(h)
+    d = torch.addmm(linears[-1].bias, h, linears[-1].weight.t()) - mu
+    Pd = torch.bmm(P, d.unsqueeze(-1)).squeeze(-1)
+    loss = (Pd * d).sum() / B
+    g = Pd.mul_(2.0 / B)  # d loss / d output
+    for j in range(len(linears) - 1, -1, -1):
+        lin = linears[j]
+        torch.mm(g.t(), acts[j], out=lin.weight.grad)
+        torch.sum(g, 0, out=lin.bias.grad)
+        if j:
+            g = (g @ lin.weight).mul_(acts[j] > 0)
+    return loss
 
 
 def closed_form_covariance(precision: torch.Tensor, diagonal: bool = False) -> torch.Tensor:

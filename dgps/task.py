@@ -250,6 +250,10 @@ class ReachingTask:
     cost_config: CostConfig
     planar: bool
     name: str = ""
+    # optional fast forward kinematics q [B, n] -> [B, 4, 4] (the simulator's Warp kernel), used by
+    # `ee_pose` for float64 inputs on its device; pytorch-kinematics otherwise (see `with_fk`)
+    fk: Any = field(default=None, repr=False)
+    fk_device: Any = field(default=None, repr=False)
     cost: ReachingCost = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -374,8 +378,21 @@ class ReachingTask:
         n = self.robot.n_joints
         if not torch.is_tensor(q) or q.shape[-1:] != (n,):
             raise ValueError(f"q: expected a tensor [..., {n}], got {getattr(q, 'shape', type(q))}")
-        T = self.robot.fk(q.reshape(-1, n))
+        fk = self.fk
+        if fk is not None and q.dtype == torch.float64 and q.device == self.fk_device and \
+                not q.requires_grad:
+            T = fk(q.reshape(-1, n).contiguous())
+        else:
+            T = self.robot.fk(q.reshape(-1, n))
         return T.reshape(*q.shape[:-1], 4, 4).to(q.dtype)
+
+    def with_fk(self, fn: Any, device: Any) -> "ReachingTask":
+        """The same task with `fn` (float64 q [B, n] on `device` -> EE poses [B, 4, 4]) as its
+        forward kinematics, e.g. `physics.ArmDynamics.ee_pose`: one Warp launch per rollout step
+        instead of pytorch-kinematics' per-link torch ops (both agree to 1e-12,
+        tests/test_robots.py)."""
+        import dataclasses
+        return dataclasses.replace(self, fk=fn, fk_device=torch.device(device))
 
     def _features(self, T, target, obstacle):
         """Pose features [g, o] [..., 2p] from EE poses T [..., 4, 4]."""

@@ -211,3 +211,27 @@ def test_cuda_policy_pipeline():
     for m in ("regression", "jacobian"):
         pb = linearize_policy(pol, s, method=m)
         assert pb.K.device.type == "cuda" and torch.isfinite(pb.K).all()
+
+
+def test_hand_written_gradient_equals_autograd():
+    # the supervised step's manual MLP backward pass (policy._eq13_step_grads) against autograd
+    from dgps.policy import _eq13_step_grads, _linear_layers
+
+    g = torch.Generator().manual_seed(3)
+    pol = GlobalPolicy(5, 2, hidden=(7, 6, 4), dtype=torch.float64)
+    x = torch.randn(9, 5, generator=g, dtype=torch.float64)
+    mu = torch.randn(9, 2, generator=g, dtype=torch.float64)
+    A = torch.randn(9, 2, 2, generator=g, dtype=torch.float64)
+    P = A @ A.mT + 0.1 * torch.eye(2, dtype=torch.float64)
+    lins = _linear_layers(pol)
+    loss_ref = eq13_loss(pol.net, x, mu, P)
+    grads_ref = torch.autograd.grad(loss_ref, [p for lin in lins for p in (lin.weight, lin.bias)])
+    for lin in lins:
+        lin.weight.grad = torch.zeros_like(lin.weight)
+        lin.bias.grad = torch.zeros_like(lin.bias)
+    with torch.no_grad():
+        loss = _eq13_step_grads(lins, x, mu, P)
+    assert torch.allclose(loss, loss_ref, rtol=1e-12)
+    got = [p.grad for lin in lins for p in (lin.weight, lin.bias)]
+    for a, b in zip(got, grads_ref):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)

@@ -19,7 +19,7 @@ import torch
 
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
-__all__ = ["backward_pass", "backward_pass_batched", "BatchedPolicy", "stack_terms"]
+__all__ = ["backward_pass", "backward_pass_batched", "BatchedPolicy", "stack_terms", "finish_policy"]
 
 
 @dataclass(frozen=True)
@@ -121,17 +121,24 @@ def backward_pass_batched(dynamics: LinearGaussianDynamics, stacked: torch.Tenso
     ok = ~fail
     if valid is not None:
         ok &= valid
-    ok &= torch.isfinite(G_all).all(0).flatten(2).all(-1)
-    ok &= torch.isfinite(R_all).all(0).flatten(2).all(-1)
-    # finite placeholders for failed candidates; layout back to [M, C, T, ...]
-    G_all = torch.where(ok[:, :, None, None], G_all, 0.0).permute(1, 2, 0, 3, 4)
-    R_all = torch.where(ok[:, :, None, None], R_all, eye).permute(1, 2, 0, 3, 4)
-    K_all = -G_all[..., :dX]
-    k_all = -G_all[..., dX]
-    cov = torch.cholesky_inverse(R_all)
+    return finish_policy(G_all.permute(1, 2, 0, 3, 4), R_all.permute(1, 2, 0, 3, 4), ok, dX)
+
+
+def finish_policy(G: torch.Tensor, R: torch.Tensor, ok: torch.Tensor, dX: int) -> BatchedPolicy:
+    """BatchedPolicy from the sweep's raw outputs G = Q_uu^{-1} [Q_ux, Q_u1] [M, C, T, dU, dX+1]
+    and R = chol(Q_uu) [M, C, T, dU, dU]; candidates with ok [M, C] False or non-finite values get
+    the finite placeholders K = 0, k = 0, C = I."""
+    dU = R.shape[-1]
+    eye = torch.eye(dU, dtype=R.dtype, device=R.device)
+    ok = ok & torch.isfinite(G).flatten(2).all(-1) & torch.isfinite(R).flatten(2).all(-1)
+    G = torch.where(ok[:, :, None, None, None], G, 0.0)
+    R = torch.where(ok[:, :, None, None, None], R, eye)
+    K_all = -G[..., :dX]
+    k_all = -G[..., dX]
+    cov = torch.cholesky_inverse(R)
     cov = 0.5 * (cov + cov.mT)
-    logdet = -2.0 * torch.diagonal(R_all, dim1=-2, dim2=-1).log().sum(-1)
-    return BatchedPolicy(K_all, k_all, cov, R_all, logdet, ok)
+    logdet = -2.0 * torch.diagonal(R, dim1=-2, dim2=-1).log().sum(-1)
+    return BatchedPolicy(K_all, k_all, cov, R, logdet, ok)
 
 
 def backward_pass(dynamics: LinearGaussianDynamics, cost_augmented: QuadraticCost

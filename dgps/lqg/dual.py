@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from dgps.lqg.backward import backward_pass_batched, stack_terms
+from dgps.lqg.backward import BatchedPolicy, backward_pass_batched, stack_terms
 from dgps.lqg.forward import _check_pair, expected_cost_batched, state_marginals
 from dgps.lqg.kl import kl_terms, policy_log_density_quadratic
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
@@ -82,46 +82,120 @@ class DualistResult:
     expected_cost: torch.Tensor
     feasible: torch.Tensor
     n_passes: int
+    n_candidates: int = 0  # LQG passes in all sweeps together (candidates x sweeps)
     fallback: list[str] = field(default_factory=list)
     status: list[str] = field(default_factory=list)
     ok: torch.Tensor | None = None  # backward pass succeeded at the chosen multipliers
 
 
 class _Problem:
-    """The fixed data of one update for a subset of conditions."""
+    """The fixed data of one update for a subset of conditions.
 
-    def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi):
+    backend "torch" sweeps with the batched torch code (backward.py, forward.py, kl.py), "warp"
+    with the fused kernel (fused.py); the root problem's Warp arrays are shared by the subsets
+    made by `select` (candidates carry their root condition index).
+    """
+
+    def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi, backend: str = "torch"):
         self.dyn, self.cost, self.prior, self.good, self.bad = dyn, cost, prior, good, bad
         self.eps, self.chi, self.xi = eps, chi, xi
         refs = [prior] + [q for q in (good, bad) if q is not None]
         self.stacked = stack_terms(cost, [policy_log_density_quadratic(q) for q in refs], dyn.dX)
         self.counter = [0]  # sweeps, shared with the subsets made by `select`
+        self.candidates = [0]  # candidate evaluations (LQG passes), shared likewise
+        self.backend = backend
+        self._fused = None
+        self._root_idx = torch.arange(dyn.M, device=dyn.F.device)
+        self._ref_cols = {"good": 1 if good is not None else None,
+                          "bad": (2 if good is not None else 1) if bad is not None else None}
+        if backend == "warp":
+            from dgps.lqg.fused import FusedSweep
+            self._fused = FusedSweep(dyn, cost, refs, self.stacked)
 
     def select(self, idx: torch.Tensor, drop_bad: bool = False) -> "_Problem":
         s = lambda o: None if o is None else o.select(idx)  # noqa: E731
-        out = _Problem(s(self.dyn), s(self.cost), s(self.prior), s(self.good),
-                       None if drop_bad else s(self.bad), self.eps[idx],
-                       None if self.chi is None else self.chi[idx],
-                       None if (self.xi is None or drop_bad) else self.xi[idx])
-        out.counter = self.counter
+        out = object.__new__(_Problem)
+        out.dyn, out.cost, out.prior, out.good = s(self.dyn), s(self.cost), s(self.prior), s(self.good)
+        out.bad = None if drop_bad else s(self.bad)
+        out.eps = self.eps[idx]
+        out.chi = None if self.chi is None else self.chi[idx]
+        out.xi = None if (self.xi is None or drop_bad) else self.xi[idx]
+        out.backend, out._fused = self.backend, self._fused
+        out._root_idx = self._root_idx[idx]
+        out._ref_cols = self._ref_cols
+        if self._fused is None:
+            refs = [out.prior] + [q for q in (out.good, out.bad) if q is not None]
+            out.stacked = stack_terms(out.cost, [policy_log_density_quadratic(q) for q in refs],
+                                      out.dyn.dX)
+        else:
+            out.stacked = None
+        out.counter, out.candidates = self.counter, self.candidates
         return out
 
-    def evaluate(self, eta, omega, nu, want_policy: bool = True, max_candidates: int = 0):
-        """One sweep for multipliers [M, C]. Returns (dict of [M, C] tensors, BatchedPolicy or
-        None). With max_candidates > 0 the conditions are processed in consecutive chunks of at
-        most that many candidates (bounded memory; still one logical sweep)."""
+    def evaluate(self, eta, omega, nu, want_policy: bool = True, max_candidates: int = 0,
+                 rows: torch.Tensor | None = None):
+        """One sweep for multipliers [R, C] of the conditions `rows` (long [R]; default all M).
+        Returns (dict of [R, C] tensors, BatchedPolicy or None). With max_candidates > 0 the rows
+        are processed in consecutive chunks of at most that many candidates (bounded memory;
+        still one logical sweep)."""
         self.counter[0] += 1
-        M, C = eta.shape
-        step = M if max_candidates <= 0 else max(1, max_candidates // C)
-        if step >= M:
-            return self._evaluate(eta, omega, nu, slice(None), want_policy)
+        R, C = eta.shape
+        self.candidates[0] += R * C
+        if rows is None:
+            rows = torch.arange(R, device=eta.device)
+        step = R if max_candidates <= 0 else max(1, max_candidates // C)
+        if step >= R:
+            return self._evaluate(eta, omega, nu, rows, want_policy)
         parts = [self._evaluate(eta[a:a + step], omega[a:a + step], nu[a:a + step],
-                                slice(a, a + step), False)[0] for a in range(0, M, step)]
+                                rows[a:a + step], False)[0] for a in range(0, R, step)]
         out = {n: torch.cat([p[n] for p in parts]) for n in parts[0]}
         return out, None
 
-    def _evaluate(self, eta, omega, nu, rows: slice, want_policy: bool):
-        view = lambda o: None if o is None else o._rebuild(lambda t: t[rows])  # noqa: E731
+    def _sweep_warp(self, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
+        """The fused kernel's sweep: (stats of [m, C] tensors, BatchedPolicy or None)."""
+        m, C = eta.shape
+        D = eta + omega - nu
+        valid = D > 0
+        Ds = torch.where(valid, D, torch.ones_like(D))
+        zero = torch.zeros_like(eta)
+        jg, jb = self._ref_cols["good"], self._ref_cols["bad"]  # reference index in the root
+        use_g = jg is not None and self.good is not None
+        use_b = jb is not None and self.bad is not None
+        cols = [torch.ones_like(eta), eta] + [zero] * (self._fused.n_refs - 1)
+        if use_g:
+            cols[1 + jg] = omega
+        if use_b:
+            cols[1 + jb] = -nu
+        w = torch.stack(cols, -1) / Ds.unsqueeze(-1)
+        cand_m = self._root_idx[rows][:, None].expand(m, C).reshape(-1)
+        kl, cost, ok, bp = self._fused.run(cand_m, w.reshape(m * C, -1), valid.reshape(-1),
+                                           want_policy)
+        kl = kl.reshape(m, C, -1)
+        out = {"kl_prior": kl[..., 0], "kl_good": kl[..., jg] if use_g else zero,
+               "kl_bad": kl[..., jb] if use_b else zero, "cost": cost.reshape(m, C),
+               "ok": ok.reshape(m, C)}
+        if bp is not None:
+            bp = BatchedPolicy(*(t.reshape(m, C, *t.shape[2:]) for t in
+                                 (bp.K, bp.k, bp.cov, bp.prec_chol, bp.logdet)),
+                               bp.ok.reshape(m, C))
+        return out, bp
+
+    def _evaluate(self, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
+        if self._fused is not None:
+            out, bp = self._sweep_warp(eta, omega, nu, rows, want_policy)
+        else:
+            out, bp = self._sweep_torch(eta, omega, nu, rows, want_policy)
+        ok = out["ok"]
+        dual = out["cost"] + eta * (out["kl_prior"] - self.eps[rows, None])
+        if self.good is not None:
+            dual = dual + omega * (out["kl_good"] - self.chi[rows, None])
+        if self.bad is not None:
+            dual = dual + nu * (self.xi[rows, None] - out["kl_bad"])
+        out["dual"] = torch.where(ok, dual, torch.full_like(dual, -math.inf))
+        return out, bp
+
+    def _sweep_torch(self, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
+        view = lambda o: None if o is None else o.select(rows)  # noqa: E731
         dyn, prior, good, bad, cost = (view(o) for o in (self.dyn, self.prior, self.good,
                                                           self.bad, self.cost))
         D = eta + omega - nu
@@ -147,18 +221,15 @@ class _Problem:
         out["ok"] = ok
         for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
             out[n] = torch.where(ok, out[n], torch.zeros_like(out[n]))
-        dual = out["cost"] + eta * (out["kl_prior"] - self.eps[rows, None])
-        if good is not None:
-            dual = dual + omega * (out["kl_good"] - self.chi[rows, None])
-        if bad is not None:
-            dual = dual + nu * (self.xi[rows, None] - out["kl_bad"])
-        out["dual"] = torch.where(ok, dual, torch.full_like(dual, -math.inf))
         return out, (bp if want_policy else None)
 
 
-def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = True):
+def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = True,
+                active: torch.Tensor | None = None):
     """Per (condition, pair) eta-search, pairs [M, P]; lo/hi log-eta brackets [M, P].
 
+    Only unconverged pairs are evaluated in a sweep (a converged pair's result is frozen), and
+    pairs with active [M, P] False are skipped altogether (their results are not usable).
     Returns dict of [M, P] tensors for the chosen eta of each pair: log_eta, kl_*, cost, dual,
     ok (a usable candidate was found), converged.
     """
@@ -178,7 +249,8 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
     best_x = hi.clone()
     best_err = inf.clone()
     hi_stats = {n: torch.zeros(M, P, dtype=dt, device=dev) for n in names}
-    conv = torch.zeros(M, P, dtype=torch.bool, device=dev)
+    conv = torch.zeros(M, P, dtype=torch.bool, device=dev) if active is None else ~active
+    skipped = conv.clone()
     frac = torch.linspace(0.0, 1.0, E, dtype=dt, device=dev)
     unif = torch.full((M, P), first_uniform, dtype=torch.bool, device=dev)
     for sweep in range(opt["max_eta_sweeps"]):
@@ -198,11 +270,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
         off = (frac - 0.5) * 2 * spread  # [-spread, spread]
         x = a + w * (r + off).clamp(0.02, 0.98)
         x = torch.where(unif.unsqueeze(-1), x_unif, x)
-        flat = lambda z: z.reshape(M, P * E)  # noqa: E731
-        ev, _ = prob.evaluate(flat(x.exp()), flat(omega.unsqueeze(-1).expand_as(x)),
-                              flat(nu.unsqueeze(-1).expand_as(x)), want_policy=False,
-                              max_candidates=opt["max_candidates"])
-        ev = {n: v.reshape(M, P, E) for n, v in ev.items()}
+        ev = _evaluate_pairs(prob, x, omega, nu, ~conv, opt["max_candidates"])
         kl = torch.where(ev["ok"], ev["kl_prior"], torch.full_like(x, math.inf))
         above = kl > eps.unsqueeze(-1)
         # new lo: largest x with KL > eps; new hi: smallest x with KL <= eps
@@ -249,9 +317,31 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
     use_hi = ~conv & have_hi
     out = {n: torch.where(use_hi, hi_stats[n], best[n]) for n in names}
     out["log_eta"] = torch.where(use_hi, hi_x, best_x)
-    out["ok"] = conv | have_hi
-    out["converged"] = conv
+    out["ok"] = (conv | have_hi) & ~skipped
+    out["converged"] = conv & ~skipped
     out["dual"] = torch.where(out["ok"], out["dual"], torch.full_like(out["dual"], -math.inf))
+    return out
+
+
+def _evaluate_pairs(prob: _Problem, x, omega, nu, live, max_candidates: int) -> dict:
+    """Sweep the eta candidates x [M, P, E] (log eta) of the pairs with live [M, P] True; the
+    others get ok False and zero statistics. Returns dict of [M, P, E] tensors."""
+    M, P, E = x.shape
+    mi, pi = torch.nonzero(live, as_tuple=True)
+    if mi.numel() == 0:
+        z = torch.zeros(M, P, E, dtype=x.dtype, device=x.device)
+        return {"kl_prior": z, "kl_good": z, "kl_bad": z, "cost": z, "ok": z.bool(),
+                "dual": torch.full_like(z, -math.inf)}
+    ev, _ = prob.evaluate(x[mi, pi].exp(), omega[mi, pi, None].expand(-1, E),
+                          nu[mi, pi, None].expand(-1, E), want_policy=False,
+                          max_candidates=max_candidates, rows=mi)
+    out = {}
+    for n, v in ev.items():
+        full = torch.zeros(M, P, E, dtype=v.dtype, device=v.device)
+        if n == "dual":
+            full.fill_(-math.inf)
+        full[mi, pi] = v
+        out[n] = full
     return out
 
 
@@ -325,7 +415,7 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         lo = (guess.log() - span).clamp(min=math.log(opt["min_eta"]))
         hi = (guess.log() + span).clamp(max=math.log(opt["max_eta"]))
         o = dict(opt, n_eta=opt["n_eta_pair"])
-        r = _eta_search(prob, omega, nu, lo, hi, o)
+        r = _eta_search(prob, omega, nu, lo, hi, o, active=~done[:, None].expand_as(omega))
         feas = _feasible(r, prob, tol)
         h = torch.where(feas, r["dual"], torch.full_like(r["dual"], -math.inf))
         j = h.argmax(-1, keepdim=True)
@@ -394,8 +484,19 @@ def _box_kkt(pt, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torc
     return ok & torch.isfinite(pt["dual"])
 
 
+def _resolve_backend(backend: str, like: torch.Tensor) -> str:
+    if backend not in ("auto", "warp", "torch"):
+        raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
+    from dgps.lqg.fused import available
+    ok = available(like.device, like.dtype)
+    if backend == "warp" and not ok:
+        raise ValueError(f"backend: 'warp' needs float64 on cpu or cuda, got {like.dtype} on "
+                         f"{like.device}")
+    return "warp" if (backend == "warp" or (backend == "auto" and ok)) else "torch"
+
+
 def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, omega=None,
-                         nu=None):
+                         nu=None, backend: str = "auto"):
     """Lagrangian minimizers for multipliers [M, C] (one sweep): (stats dict of [M, C], BatchedPolicy).
 
     Stats: kl_prior, kl_good, kl_bad, cost (expected cost), dual (dual function value, with
@@ -404,7 +505,7 @@ def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, o
     M = dynamics.M
     z = torch.zeros(M, dtype=dynamics.F.dtype, device=dynamics.F.device)
     prob = _Problem(dynamics, cost, prior, good, bad, z, z if good is not None else None,
-                    z if bad is not None else None)
+                    z if bad is not None else None, _resolve_backend(backend, dynamics.F))
     zero = torch.zeros_like(eta)
     return prob.evaluate(eta, zero if omega is None else omega, zero if nu is None else nu)
 
@@ -416,7 +517,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    max_eta: float = 1e16, kl_tol: float = 0.1, eta_init=None,
                    n_eta: int = 8, n_eta_pair: int = 3, max_eta_sweeps: int = 12,
                    max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
-                   max_candidates: int = 4096, infeasible: str = "relax") -> DualistResult:
+                   max_candidates: int = 4096, infeasible: str = "relax",
+                   backend: str = "auto") -> DualistResult:
     """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
 
     dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
@@ -431,6 +533,9 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     docstring step 3) or "cap" (the multipliers of largest dual value within the caps, i.e. the
     penalty solution the authors' projected dual ascent converges to when the bounds cannot be
     met; fallback "capped"). Both are deterministic and set feasible=False.
+    backend: "warp" (the fused sweep kernel of fused.py, float64 on cpu/cuda), "torch" (the
+    batched torch sweep, any dtype) or "auto" (warp where available). Both give the same
+    results to rounding.
     """
     _check_pair(prior, dynamics)
     for n, q in (("good", good), ("bad", bad)):
@@ -464,7 +569,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                n_eta_pair=int(n_eta_pair), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
                max_candidates=int(max_candidates), infeasible=infeasible)
-    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t)
+    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t,
+                    _resolve_backend(backend, like))
     dt, dev = like.dtype, like.device
     lmin, lmax = math.log(min_eta), math.log(max_eta)
 
@@ -546,5 +652,6 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     return DualistResult(policy=policy, eta=eta, omega=omega, nu=nu,
                          kl_prior=ev["kl_prior"][:, 0], kl_good=ev["kl_good"][:, 0],
                          kl_bad=ev["kl_bad"][:, 0], expected_cost=ev["cost"][:, 0],
-                         feasible=feasible, n_passes=prob.counter[0], fallback=fallback,
+                         feasible=feasible, n_passes=prob.counter[0],
+                         n_candidates=prob.candidates[0], fallback=fallback,
                          status=status, ok=ev["ok"][:, 0])

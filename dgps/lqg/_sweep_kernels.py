@@ -1,0 +1,245 @@
+"""Warp kernel of one fused LQG sweep: backward pass, forward pass, KLs and expected cost of each
+candidate multiplier set in one thread, the loops over t inside the kernel.
+
+The torch sweep (backward.py, forward.py, kl.py) runs a Python loop over t with a dozen small
+batched ops per step; at the paper's size (T = 500, dX = 12, dU = 3) that per-step overhead, not
+arithmetic, bounds a sweep of a few dozen candidates. Here one thread does the whole recursion of
+its candidate in registers / local memory, so a sweep costs its arithmetic only (about 12k
+multiply-adds per step). The math is exactly that of the torch path (see those modules' docstrings);
+the tests check both against each other to 1e-9.
+
+Generated per (dX, dU, number of reference policies); float64 only (the solver's dtype).
+Do not add `from __future__ import annotations` here: Warp reads the annotation objects.
+"""
+import functools
+from types import SimpleNamespace
+
+import warp as wp
+
+
+@functools.lru_cache(maxsize=None)
+def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
+    scalar = wp.float64
+    dZ = dX + dU
+    a, n = dX + 1, dZ + 1  # augmented state [x; 1] and state-action [x; 1; u]
+    R = n_refs
+    NT = 1 + n_refs  # quadratic terms: the cost, then -log q for each reference policy
+    mod = wp.get_module(f"dgps_lqg_sweep_x{dX}_u{dU}_r{n_refs}")
+    # loops run as C loops (no unrolling): the bodies are small matrix ops and the compiler
+    # vectorizes them; unrolling 16 x 16 x 13 loops only inflates compile time
+    wp.set_module_options({"enable_backward": False, "max_unroll": 1}, module=mod)
+
+    mat_an = wp.types.matrix(shape=(a, n), dtype=scalar)
+    mat_nn = wp.types.matrix(shape=(n, n), dtype=scalar)
+    mat_aa = wp.types.matrix(shape=(a, a), dtype=scalar)
+    mat_ua = wp.types.matrix(shape=(dU, a), dtype=scalar)
+    mat_uu = wp.types.matrix(shape=(dU, dU), dtype=scalar)
+    mat_ux = wp.types.matrix(shape=(dU, dX), dtype=scalar)
+    mat_xx = wp.types.matrix(shape=(dX, dX), dtype=scalar)
+    mat_xz = wp.types.matrix(shape=(dX, dZ), dtype=scalar)
+    mat_xu = wp.types.matrix(shape=(dX, dU), dtype=scalar)
+    mat_zz = wp.types.matrix(shape=(dZ, dZ), dtype=scalar)
+    vec_x = wp.types.vector(length=dX, dtype=scalar)
+    vec_u = wp.types.vector(length=dU, dtype=scalar)
+    vec_z = wp.types.vector(length=dZ, dtype=scalar)
+
+    @wp.func
+    def cholesky(A: mat_uu):
+        """Lower factor of A and 1 when A is positive definite, else (anything, 0)."""
+        L = mat_uu()
+        okf = int(1)
+        for j in range(dU):
+            s = A[j, j]
+            for k in range(j):
+                s -= L[j, k] * L[j, k]
+            if not (s > scalar(0.0)):  # also catches NaN
+                okf = 0
+                s = scalar(1.0)
+            d = wp.sqrt(s)
+            L[j, j] = d
+            for i in range(j + 1, dU):
+                v = A[i, j]
+                for k in range(j):
+                    v -= L[i, k] * L[j, k]
+                L[i, j] = v / d
+        return L, okf
+
+    @wp.func
+    def chol_solve(L: mat_uu, B: mat_ua) -> mat_ua:
+        """A^{-1} B for A = L L'."""
+        Y = mat_ua()
+        for c in range(a):
+            for i in range(dU):
+                v = B[i, c]
+                for k in range(i):
+                    v -= L[i, k] * Y[k, c]
+                Y[i, c] = v / L[i, i]
+            for ii in range(dU):
+                i = dU - 1 - ii
+                v = Y[i, c]
+                for k in range(i + 1, dU):
+                    v -= L[k, i] * Y[k, c]
+                Y[i, c] = v / L[i, i]
+        return Y
+
+    @wp.func
+    def chol_inverse(L: mat_uu) -> mat_uu:
+        """(L L')^{-1}."""
+        Li = mat_uu()  # L^{-1}, lower triangular
+        for j in range(dU):
+            Li[j, j] = scalar(1.0) / L[j, j]
+            for i in range(j + 1, dU):
+                v = scalar(0.0)
+                for k in range(j, i):
+                    v -= L[i, k] * Li[k, j]
+                Li[i, j] = v / L[i, i]
+        return wp.mul(wp.transpose(Li), Li)
+
+    @wp.kernel(module=mod)
+    def sweep(
+        cand_m: wp.array(dtype=wp.int32),  # [P] condition of each candidate
+        weights: wp.array2d(dtype=scalar),  # [P, NT] (already divided by D)
+        valid: wp.array(dtype=wp.int32),  # [P] candidates allowed at all (D > 0)
+        Fb: wp.array2d(dtype=mat_an),  # [M, T] augmented dynamics x_bar' = Fb z_bar
+        St: wp.array3d(dtype=mat_nn),  # [M, T, NT] augmented quadratic terms
+        F: wp.array2d(dtype=mat_xz),  # [M, T]
+        f: wp.array2d(dtype=vec_x),
+        W: wp.array2d(dtype=mat_xx),
+        x0: wp.array(dtype=vec_x),  # [M]
+        S0: wp.array(dtype=mat_xx),
+        Lc: wp.array2d(dtype=mat_zz),  # [M, T] task cost
+        lc: wp.array2d(dtype=vec_z),
+        cc: wp.array2d(dtype=scalar),
+        Kq: wp.array3d(dtype=mat_ux),  # [M, R, T] reference policies
+        kq: wp.array3d(dtype=vec_u),
+        Pq: wp.array3d(dtype=mat_uu),  # precisions
+        ldq: wp.array3d(dtype=scalar),  # log det covariances
+        T: int,
+        G_out: wp.array2d(dtype=mat_ua),  # [P, T] Q_uu^{-1} [Q_ux, Q_u] = -[K, k]
+        R_out: wp.array2d(dtype=mat_uu),  # [P, T] lower Cholesky factor of Q_uu
+        kl_out: wp.array2d(dtype=scalar),  # [P, R]
+        cost_out: wp.array(dtype=scalar),  # [P]
+        ok_out: wp.array(dtype=wp.int32),  # [P]
+    ):
+        p = wp.tid()
+        m = cand_m[p]
+        zero = scalar(0.0)
+        for r in range(R):
+            kl_out[p, r] = zero
+        cost_out[p] = zero
+        ok_out[p] = 0
+        if valid[p] == 0:
+            return
+        # backward pass, V_T = 0
+        V = mat_aa()
+        for tt in range(T):
+            t = T - 1 - tt
+            Q = mat_nn()
+            for j in range(NT):
+                Q = Q + weights[p, j] * St[m, t, j]
+            if t < T - 1:
+                Ft = Fb[m, t]
+                Q = Q + wp.mul(wp.transpose(Ft), wp.mul(V, Ft))
+            Quu = mat_uu()
+            Qua = mat_ua()
+            for i in range(dU):
+                for j in range(dU):
+                    Quu[i, j] = Q[a + i, a + j]
+                for j in range(a):
+                    Qua[i, j] = Q[a + i, j]
+            Lch, okf = cholesky(Quu)
+            if okf == 0:
+                return
+            sol = chol_solve(Lch, Qua)
+            for i in range(a):
+                for j in range(i + 1):
+                    v = Q[i, j]
+                    w = Q[j, i]
+                    for k in range(dU):
+                        v -= Qua[k, i] * sol[k, j]
+                        w -= Qua[k, j] * sol[k, i]
+                    v = scalar(0.5) * (v + w)
+                    V[i, j] = v
+                    V[j, i] = v
+            G_out[p, t] = sol
+            R_out[p, t] = Lch
+        # forward pass with KLs and the Laplace expected cost
+        mu = x0[m]
+        S = S0[m]
+        cost = zero
+        for t in range(T):
+            solf = G_out[p, t]
+            Lf = R_out[p, t]
+            K = mat_ux()
+            kv = vec_u()
+            logdet = zero
+            for i in range(dU):
+                for j in range(dX):
+                    K[i, j] = -solf[i, j]
+                kv[i] = -solf[i, dX]
+                logdet -= scalar(2.0) * wp.log(Lf[i, i])
+            cov = chol_inverse(Lf)
+            mu_u = wp.mul(K, mu) + kv
+            KS = wp.mul(K, S)
+            Suu = wp.mul(KS, wp.transpose(K)) + cov
+            # expected cost: 0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z), Sigma_z = [[S, SK'], [KS, Suu]]
+            L = Lc[m, t]
+            l = lc[m, t]
+            z = vec_z()
+            for i in range(dX):
+                z[i] = mu[i]
+            for i in range(dU):
+                z[dX + i] = mu_u[i]
+            tr = zero
+            for i in range(dX):
+                for j in range(dX):
+                    tr += L[i, j] * S[i, j]
+            for i in range(dU):
+                for j in range(dX):
+                    tr += scalar(2.0) * L[dX + i, j] * KS[i, j]
+                for j in range(dU):
+                    tr += L[dX + i, dX + j] * Suu[i, j]
+            cost += scalar(0.5) * wp.dot(z, wp.mul(L, z)) + wp.dot(l, z) + cc[m, t] + scalar(0.5) * tr
+            # KL(p_t || q_t) under p's state marginal, per reference policy
+            for r in range(R):
+                dK = K - Kq[m, r, t]
+                dk = kv - kq[m, r, t]
+                P = Pq[m, r, t]
+                mv = wp.mul(dK, mu) + dk
+                PdK = wp.mul(P, dK)
+                dKS = wp.mul(dK, S)
+                trf = zero
+                for i in range(dU):
+                    for j in range(dX):
+                        trf += PdK[i, j] * dKS[i, j]
+                trc = zero
+                for i in range(dU):
+                    for j in range(dU):
+                        trc += P[i, j] * cov[i, j]
+                kl_out[p, r] = kl_out[p, r] + scalar(0.5) * (
+                    trc - scalar(float(dU)) + ldq[m, r, t] - logdet + wp.dot(mv, wp.mul(P, mv)) + trf)
+            if t < T - 1:
+                Fxz = F[m, t]
+                A = mat_xx()
+                Fu = mat_xu()
+                for i in range(dX):
+                    for j in range(dX):
+                        A[i, j] = Fxz[i, j]
+                    for j in range(dU):
+                        Fu[i, j] = Fxz[i, dX + j]
+                A = A + wp.mul(Fu, K)
+                mu = wp.mul(A, mu) + wp.mul(Fu, kv) + f[m, t]
+                Sn = wp.mul(wp.mul(A, S), wp.transpose(A)) + wp.mul(wp.mul(Fu, cov), wp.transpose(Fu)) + W[m, t]
+                S = scalar(0.5) * (Sn + wp.transpose(Sn))
+        cost_out[p] = cost
+        fin = int(1)
+        if not wp.isfinite(cost):
+            fin = 0
+        for r in range(R):
+            if not wp.isfinite(kl_out[p, r]):
+                fin = 0
+        ok_out[p] = fin
+
+    return SimpleNamespace(sweep=sweep, mat_an=mat_an, mat_nn=mat_nn, mat_ua=mat_ua, mat_uu=mat_uu,
+                           mat_ux=mat_ux, mat_xx=mat_xx, mat_xz=mat_xz, mat_zz=mat_zz, vec_x=vec_x,
+                           vec_u=vec_u, vec_z=vec_z, module=mod)

@@ -1,0 +1,150 @@
+"""Fused LQG sweeps on Warp: one kernel launch evaluates P candidate multiplier sets.
+
+`FusedSweep` converts an update's fixed data (dynamics, task cost, the reference policies and
+their -log q quadratics) to Warp arrays once; `run` then takes the candidates (condition index,
+term weights, validity) and returns per candidate the KL to each reference, the expected cost,
+a success flag, and the gains in the layout of `backward_pass_batched`. Zero-copy on CUDA and
+CPU (Warp arrays alias the torch tensors). See `_sweep_kernels` for the kernel.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+from dgps.lqg.backward import BatchedPolicy, augmented_dynamics, finish_policy
+from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
+
+__all__ = ["FusedSweep", "available", "cpu_threads", "set_cpu_threads"]
+
+# CPU launches of Warp kernels run on one core; the candidates of a sweep are independent, so
+# they are split over this many Python threads (ctypes releases the GIL while a kernel runs).
+# Results do not depend on it (each candidate's arithmetic is the same in any split).
+_CPU_THREADS = [max(1, min(8, int(os.environ.get("DGPS_LQG_THREADS", os.cpu_count() or 1))))]
+_POOL: dict[int, ThreadPoolExecutor] = {}
+
+
+def cpu_threads() -> int:
+    """Threads that share a fused sweep on the CPU (env DGPS_LQG_THREADS, default: the cores, at
+    most 8)."""
+    return _CPU_THREADS[0]
+
+
+def set_cpu_threads(n: int) -> None:
+    if int(n) < 1:
+        raise ValueError(f"n: threads must be >= 1, got {n}")
+    _CPU_THREADS[0] = int(n)
+
+
+def available(device: torch.device, dtype: torch.dtype) -> bool:
+    """True where the fused sweep can run: float64 on the CPU or CUDA, with warp-lang installed."""
+    if dtype != torch.float64 or device.type not in ("cpu", "cuda"):
+        return False
+    try:
+        import warp  # noqa: F401
+    except ImportError:  # pragma: no cover - warp-lang is a dependency
+        return False
+    return True
+
+
+class FusedSweep:
+    """Fixed data of one update on the device, as Warp arrays (see the module docstring).
+
+    dyn [M]; cost [M]; refs: reference policies [M] each (prior first); stacked
+    [M, T, 1 + len(refs), (dZ+1)^2] from `stack_terms(cost, [-log q for q in refs])`.
+    """
+
+    def __init__(self, dyn: LinearGaussianDynamics, cost: QuadraticCost,
+                 refs: list[LinearGaussianPolicy], stacked: torch.Tensor):
+        import warp as wp
+
+        from dgps.lqg import _sweep_kernels
+
+        wp.init()
+        self.M, self.T, self.dX, self.dU = dyn.M, dyn.T, dyn.dX, dyn.dU
+        self.n_refs = len(refs)
+        self.k = _sweep_kernels.build(self.dX, self.dU, self.n_refs)
+        self.device = dyn.F.device
+        self._wp_device = wp.device_from_torch(self.device)
+        dX, dU, M, T = self.dX, self.dU, self.M, self.T
+        n = dX + dU + 1
+        c = lambda t: t.detach().to(torch.float64).contiguous()  # noqa: E731
+        # keep the torch tensors alive: the Warp arrays alias their memory
+        self._keep = {
+            "Fb": c(augmented_dynamics(dyn)),
+            "St": c(stacked.reshape(M, T, 1 + self.n_refs, n, n)),
+            "F": c(dyn.F), "f": c(dyn.f), "W": c(dyn.cov), "x0": c(dyn.x0_mean),
+            "S0": c(dyn.x0_cov), "L": c(cost.L), "l": c(cost.l), "c": c(cost.c),
+            "Kq": c(torch.stack([q.K for q in refs], 1)),
+            "kq": c(torch.stack([q.k for q in refs], 1)),
+            "Pq": c(torch.stack([q.inv_cov for q in refs], 1)),
+            "ldq": c(torch.stack([q.logdet for q in refs], 1)),
+        }
+        k, s = self.k, self._keep
+        ft = lambda name, dtype=None: wp.from_torch(s[name], dtype=dtype)  # noqa: E731
+        self._args = [ft("Fb", k.mat_an), ft("St", k.mat_nn), ft("F", k.mat_xz), ft("f", k.vec_x),
+                      ft("W", k.mat_xx), ft("x0", k.vec_x), ft("S0", k.mat_xx), ft("L", k.mat_zz),
+                      ft("l", k.vec_z), ft("c"), ft("Kq", k.mat_ux), ft("kq", k.vec_u),
+                      ft("Pq", k.mat_uu), ft("ldq")]
+
+    def run(self, cand_m: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor,
+            want_policy: bool = False):
+        """Evaluate P candidates.
+
+        cand_m long [P] (condition of each candidate, in [0, M)); weights [P, 1 + n_refs]
+        (per quadratic term, already divided by D); valid bool [P].
+        Returns (kl [P, n_refs], cost [P], ok bool [P], policy): policy is a BatchedPolicy with
+        C = P candidates of M = 1 (cand_m says whose) when want_policy, else None. Failed
+        candidates (Q_uu not positive definite, D <= 0, non-finite results) have ok False and
+        zero statistics.
+        """
+        import warp as wp
+
+        P, T, dU, a = cand_m.shape[0], self.T, self.dU, self.dX + 1
+        dev = self.device
+        f64 = torch.float64
+        G = torch.empty(P, T, dU, a, dtype=f64, device=dev)
+        Rc = torch.empty(P, T, dU, dU, dtype=f64, device=dev)
+        kl = torch.empty(P, self.n_refs, dtype=f64, device=dev)
+        cost = torch.empty(P, dtype=f64, device=dev)
+        ok = torch.empty(P, dtype=torch.int32, device=dev)
+        k = self.k
+        inputs = [wp.from_torch(cand_m.to(torch.int32).contiguous()),
+                  wp.from_torch(weights.to(f64).contiguous()),
+                  wp.from_torch(valid.to(torch.int32).contiguous()), *self._args, T]
+        outputs = [wp.from_torch(G, dtype=k.mat_ua), wp.from_torch(Rc, dtype=k.mat_uu),
+                   wp.from_torch(kl), wp.from_torch(cost), wp.from_torch(ok)]
+        if dev.type == "cuda":
+            with wp.ScopedStream(wp.stream_from_torch(dev)):
+                wp.launch(k.sweep, dim=P, inputs=inputs + outputs, device=self._wp_device)
+        else:
+            self._launch_cpu(inputs, outputs, P)
+        okb = ok.bool()
+        kl = torch.where(okb[:, None], kl, 0.0)
+        cost = torch.where(okb, cost, 0.0)
+        policy = None
+        if want_policy:
+            policy = finish_policy(G.unsqueeze(0), Rc.unsqueeze(0), okb.unsqueeze(0), self.dX)
+        return kl, cost, okb, policy
+
+    def _launch_cpu(self, inputs, outputs, P: int) -> None:
+        """Launch over P candidates, split in contiguous chunks over `cpu_threads()` threads."""
+        import warp as wp
+
+        n = min(cpu_threads(), P)
+        if n <= 1:
+            wp.launch(self.k.sweep, dim=P, inputs=inputs + outputs, device=self._wp_device)
+            return
+        bounds = [P * i // n for i in range(n + 1)]
+
+        def part(i):
+            lo, hi = bounds[i], bounds[i + 1]
+            args = [x[lo:hi] for x in inputs[:3]] + inputs[3:] + [x[lo:hi] for x in outputs]
+            wp.launch(self.k.sweep, dim=hi - lo, inputs=args, device=self._wp_device)
+
+        pool = _POOL.get(n)
+        if pool is None:
+            pool = _POOL[n] = ThreadPoolExecutor(n, thread_name_prefix="dgps-lqg")
+        for f in [pool.submit(part, i) for i in range(n)]:
+            f.result()

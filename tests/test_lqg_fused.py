@@ -1,0 +1,104 @@
+"""The fused Warp sweep (dgps/lqg/fused.py) against the batched torch sweep it replaces."""
+import pytest
+import torch
+
+from dgps.lqg import dualist_update, evaluate_multipliers
+from dgps.lqg import fused
+from dgps.lqg.testing import random_problem
+
+
+def _candidates(M, C, seed):
+    g = torch.Generator().manual_seed(seed)
+    eta = torch.exp(2 * torch.randn(M, C, generator=g, dtype=torch.float64))
+    omega = 0.5 * torch.rand(M, C, generator=g, dtype=torch.float64)
+    nu = 3.0 * torch.rand(M, C, generator=g, dtype=torch.float64)
+    return eta, omega, nu
+
+
+@pytest.mark.parametrize("seed,dX,dU", [(0, 5, 2), (1, 6, 3), (2, 4, 1)])
+def test_fused_sweep_equals_torch_sweep(seed, dX, dU):
+    # random multipliers: some candidates have D <= 0 or a Q_uu that is not positive definite
+    # (negative nu weights the bad term's -log b negatively), so failure flags are covered too
+    prob = random_problem(M=3, T=30, dX=dX, dU=dU, seed=seed)
+    eta, omega, nu = _candidates(3, 16, seed)
+    st_t, bp_t = evaluate_multipliers(*prob, eta=eta, omega=omega, nu=nu, backend="torch")
+    st_w, bp_w = evaluate_multipliers(*prob, eta=eta, omega=omega, nu=nu, backend="warp")
+    assert torch.equal(st_t["ok"], st_w["ok"])
+    assert 0 < int(st_t["ok"].sum()) < st_t["ok"].numel()  # both outcomes occur
+    for n in ("kl_prior", "kl_good", "kl_bad", "cost", "dual"):
+        a, b = st_t[n], st_w[n]
+        ok = st_t["ok"]
+        assert torch.allclose(a[ok], b[ok], rtol=1e-9, atol=1e-9), n
+        assert torch.isfinite(b[ok]).all() and (b[~ok] == (-float("inf") if n == "dual" else 0)).all()
+    for n in ("K", "k", "cov", "logdet"):
+        assert torch.allclose(getattr(bp_t, n), getattr(bp_w, n), rtol=1e-9, atol=1e-10), n
+    assert torch.equal(bp_t.ok, bp_w.ok)
+
+
+@pytest.mark.parametrize("with_good,with_bad", [(False, False), (True, False), (False, True)])
+def test_fused_sweep_with_subsets_of_references(with_good, with_bad):
+    dyn, cost, prior, good, bad = random_problem(M=2, T=20, dX=4, dU=2, seed=3)
+    g, b = (good if with_good else None), (bad if with_bad else None)
+    eta, omega, nu = _candidates(2, 8, 3)
+    st_t, _ = evaluate_multipliers(dyn, cost, prior, g, b, eta=eta, omega=omega, nu=nu,
+                                   backend="torch")
+    st_w, _ = evaluate_multipliers(dyn, cost, prior, g, b, eta=eta, omega=omega, nu=nu,
+                                   backend="warp")
+    assert torch.equal(st_t["ok"], st_w["ok"])
+    for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
+        assert torch.allclose(st_t[n], st_w[n], rtol=1e-9, atol=1e-9), n
+
+
+def test_dualist_update_same_result_on_both_backends():
+    dyn, cost, prior, good, bad = random_problem(M=3, T=40, dX=4, dU=2, seed=5)
+    kw = dict(eps=2.0, chi=15.0, xi=40.0, infeasible="cap")
+    rt = dualist_update(dyn, cost, prior, good, bad, backend="torch", **kw)
+    rw = dualist_update(dyn, cost, prior, good, bad, backend="warp", **kw)
+    assert rt.fallback == rw.fallback and rt.n_passes == rw.n_passes
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "expected_cost"):
+        assert torch.allclose(getattr(rt, n), getattr(rw, n), rtol=1e-7, atol=1e-9), n
+    assert torch.allclose(rt.policy.K, rw.policy.K, rtol=1e-7, atol=1e-9)
+
+
+def test_fused_results_do_not_depend_on_cpu_threads():
+    prob = random_problem(M=2, T=25, dX=4, dU=2, seed=7)
+    eta, omega, nu = _candidates(2, 9, 7)
+    old = fused.cpu_threads()
+    try:
+        out = []
+        for n in (1, 2, 3):
+            fused.set_cpu_threads(n)
+            st, bp = evaluate_multipliers(*prob, eta=eta, omega=omega, nu=nu, backend="warp")
+            out.append((st, bp))
+    finally:
+        fused.set_cpu_threads(old)
+    for st, bp in out[1:]:
+        for n in ("kl_prior", "kl_good", "kl_bad", "cost", "ok"):
+            assert torch.equal(st[n], out[0][0][n]), n
+        assert torch.equal(bp.K, out[0][1].K)
+    with pytest.raises(ValueError, match="threads"):
+        fused.set_cpu_threads(0)
+
+
+def test_backend_argument_is_validated():
+    prob = random_problem(M=1, T=5, dX=3, dU=1, seed=0)
+    with pytest.raises(ValueError, match="backend"):
+        dualist_update(*prob, eps=1.0, chi=1.0, xi=1.0, backend="numba")
+    p32 = [o.to(dtype=torch.float32) for o in prob]
+    with pytest.raises(ValueError, match="backend: 'warp' needs float64"):
+        dualist_update(*p32, eps=1.0, chi=1.0, xi=1.0, backend="warp")
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_fused_sweep_cuda_equals_cpu():
+    prob = random_problem(M=3, T=30, dX=5, dU=2, seed=11)
+    eta, omega, nu = _candidates(3, 12, 11)
+    st_c, _ = evaluate_multipliers(*prob, eta=eta, omega=omega, nu=nu, backend="warp")
+    g = [o.to("cuda") for o in prob]
+    st_g, bp_g = evaluate_multipliers(*g, eta=eta.cuda(), omega=omega.cuda(), nu=nu.cuda(),
+                                      backend="warp")
+    assert bp_g.K.is_cuda
+    assert torch.equal(st_c["ok"], st_g["ok"].cpu())
+    for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
+        assert torch.allclose(st_c[n], st_g[n].cpu(), rtol=1e-9, atol=1e-9), n
