@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 export PYTHONHASHSEED := 0
 
-.PHONY: setup run test test-slow test-all bench demo figures clean
+.PHONY: setup run test test-slow test-all bench demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics clean
 
 setup: $(STAMP)
 
@@ -40,6 +40,27 @@ bench: $(STAMP)
 # make figures SWEEP=runs/multirun/<date>/<time> [OUT=results]
 figures: $(STAMP)
 	$(PY) -m dgps.plots $(SWEEP) $(if $(OUT),--out $(OUT))
+
+# The sweeps behind RESULTS.md (issue 6): paper settings, seeds 0-4, N_JOBS parallel processes.
+N_JOBS ?= 2
+SEEDS  ?= 0,1,2,3,4
+SWEEP_ARGS = --multirun hydra/launcher=joblib hydra.launcher.n_jobs=$(N_JOBS) seed=$(SEEDS) \
+	record=false figures=false progress=false
+sweeps: sweep-planar3 sweep-arm7 sweep-dynamics
+
+sweep-planar3: $(STAMP)
+	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=mdgps,bmdgps,dmdgps \
+		hydra.sweep.dir=runs/sweeps/planar3/main
+	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=mdgps_drop_worst algo.drop_worst=1,2 \
+		hydra.sweep.dir=runs/sweeps/planar3/drop_worst
+
+sweep-arm7: $(STAMP)
+	$(PY) -m dgps.train $(SWEEP_ARGS) task=arm7 algo=mdgps,bmdgps,dmdgps \
+		hydra.sweep.dir=runs/sweeps/arm7/main
+
+sweep-dynamics: $(STAMP)
+	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=dmdgps dynamics=analytic \
+		hydra.sweep.dir=runs/sweeps/planar3/analytic
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

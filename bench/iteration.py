@@ -23,7 +23,12 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=4)
     ap.add_argument("--horizon", type=int, default=500)
     ap.add_argument("--overrides", nargs="*", default=[])
+    ap.add_argument("--conditions", default="",
+                    help="comma list of training-condition counts for a scaling table (the task's "
+                         "conditions cycled, each copy's target shifted by a few mm), e.g. 4,64,1024")
     args = ap.parse_args(argv)
+    if args.conditions:
+        return scaling(args)
 
     from hydra import compose, initialize_config_dir
 
@@ -57,6 +62,65 @@ def main(argv=None) -> int:
         med = statistics.median(d.get(p, 0.0) for d in later)
         print(f"{p:<16}{per_iter[0].get(p, 0.0):>16.3f}{med:>18.3f}{med / total_med:>8.1%}")
     print(f"{'total':<16}{sum(per_iter[0].values()):>16.3f}{total_med:>18.3f}{1:>8.0%}")
+    return 0
+
+
+def _replicated(cfg, n: int):
+    """cfg with n training conditions: the task's own cycled, copy j's target moved by j mm
+    along a direction that turns with j (distinct conditions of the same difficulty)."""
+    import copy
+    import math
+
+    base = cfg.task.train
+    out = []
+    for j in range(n):
+        c = copy.deepcopy(base[j % len(base)])
+        r, a = 0.001 * (j // len(base)), 2.4 * j
+        c.target[0] += r * math.cos(a)
+        c.target[1] += r * math.sin(a)
+        out.append(c)
+    cfg.task.train = out
+    return cfg
+
+
+def scaling(args) -> int:
+    """Seconds per iteration (median of the later ones) and per phase against the number of
+    training conditions."""
+    from hydra import compose, initialize_config_dir
+
+    from dgps.config import to_typed
+    from dgps.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.policy import make_optimizer
+    from dgps.train import CONF_DIR
+
+    rows = []
+    for n in [int(v) for v in args.conditions.split(",") if v]:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+            cfg = to_typed(compose(config_name="config", overrides=[
+                f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}",
+                f"device={args.device}", f"horizon={args.horizon}", "progress=false", "record=false",
+                *args.overrides]))
+        comp = build(_replicated(cfg, n))
+        opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+        gen = torch.Generator().manual_seed(0)
+        st = initial_state(comp)
+        per_iter = []
+        for _ in range(args.iterations):
+            timer = PhaseTimer()
+            st, _out = iteration(comp, st, opt, gen, timer)
+            if args.device.startswith("cuda"):
+                torch.cuda.synchronize()
+            per_iter.append(dict(timer.seconds))
+        later = per_iter[1:] or per_iter
+        med = {p: statistics.median(d.get(p, 0.0) for d in later) for p in per_iter[-1]}
+        rows.append((n, sum(med.values()), med))
+    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
+    print(f"# bench.iteration scaling: task={args.task} algo={args.algo} T={args.horizon} "
+          f"N={cfg.samples} device={args.device} ({dev}), median of iterations 2..{args.iterations}")
+    phases = list(rows[0][2])
+    print(f"{'M':>6}{'total [s]':>11}" + "".join(f"{p[:12]:>14}" for p in phases))
+    for n, tot, med in rows:
+        print(f"{n:>6}{tot:>11.3f}" + "".join(f"{med[p]:>14.3f}" for p in phases))
     return 0
 
 
