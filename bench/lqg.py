@@ -175,6 +175,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ref-repeats", type=int, default=3)
     ap.add_argument("--skip-reference", action="store_true")
+    ap.add_argument("--skip-loop", action="store_true",
+                    help="skip the table on the inputs of a real D-MDGPS iteration")
     ap.add_argument("--max-candidates", type=int, default=4096,
                     help="memory bound of one chunk of a sweep (raise it on a large GPU)")
     a, _ = ap.parse_known_args(argv)  # tolerate options meant for other benches of `python -m bench`
@@ -229,6 +231,8 @@ def main(argv=None):
               f"sweep: {tr / tb:.1f}x")
         print(f"# speed ratio, same sweep code (both warp): {refs['warp'][0] / tb:.1f}x; "
               f"(both torch): {tr / rows[1][1]:.1f}x")
+    if not a.skip_loop:
+        loop_table(dev, a.skip_reference)
     print("\n# scaling of the batched dualist_update over M (same generator, bounds from the "
           f"planted multipliers; chunks of <= {a.max_candidates} candidates)")
     print(f"{'M':>6s} {'wall s':>8s} {'passes':>7s} {'s / cond':>9s} {'feasible':>9s} "
@@ -242,6 +246,41 @@ def main(argv=None):
         print(f"{M:6d} {t:8.3f} {r.n_passes:7d} {t / M:9.4f} {int(r.feasible.sum()):5d}/{M:<3d} "
               f"{v:9.4f}")
     return 0
+
+
+def loop_table(dev: str, skip_reference: bool) -> None:
+    """Both methods on the dual solve's inputs of iteration 3 of a real planar3 D-MDGPS run."""
+    prob, eps, chi, xi, eta_init, kw = loop_problem(3, dev)
+    el = lambda t: [float(v) for v in t]  # noqa: E731
+    E, Cc, X = el(eps), el(chi), el(xi)
+    print(f"\n# inputs of a real D-MDGPS iteration (planar3, seed 0, iteration 3; eps={[round(v, 1) for v in E]}"
+          f" chi={Cc[0]:.0f} xi={X[0]:.0f}, warm start eta={[round(v, 1) for v in el(eta_init)]})")
+    print(f"{'method':26s} {'wall s':>8s} {'sweeps':>7s} {'passes':>7s}  KLp/eps  KLg/chi  KLb/xi  "
+          f"(omega, nu) per condition")
+    rows = []
+    for backend in ("warp", "torch"):
+        f = lambda: dualist_update(*prob, eps=eps, chi=chi, xi=xi, eta_init=eta_init,  # noqa: E731
+                                   backend=backend, **kw)
+        f()
+        t, r = _timed(f, 3)
+        rows.append((f"batched, {backend} sweep", t, r.n_passes, r.n_candidates, el(r.kl_prior),
+                     el(r.kl_good), el(r.kl_bad), el(r.omega), el(r.nu)))
+    if not skip_reference:
+        for backend in ("torch", "warp"):
+            t, rr = _timed(lambda: reference_update(prob, eps, chi, xi, backend=backend), 1)
+            rows.append((f"reference, {backend} sweep", t, sum(rr["passes"]), sum(rr["passes"]),
+                         rr["kl_prior"], rr["kl_good"], rr["kl_bad"], rr["omega"], rr["nu"]))
+    for nm, t, n, nc, kp, kg, kb, om, nu in rows:
+        ratios = " ".join(f"({kp[i] / E[i]:.2f},{kg[i] / Cc[i]:.0f},{kb[i] / X[i]:.2f};"
+                          f"{om[i]:.3g},{nu[i]:.3g})" for i in range(len(E)))
+        print(f"{nm:26s} {t:8.3f} {n:7d} {nc:7d}  {ratios}")
+    if not skip_reference:
+        print(f"# speed ratio, original scheme (reference on the torch sweep) / batched on the warp "
+              f"sweep: {rows[2][1] / rows[0][1]:.0f}x; same sweep code (both warp): "
+              f"{rows[3][1] / rows[0][1]:.0f}x")
+    print("# chi is out of reach within omega <= 0.1 (KL to the good fit ~1e4-1e5): the batched "
+          "solver stops at the box-constrained dual's KKT point ('capped'); the reference runs "
+          "its 500 passes per condition")
 
 
 if __name__ == "__main__":

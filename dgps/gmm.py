@@ -86,14 +86,16 @@ def _component_log_prob(z: torch.Tensor, log_w: torch.Tensor, means: torch.Tenso
     K = means.shape[1]
     inv_l = torch.linalg.solve_triangular(
         chol, torch.eye(D, dtype=z.dtype, device=z.device).expand_as(chol), upper=False)
-    a_mu = torch.einsum("bkde,bke->bkd", inv_l, means)  # L^-1 mu
+    a_mu = (inv_l @ means.unsqueeze(-1)).squeeze(-1)  # L^-1 mu  [B, K, D]
     half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)  # [B, K]
     const = log_w - half_logdet - 0.5 * D * math.log(2 * math.pi)
+    # all K whitenings in one matrix product: column block k of Wt is (L_k^-1)'
+    Wt = inv_l.mT.permute(0, 2, 1, 3).reshape(B, D, K * D)
     out = []
     step = max(1, _CHUNK_ELEMS // max(1, B * K * D))
     for s in range(0, Q, step):
-        y = torch.einsum("bkde,bqe->bqkd", inv_l, z[:, s:s + step]) - a_mu[:, None]
-        out.append(const[:, None] - 0.5 * (y * y).sum(-1))
+        y = (z[:, s:s + step] @ Wt).view(B, -1, K, D) - a_mu[:, None]
+        out.append(const[:, None] - 0.5 * y.square().sum(-1))
     return torch.cat(out, dim=1)
 
 

@@ -128,6 +128,7 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
     for p in params:
         p.grad = torch.zeros_like(p)
     losses = torch.empty(iterations, dtype=dt, device=dev)
+    step = _adam_stepper(opt)
     chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + policy.dU * (1 + policy.dU)))))
     policy.train()
     with torch.no_grad():
@@ -142,7 +143,7 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
                 else:
                     xb, mb, pb = Xc[it - start], Mc[it - start], Pc[it - start]
                 losses[it] = _eq13_step_grads(linears, xb, mb, pb)
-                opt.step()
+                step()
     policy.eval()
     for p in params:
         p.grad = None
@@ -154,6 +155,45 @@ def make_optimizer(policy: nn.Module, lr: float = 1e-3, weight_decay: float = 0.
     """Adam for the supervised step: the fused implementation (one kernel per step for all
     parameters, CPU and CUDA) instead of several ops per parameter tensor."""
     return torch.optim.Adam(policy.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def _adam_stepper(opt: torch.optim.Optimizer):
+    """A callable doing `opt.step()`. For a fused torch Adam of one parameter group (what
+    `make_optimizer` builds) it calls the fused kernel directly once the state exists, as
+    `Adam.step` does (step counters + 1, then `torch._fused_adam_`), without the ~0.1 ms of Python
+    per call that 5000 steps per iteration pay; bitwise equal to `opt.step()` (tested). Any other
+    optimizer: its own `step`."""
+    g = opt.param_groups[0] if len(opt.param_groups) == 1 else None
+    plain = (not isinstance(opt, torch.optim.Adam) or g is None or not g.get("fused")
+             or g["amsgrad"] or g["maximize"] or g["capturable"] or g["differentiable"]
+             or g.get("decoupled_weight_decay", False) or torch.is_tensor(g["lr"]))
+    if plain:
+        return opt.step
+    params = [p for p in g["params"] if p.requires_grad]
+    cache: dict = {}
+
+    def step():
+        if not cache:
+            opt.step()  # creates the state exactly as torch does
+            st = [opt.state[p] for p in params]
+            if any(s.get("step") is None for s in st):
+                cache["plain"] = True
+                return
+            cache["args"] = ([s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st],
+                             [s["step"] for s in st])
+            return
+        if cache.get("plain"):
+            opt.step()
+            return
+        exp_avg, exp_avg_sq, steps = cache["args"]
+        b1, b2 = g["betas"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(params, [p.grad for p in params], exp_avg, exp_avg_sq, [], steps,
+                           amsgrad=False, lr=g["lr"], beta1=b1, beta2=b2,
+                           weight_decay=g["weight_decay"], eps=g["eps"], maximize=False,
+                           grad_scale=None, found_inf=None)
+
+    return step
 
 
 def _linear_layers(policy: GlobalPolicy) -> list[nn.Linear]:

@@ -235,3 +235,26 @@ def test_hand_written_gradient_equals_autograd():
     got = [p.grad for lin in lins for p in (lin.weight, lin.bias)]
     for a, b in zip(got, grads_ref):
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_direct_fused_adam_steps_equal_optimizer_step():
+    # policy._adam_stepper skips Adam.step's Python layer; the parameters and the Adam state after
+    # many steps must be bitwise those of opt.step()
+    from dgps.policy import _adam_stepper, make_optimizer
+
+    g = torch.Generator().manual_seed(4)
+    nets = [GlobalPolicy(4, 2, hidden=(5,)) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    opts = [make_optimizer(n, lr=1e-2, weight_decay=1e-3) for n in nets]
+    fast = _adam_stepper(opts[1])
+    for it in range(7):
+        grads = [torch.randn(p.shape, generator=g) for p in nets[0].parameters()]
+        for n in nets:
+            for p, gr in zip(n.parameters(), grads):
+                p.grad = gr.clone()
+        opts[0].step()
+        fast()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        assert torch.equal(a, b)
+    sa, sb = opts[0].state_dict()["state"], opts[1].state_dict()["state"]
+    assert all(torch.equal(sa[i][k], sb[i][k]) for i in sa for k in sa[i])
