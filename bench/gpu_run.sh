@@ -1,15 +1,23 @@
 #!/usr/bin/env bash
 # The GPU batch of the suite (run on the lent machine after bench/gpu_setup.sh): CUDA tests, then
-# the physics, lqg and whole-iteration benchmarks. Outputs go to $OUT (or ./gpu_out).
+# the physics, lqg and whole-iteration benchmarks, the iteration scaling table over the number of
+# conditions and a profile of one iteration. Outputs go to $OUT (or ./gpu_out).
+# SKIP="physics lqg" skips parts (names: tests physics lqg iteration scaling profile).
 set -uo pipefail
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
+SKIP=${SKIP:-}
 export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/wc} PYTHONUNBUFFERED=1
+want() { [[ " $SKIP " != *" $1 "* ]]; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-python3 -m pytest -q -p no:cacheprovider -m cuda tests/test_physics_cuda.py tests/test_lqg_dual.py \
-  tests/test_policy.py tests/test_dynamics_fit.py tests/test_robots.py 2>&1 | tail -15 | tee "$OUT/cuda_tests.log"
-timeout "${PHYS_TIMEOUT:-200}" python3 -m bench.physics --device cuda --batch 24,1024,4096 2>&1 \
+want tests && python3 -m pytest -q -p no:cacheprovider -m cuda tests/ 2>&1 | tail -15 | tee "$OUT/cuda_tests.log"
+want physics && timeout "${PHYS_TIMEOUT:-200}" python3 -m bench.physics --device cuda --batch 24,1024,4096 2>&1 \
   | grep -v '^Module' | tee "$OUT/bench_physics_cuda.txt"
-timeout "${LQG_TIMEOUT:-150}" python3 -m bench.lqg --device cuda --sizes 4,64,1024 --max-candidates 16384 \
-  --ref-repeats 1 2>&1 | tee "$OUT/bench_lqg_cuda.txt"
-timeout "${ITER_TIMEOUT:-150}" python3 -m bench.iteration --device cuda --iterations 3 2>&1 \
+want lqg && timeout "${LQG_TIMEOUT:-150}" python3 -m bench.lqg --device cuda --sizes 4,64,1024 --max-candidates 65536 \
+  --ref-repeats 1 --skip-loop 2>&1 | grep -v '^Module' | tee "$OUT/bench_lqg_cuda.txt"
+want iteration && timeout "${ITER_TIMEOUT:-150}" python3 -m bench.iteration --device cuda --iterations 3 2>&1 \
   | grep -v 'infeasible\|^Module' | tee "$OUT/bench_iteration_cuda.txt"
+want scaling && timeout "${SCALING_TIMEOUT:-240}" python3 -m bench.iteration --device cuda --iterations 3 \
+  --conditions 4,64,1024 2>&1 | grep -v 'infeasible\|^Module' | tee "$OUT/bench_scaling_cuda.txt"
+want profile && timeout "${PROFILE_TIMEOUT:-120}" python3 -m bench.gpu_profile --conditions 4 2>&1 \
+  | grep -v 'infeasible\|^Module' | tee "$OUT/gpu_profile.txt"
+exit 0
