@@ -9,7 +9,7 @@ SKIP=${SKIP:-}
 export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/wc} PYTHONUNBUFFERED=1
 want() { [[ " $SKIP " != *" $1 "* ]]; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-want tests && python3 -m pytest -q -p no:cacheprovider -m cuda tests/ 2>&1 | tail -15 | tee "$OUT/cuda_tests.log"
+want tests && timeout "${TESTS_TIMEOUT:-330}" python3 -m pytest -q -p no:cacheprovider -m cuda tests/ 2>&1 | tail -15 | tee "$OUT/cuda_tests.log"
 want physics && timeout "${PHYS_TIMEOUT:-200}" python3 -m bench.physics --device cuda --batch 24,1024,4096 2>&1 \
   | grep -v '^Module' | tee "$OUT/bench_physics_cuda.txt"
 want lqg && timeout "${LQG_TIMEOUT:-150}" python3 -m bench.lqg --device cuda --sizes 4,64,1024 --max-candidates 65536 \

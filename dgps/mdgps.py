@@ -161,8 +161,9 @@ class AlgoState:
 
 
 def laplace_cost(policy: LinearGaussianPolicy, dynamics, cost) -> torch.Tensor:
+    """Expected cost [M], on the CPU (the step-size bookkeeping lives there on every device)."""
     mu, sigma = forward_pass(policy, dynamics)
-    return expected_cost(mu, sigma, cost)[0]
+    return expected_cost(mu, sigma, cost)[0].cpu()
 
 
 def initial_state(comp: Components) -> AlgoState:
@@ -275,7 +276,7 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"fallback_c{i}"] = res.fallback[i] if res.fallback else "none"
         m[f"status_c{i}"] = res.status[i] if res.status else "none"
         m[f"update_ok_c{i}"] = int(bool(ok[i]))
-    new = AlgoState(k + 1, new_local, step_mult, torch.where(ok, res.eta, st.eta),
+    new = AlgoState(k + 1, new_local, step_mult, torch.where(ok.cpu(), res.eta.cpu(), st.eta.cpu()),
                     prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost})
     extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
     return new, {"metrics": m, **extras}

@@ -348,7 +348,7 @@ class ReachingTask:
                     raise ValueError(f"condition: expected an index in [0, {len(self.conditions)}), got {ci}")
                 target, obstacle = self.conditions[ci].target_pose, self.conditions[ci].obstacle_position
             else:  # one index per element of the first batch dimension
-                idx = torch.as_tensor(condition, dtype=torch.long).reshape(-1)
+                idx = torch.as_tensor(condition, dtype=torch.long).reshape(-1).cpu()  # conditions live on the CPU
                 if len(batch) == 0 or idx.shape[0] != batch[0]:
                     raise ValueError(f"condition: expected an int or {batch[:1]} indices, got {list(idx.shape)}")
                 if bool(((idx < 0) | (idx >= len(self.conditions))).any()):

@@ -63,3 +63,18 @@ def test_local_cost_falls_without_obstacle(tmp_path):
     costs = [r["mean_sample_cost"] for r in rows]
     assert all(r["safe_cost_total"] == 0.0 for r in rows)  # the obstacle is out of reach
     assert costs[-1] < 0.8 * costs[0], costs
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("dynamics", ["fitted", "analytic"])
+def test_whole_loop_runs_on_cuda(tmp_path, dynamics):
+    # device=cuda end to end, three iterations so that the step-size rule and the warm start
+    # (state kept on the CPU between iterations) run too; metrics stay finite
+    cfg = small_config("device=cuda", "algo=dmdgps", f"dynamics={dynamics}", "iterations=3",
+                       "record=false", "figures=false")
+    run(cfg, tmp_path)
+    with open(tmp_path / "metrics.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 3
+    assert all(float(r["final_dist_c0"]) >= 0 for r in rows)
