@@ -47,6 +47,8 @@ SEEDS  ?= 0,1,2,3,4
 SWEEP_ARGS = --multirun hydra/launcher=joblib hydra.launcher.n_jobs=$(N_JOBS) seed=$(SEEDS) \
 	record=false figures=false progress=false
 sweeps: sweep-planar3 sweep-arm7 sweep-dynamics
+# one solver thread per job: N_JOBS processes already share the cores (results do not depend on it)
+sweep-planar3 sweep-arm7 sweep-dynamics: export DGPS_LQG_THREADS = 1
 
 sweep-planar3: $(STAMP)
 	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=mdgps,bmdgps,dmdgps \
