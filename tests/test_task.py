@@ -279,3 +279,25 @@ def test_config_from_plain_dict_and_errors(planar):
         planar.state(q, q[:, :2], 0)
     with pytest.raises(ValueError, match="condition"):
         planar.state(q, q)
+
+
+@pytest.mark.parametrize("which", ["planar", "arm"])
+def test_warp_fk_gives_the_same_states_as_pytorch_kinematics(which, planar, arm):
+    # the loop swaps pytorch-kinematics for the simulator's Warp FK (ReachingTask.with_fk); the
+    # state features, and so everything downstream, must agree
+    from physics import ArmDynamics
+
+    task = planar if which == "planar" else arm
+    sim = ArmDynamics(task.robot, 0.03, 2)
+    fast = task.with_fk(sim.ee_pose, sim.device)
+    g = torch.Generator().manual_seed(0)
+    n = task.robot.n_joints
+    q = (torch.rand(7, n, generator=g, dtype=torch.float64) - 0.5) * 3.0
+    qd = torch.randn(7, n, generator=g, dtype=torch.float64)
+    cond = torch.arange(7) % len(task.conditions)
+    assert fast.fk is not None and task.fk is None
+    x_ref, x_fast = task.state(q, qd, cond), fast.state(q, qd, cond)
+    assert torch.allclose(x_ref, x_fast, rtol=0, atol=1e-10)
+    # float32 or autograd inputs fall back to pytorch-kinematics
+    q32 = q.float()
+    assert torch.allclose(fast.ee_pose(q32), task.ee_pose(q32))
