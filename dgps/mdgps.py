@@ -105,8 +105,10 @@ def _initial_joint_state(comp: Components, ids: torch.Tensor, n_per: int) -> tup
 
 
 def _state_fn(comp: Components, ids: torch.Tensor, n_per: int):
-    cond = ids.repeat_interleave(n_per).to(comp.device)
-    return lambda q, qd: comp.task.state(q, qd, cond)
+    cond = ids.repeat_interleave(n_per)
+    # the conditions' frames once per rollout, not once per step
+    tgt, obs = comp.task.condition_frames(cond, torch.float64, comp.device)
+    return lambda q, qd: comp.task.state(q, qd, target=tgt, obstacle=obs)
 
 
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:

@@ -416,6 +416,14 @@ class ReachingTask:
         if q.shape != qd.shape:
             raise ValueError(f"qd: expected the shape of q {list(q.shape)}, got {list(qd.shape)}")
 
+    def condition_frames(self, condition, dtype=torch.float64, device=None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Target poses [B, 4, 4] and obstacle positions [B, 3] of B condition indices, to pass
+        to `state(..., target=, obstacle=)` when the same conditions are evaluated many times
+        (a rollout)."""
+        idx = torch.as_tensor(condition, dtype=torch.long).reshape(-1)
+        return self._targets(idx.shape, idx, None, None, dtype, device)
+
     def state(self, q: torch.Tensor, qd: torch.Tensor, condition=None, *, target=None,
               obstacle=None) -> torch.Tensor:
         """x [..., dX] from q, qd [..., n]. `condition`: an index into `conditions`, a `Condition`,
