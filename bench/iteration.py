@@ -30,26 +30,8 @@ def main(argv=None) -> int:
     if args.conditions:
         return scaling(args)
 
-    from hydra import compose, initialize_config_dir
-
-    from dgps.config import to_typed
-    from dgps.mdgps import PhaseTimer, build, initial_state, iteration
-    from dgps.policy import make_optimizer
-    from dgps.train import CONF_DIR
-
-    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-        cfg = to_typed(compose(config_name="config", overrides=[
-            f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}", f"device={args.device}",
-            f"horizon={args.horizon}", "progress=false", "record=false", *args.overrides]))
-    comp = build(cfg)
-    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
-    gen = torch.Generator().manual_seed(0)
-    st = initial_state(comp)
-    per_iter = []
-    for _ in range(args.iterations):
-        timer = PhaseTimer()
-        st, _out = iteration(comp, st, opt, gen, timer)
-        per_iter.append(dict(timer.seconds))
+    cfg = _config(args)
+    comp, per_iter = _phase_seconds(cfg, args.iterations, args.device)
     phases = list(per_iter[-1].keys())
     dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
     print(f"# bench.iteration: task={args.task} algo={args.algo} dynamics={args.dynamics} T={cfg.horizon} "
@@ -63,6 +45,39 @@ def main(argv=None) -> int:
         print(f"{p:<16}{per_iter[0].get(p, 0.0):>16.3f}{med:>18.3f}{med / total_med:>8.1%}")
     print(f"{'total':<16}{sum(per_iter[0].values()):>16.3f}{total_med:>18.3f}{1:>8.0%}")
     return 0
+
+
+def _config(args):
+    """The typed run config of the benchmark's arguments."""
+    from hydra import compose, initialize_config_dir
+
+    from dgps.config import to_typed
+    from dgps.train import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        return to_typed(compose(config_name="config", overrides=[
+            f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}",
+            f"device={args.device}", f"horizon={args.horizon}", "progress=false", "record=false",
+            *args.overrides]))
+
+
+def _phase_seconds(cfg, iterations: int, device: str):
+    """(components, [seconds per phase of each iteration]) of `iterations` loop iterations."""
+    from dgps.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.policy import make_optimizer
+
+    comp = build(cfg)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    gen = torch.Generator().manual_seed(0)
+    st = initial_state(comp)
+    per_iter = []
+    for _ in range(iterations):
+        timer = PhaseTimer()
+        st, _out = iteration(comp, st, opt, gen, timer)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        per_iter.append(dict(timer.seconds))
+    return comp, per_iter
 
 
 def _replicated(cfg, n: int):
@@ -86,31 +101,10 @@ def _replicated(cfg, n: int):
 def scaling(args) -> int:
     """Seconds per iteration (median of the later ones) and per phase against the number of
     training conditions."""
-    from hydra import compose, initialize_config_dir
-
-    from dgps.config import to_typed
-    from dgps.mdgps import PhaseTimer, build, initial_state, iteration
-    from dgps.policy import make_optimizer
-    from dgps.train import CONF_DIR
-
     rows = []
     for n in [int(v) for v in args.conditions.split(",") if v]:
-        with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-            cfg = to_typed(compose(config_name="config", overrides=[
-                f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}",
-                f"device={args.device}", f"horizon={args.horizon}", "progress=false", "record=false",
-                *args.overrides]))
-        comp = build(_replicated(cfg, n))
-        opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
-        gen = torch.Generator().manual_seed(0)
-        st = initial_state(comp)
-        per_iter = []
-        for _ in range(args.iterations):
-            timer = PhaseTimer()
-            st, _out = iteration(comp, st, opt, gen, timer)
-            if args.device.startswith("cuda"):
-                torch.cuda.synchronize()
-            per_iter.append(dict(timer.seconds))
+        cfg = _config(args)
+        _comp, per_iter = _phase_seconds(_replicated(cfg, n), args.iterations, args.device)
         later = per_iter[1:] or per_iter
         med = {p: statistics.median(d.get(p, 0.0) for d in later) for p in per_iter[-1]}
         rows.append((n, sum(med.values()), med))
