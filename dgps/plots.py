@@ -8,7 +8,8 @@ runs by (task, variant, dynamics), aggregates over seeds and writes
   fig4_final_distance_<task>.png  final distance, train and test (fig7_... for arm7);
   fitted_vs_analytic_<task>.png   safe cost, final distance, seconds per iteration;
   (a suffix _<dynamics> when the dynamics is not "fitted");
-- summary.json (per-group statistics, paired D-MDGPS vs MDGPS comparison) and summary.md.
+- summary.json (per-group statistics, paired D-MDGPS vs MDGPS comparison, and analytic vs fitted
+  dynamics of a variant run with both) and summary.md.
 
 Conventions (also in summary.json["conventions"]):
 - incomplete runs: a group is cut to the common prefix of its runs' iterations (the shortest run),
@@ -282,7 +283,8 @@ def bootstrap_mean_ci(d: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = BOOT
 
 
 def paired(a: Group, b: Group) -> dict | None:
-    """a - b over shared seeds (a = D-MDGPS, b = MDGPS); None when no seed is shared."""
+    """a - b over shared seeds (D-MDGPS - MDGPS, or analytic - fitted dynamics of one variant);
+    None when no seed is shared."""
     from scipy import stats
 
     ra, rb = {r.seed: r for r in a.runs}, {r.seed: r for r in b.runs}
@@ -493,6 +495,12 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
         if variant == "D-MDGPS" and (task, "MDGPS", dyn) in idx:
             p = paired(g, idx[(task, "MDGPS", dyn)])
             if p is not None:
+                summary["paired"].append(p)
+    for (task, variant, dyn), g in idx.items():  # the same variant on both dynamics models
+        if dyn == "analytic" and (task, variant, "fitted") in idx:
+            p = paired(g, idx[(task, variant, "fitted")])
+            if p is not None:
+                p.update(dynamics="analytic - fitted", a=f"{variant} analytic", b=f"{variant} fitted")
                 summary["paired"].append(p)
     written, skipped = make_figures(groups, out) if figures else ([], ["figures disabled"])
     summary["figures"], summary["figures_skipped"] = written, skipped

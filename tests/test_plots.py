@@ -136,7 +136,7 @@ def test_single_seed_has_no_interval(summary):
 
 
 def test_paired_dmdgps_vs_mdgps(summary):
-    (p,) = summary["paired"]
+    (p,) = [q for q in summary["paired"] if q["b"] == "MDGPS"]
     assert (p["task"], p["dynamics"], p["a"], p["b"]) == ("planar3", "fitted", "D-MDGPS", "MDGPS")
     assert p["seeds"] == [0, 1, 2]
     c = p["cum_safe_cost"]
@@ -153,6 +153,14 @@ def test_paired_dmdgps_vs_mdgps(summary):
     assert f["differences"] == pytest.approx([0.01, -0.02, 0.04])
     assert f["t_pvalue"] == pytest.approx(2 * stats.t.sf(0.01 / (0.03 / math.sqrt(3)), 2), rel=1e-6)
     assert f["bootstrap_ci95"] == pytest.approx([-0.02, 0.04])  # same argument
+
+
+def test_paired_analytic_vs_fitted_dynamics(summary):
+    (p,) = [q for q in summary["paired"] if q["dynamics"] == "analytic - fitted"]
+    assert (p["a"], p["b"], p["seeds"]) == ("D-MDGPS analytic", "D-MDGPS fitted", [0, 1])
+    # cumulative safe cost: analytic 5 x 0.3 (seed + 1), fitted 5 x 0.5 (seed + 1)
+    assert p["cum_safe_cost"]["differences"] == pytest.approx([-1.0, -2.0])
+    assert p["cum_safe_cost"]["mean_difference"] == pytest.approx(-1.5)
 
 
 def test_figures_written(summary, sweep):
