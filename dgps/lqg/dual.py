@@ -99,8 +99,8 @@ class _Problem:
     def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi, backend: str = "torch"):
         self.dyn, self.cost, self.prior, self.good, self.bad = dyn, cost, prior, good, bad
         self.eps, self.chi, self.xi = eps, chi, xi
-        refs = [prior] + [q for q in (good, bad) if q is not None]
-        self.stacked = stack_terms(cost, [policy_log_density_quadratic(q) for q in refs], dyn.dX)
+        refs = self._refs()
+        self.stacked = self._stack(refs)
         self.counter = [0]  # sweeps, shared with the subsets made by `select`
         self.candidates = [0]  # candidate evaluations (LQG passes), shared likewise
         self.backend = backend
@@ -123,14 +123,17 @@ class _Problem:
         out.backend, out._fused = self.backend, self._fused
         out._root_idx = self._root_idx[idx]
         out._ref_cols = self._ref_cols
-        if self._fused is None:
-            refs = [out.prior] + [q for q in (out.good, out.bad) if q is not None]
-            out.stacked = stack_terms(out.cost, [policy_log_density_quadratic(q) for q in refs],
-                                      out.dyn.dX)
-        else:
-            out.stacked = None
+        # the fused kernel reads the root's terms; only the torch sweep needs the subset's
+        out.stacked = out._stack(out._refs()) if self._fused is None else None
         out.counter, out.candidates = self.counter, self.candidates
         return out
+
+    def _refs(self) -> list:
+        """Reference policies in term order: prior, then good and bad where given."""
+        return [self.prior] + [q for q in (self.good, self.bad) if q is not None]
+
+    def _stack(self, refs) -> torch.Tensor:
+        return stack_terms(self.cost, [policy_log_density_quadratic(q) for q in refs], self.dyn.dX)
 
     def evaluate(self, eta, omega, nu, want_policy: bool = True, max_candidates: int = 0,
                  rows: torch.Tensor | None = None):
