@@ -120,31 +120,43 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
     opt = optimizer or make_optimizer(policy, lr=lr, weight_decay=weight_decay)
     full = batch_size is None or batch_size >= S
     B = S if full else int(batch_size)
+    idx_all = None
     if not full:
         gdev = generator.device if generator is not None else torch.device("cpu")
         idx_all = torch.randint(S, (iterations, B), generator=generator, device=gdev).to(dev)
     linears = _linear_layers(policy)
+    chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + 1 + policy.dU * (1 + policy.dU)))))
+    policy.train()
+    if _packed_adam_applies(opt, linears):
+        losses = _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+    else:
+        losses = _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+    policy.eval()
+    return losses
+
+
+def _minibatches(xs, mus, P, idx_all, start, stop):
+    """Minibatches start..stop-1 as lists of [B, .] views (one gather per chunk, not 3 per step)."""
+    if idx_all is None:  # full batch
+        n = stop - start
+        return [xs] * n, [mus] * n, [P] * n
+    i = idx_all[start:stop]
+    return xs[i].unbind(0), mus[i].unbind(0), P[i].unbind(0)
+
+
+def _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch.Tensor:
+    """Any optimizer: the hand-written gradient into .grad, then `opt.step()` per minibatch."""
     params = [p for lin in linears for p in (lin.weight, lin.bias)]
     for p in params:
         p.grad = torch.zeros_like(p)
-    losses = torch.empty(iterations, dtype=dt, device=dev)
-    step = _adam_stepper(opt)
-    chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + policy.dU * (1 + policy.dU)))))
-    policy.train()
+    losses = torch.empty(iterations, dtype=xs.dtype, device=xs.device)
     with torch.no_grad():
         for start in range(0, iterations, chunk):
             stop = min(iterations, start + chunk)
-            if not full:  # gather a chunk of minibatches at once (one index op, not 3 per step)
-                i = idx_all[start:stop]
-                Xc, Mc, Pc = xs[i], mus[i], P[i]
-            for it in range(start, stop):
-                if full:
-                    xb, mb, pb = xs, mus, P
-                else:
-                    xb, mb, pb = Xc[it - start], Mc[it - start], Pc[it - start]
-                losses[it] = _eq13_step_grads(linears, xb, mb, pb)
-                step()
-    policy.eval()
+            Xc, Mc, Pc = _minibatches(xs, mus, P, idx_all, start, stop)
+            for j in range(stop - start):
+                losses[start + j] = _eq13_step_grads(linears, Xc[j], Mc[j], Pc[j])
+                opt.step()
     for p in params:
         p.grad = None
     return losses
@@ -157,43 +169,112 @@ def make_optimizer(policy: nn.Module, lr: float = 1e-3, weight_decay: float = 0.
     return torch.optim.Adam(policy.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
 
 
-def _adam_stepper(opt: torch.optim.Optimizer):
-    """A callable doing `opt.step()`. For a fused torch Adam of one parameter group (what
-    `make_optimizer` builds) it calls the fused kernel directly once the state exists, as
-    `Adam.step` does (step counters + 1, then `torch._fused_adam_`), without the ~0.1 ms of Python
-    per call that 5000 steps per iteration pay; bitwise equal to `opt.step()` (tested). Any other
-    optimizer: its own `step`."""
-    g = opt.param_groups[0] if len(opt.param_groups) == 1 else None
-    plain = (not isinstance(opt, torch.optim.Adam) or g is None or not g.get("fused")
-             or g["amsgrad"] or g["maximize"] or g["capturable"] or g["differentiable"]
-             or g.get("decoupled_weight_decay", False) or torch.is_tensor(g["lr"]))
-    if plain:
-        return opt.step
-    params = [p for p in g["params"] if p.requires_grad]
-    cache: dict = {}
+def _packed_adam_applies(opt: torch.optim.Optimizer, linears: list[nn.Linear]) -> bool:
+    """Whether `_train_packed` reproduces `opt.step()`: a fused torch Adam (what `make_optimizer`
+    builds) of one parameter group holding exactly the layers' parameters, plain Adam options."""
+    if not isinstance(opt, torch.optim.Adam) or len(opt.param_groups) != 1:
+        return False
+    g = opt.param_groups[0]
+    params = [p for lin in linears for p in (lin.weight, lin.bias)]
+    return (bool(g.get("fused")) and not g["amsgrad"] and not g["maximize"] and not g["capturable"]
+            and not g["differentiable"] and not g.get("decoupled_weight_decay", False)
+            and not torch.is_tensor(g["lr"]) and len(g["params"]) == len(params)
+            and {id(p) for p in g["params"]} == {id(p) for p in params}
+            and all(p.requires_grad for p in params))
 
-    def step():
-        if not cache:
-            opt.step()  # creates the state exactly as torch does
-            st = [opt.state[p] for p in params]
-            if any(s.get("step") is None for s in st):
-                cache["plain"] = True
-                return
-            cache["args"] = ([s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st],
-                             [s["step"] for s in st])
-            return
-        if cache.get("plain"):
-            opt.step()
-            return
-        exp_avg, exp_avg_sq, steps = cache["args"]
-        b1, b2 = g["betas"]
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_(params, [p.grad for p in params], exp_avg, exp_avg_sq, [], steps,
-                           amsgrad=False, lr=g["lr"], beta1=b1, beta2=b2,
-                           weight_decay=g["weight_decay"], eps=g["eps"], maximize=False,
-                           grad_scale=None, found_inf=None)
 
-    return step
+@torch.no_grad()
+def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch.Tensor:
+    """The supervised loop with the parameters and Adam's moments packed into one flat vector.
+
+    Layer l is the contiguous [out, in + 1] block [W | b] of the vector and every activation
+    buffer carries a trailing ones column, so the bias rides in the matrix products (forward and
+    gradient) and one fused-Adam call per step updates every parameter. All buffers are
+    preallocated and written with `out=`: a step is 5 + 4 (L - 1) ops for L layers, against
+    about 35 ops and Adam.step's Python layer before (bench/NOTES.md, change 9). At the end the
+    parameters and the optimizer state are written back as `opt.step()` would have left them
+    (same elementwise Adam; tests/test_policy.py compares with the plain loop).
+    """
+    dt, dev = xs.dtype, xs.device
+    if iterations == 0:
+        return torch.empty(0, dtype=dt, device=dev)
+    g = opt.param_groups[0]
+    shapes = [(lin.out_features, lin.in_features) for lin in linears]
+    sizes = [o * (i + 1) for o, i in shapes]
+
+    def blocks(flat):
+        return [v.view(o, i + 1) for v, (o, i) in zip(flat.split(sizes), shapes)]
+
+    def pack(w_of, b_of):
+        flat = torch.empty(sum(sizes), dtype=dt, device=dev)
+        for v, lin in zip(blocks(flat), linears):
+            v[:, :-1].copy_(w_of(lin))
+            v[:, -1].copy_(b_of(lin))
+        return flat
+
+    fresh = any(not opt.state.get(p) for lin in linears for p in (lin.weight, lin.bias))
+    theta = pack(lambda l: l.weight, lambda l: l.bias)
+    if fresh:  # as Adam's first step would create it
+        exp_avg, exp_avg_sq = torch.zeros_like(theta), torch.zeros_like(theta)
+        step = torch.zeros((), dtype=torch.float32, device=dev)
+    else:
+        exp_avg = pack(lambda l: opt.state[l.weight]["exp_avg"], lambda l: opt.state[l.bias]["exp_avg"])
+        exp_avg_sq = pack(lambda l: opt.state[l.weight]["exp_avg_sq"],
+                          lambda l: opt.state[l.bias]["exp_avg_sq"])
+        step = opt.state[linears[0].weight]["step"].detach().clone()
+    # Adam's step counter for every step of the loop, precomputed (no increment op per step)
+    step_at = (step + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)).unbind(0)
+    grad = torch.zeros_like(theta)
+    W, dW = blocks(theta), blocks(grad)
+    W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
+    W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
+    B = xs.shape[0] if idx_all is None else idx_all.shape[1]
+    L = len(linears)
+    ones = torch.ones(xs.shape[0], 1, dtype=dt, device=dev)
+    xs1 = torch.cat([xs, ones], 1)            # inputs with the ones column
+    acts = [None] + [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
+    hidden = [None] + [a[:, :-1] for a in acts[1:]]
+    pre = [torch.empty(B, o, dtype=dt, device=dev) for o, _ in shapes[:-1]]
+    back = [None] + [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
+    back_t = [None] + [b.t() for b in back[1:]]
+    d, Pd = torch.empty(B, shapes[-1][0], dtype=dt, device=dev), torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
+    d_col, Pd_col, d_flat, Pd_flat, Pd_t = d.unsqueeze(-1), Pd.unsqueeze(-1), d.view(-1), Pd.view(-1), Pd.t()
+    # the output gradient is (2 / B) P d: scale P once, subtract mu inside the last product
+    P2, neg_mus = P * (2.0 / B), -mus
+    losses = torch.empty(iterations, dtype=dt, device=dev)
+    loss_at = losses.unbind(0)
+    b1, b2 = g["betas"]
+    hyper = dict(amsgrad=False, lr=g["lr"], beta1=b1, beta2=b2, weight_decay=g["weight_decay"],
+                 eps=g["eps"], maximize=False, grad_scale=None, found_inf=None)
+    threshold_backward = torch.ops.aten.threshold_backward.grad_input
+    for start in range(0, iterations, chunk):
+        stop = min(iterations, start + chunk)
+        Xc, Mc, Pc = _minibatches(xs1, neg_mus, P2, idx_all, start, stop)
+        for j in range(stop - start):
+            acts[0] = Xc[j]
+            for l in range(L - 1):
+                torch.mm(acts[l], W_t[l], out=pre[l])
+                torch.clamp_min(pre[l], 0, out=hidden[l + 1])
+            torch.addmm(Mc[j], acts[L - 1], W_t[L - 1], out=d)   # d = mu_theta(x) - mu
+            torch.bmm(Pc[j], d_col, out=Pd_col)                   # d loss / d output
+            torch.dot(Pd_flat, d_flat, out=loss_at[start + j])    # (2 / B) sum_s d' P d
+            gout, gout_t = Pd, Pd_t
+            for l in range(L - 1, -1, -1):
+                torch.mm(gout_t, acts[l], out=dW[l])
+                if l:
+                    torch.mm(gout, W_no_bias[l], out=back[l])
+                    threshold_backward(back[l], hidden[l], 0, grad_input=back[l])
+                    gout, gout_t = back[l], back_t[l]
+            torch._fused_adam_([theta], [grad], [exp_avg], [exp_avg_sq], [], [step_at[start + j]],
+                               **hyper)
+    losses.mul_(0.5)
+    step = step_at[-1]
+    for v, m1, m2, lin in zip(W, blocks(exp_avg), blocks(exp_avg_sq), linears):
+        for p, sl in ((lin.weight, (slice(None), slice(None, -1))), (lin.bias, (slice(None), -1))):
+            p.copy_(v[sl])
+            opt.state[p] = {"step": step.clone(), "exp_avg": m1[sl].contiguous(),
+                            "exp_avg_sq": m2[sl].contiguous()}
+    return losses
 
 
 def _linear_layers(policy: GlobalPolicy) -> list[nn.Linear]:

@@ -237,24 +237,48 @@ def test_hand_written_gradient_equals_autograd():
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
-def test_direct_fused_adam_steps_equal_optimizer_step():
-    # policy._adam_stepper skips Adam.step's Python layer; the parameters and the Adam state after
-    # many steps must be bitwise those of opt.step()
-    from dgps.policy import _adam_stepper, make_optimizer
+@pytest.mark.parametrize("hidden, batch_size", [((5,), 6), ((7, 6), None), ((), 4)])
+def test_packed_adam_loop_equals_plain_optimizer_steps(hidden, batch_size):
+    # policy._train_packed (parameters and Adam moments in one flat vector, bias folded into the
+    # products) against the plain loop (hand-written gradient, then Adam.step()) on the same
+    # minibatches: losses, parameters and Adam state agree, over two calls (fresh, then warm state)
+    from dgps.policy import _packed_adam_applies, _linear_layers, make_optimizer
 
     g = torch.Generator().manual_seed(4)
-    nets = [GlobalPolicy(4, 2, hidden=(5,)) for _ in range(2)]
+    x = torch.randn(30, 4, generator=g, dtype=DT)
+    mu = torch.randn(30, 2, generator=g, dtype=DT)
+    P = _spd(g, 30, d=2)
+    nets = [GlobalPolicy(4, 2, hidden=hidden, dtype=DT) for _ in range(2)]
     nets[1].load_state_dict(nets[0].state_dict())
-    opts = [make_optimizer(n, lr=1e-2, weight_decay=1e-3) for n in nets]
-    fast = _adam_stepper(opts[1])
-    for it in range(7):
-        grads = [torch.randn(p.shape, generator=g) for p in nets[0].parameters()]
-        for n in nets:
-            for p, gr in zip(n.parameters(), grads):
-                p.grad = gr.clone()
-        opts[0].step()
-        fast()
-    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
-        assert torch.equal(a, b)
-    sa, sb = opts[0].state_dict()["state"], opts[1].state_dict()["state"]
-    assert all(torch.equal(sa[i][k], sb[i][k]) for i in sa for k in sa[i])
+    opts = [make_optimizer(nets[0], lr=1e-2, weight_decay=1e-3),
+            torch.optim.Adam(nets[1].parameters(), lr=1e-2, weight_decay=1e-3)]  # not fused: plain
+    assert _packed_adam_applies(opts[0], _linear_layers(nets[0]))
+    assert not _packed_adam_applies(opts[1], _linear_layers(nets[1]))
+    for call in range(2):
+        losses = [supervised_step(n, x, mu, P, iterations=9, batch_size=batch_size, optimizer=o,
+                                  generator=torch.Generator().manual_seed(call)) for n, o in zip(nets, opts)]
+        assert torch.allclose(losses[0], losses[1], rtol=1e-12, atol=0)
+        for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+            assert torch.allclose(a, b, rtol=1e-12, atol=1e-15)
+        for pa, pb in zip(nets[0].parameters(), nets[1].parameters()):
+            sa, sb = opts[0].state[pa], opts[1].state[pb]
+            assert float(sa["step"]) == float(sb["step"]) == 9 * (call + 1)
+            for k in ("exp_avg", "exp_avg_sq"):
+                assert sa[k].shape == pa.shape and sa[k].is_contiguous()
+                assert torch.allclose(sa[k], sb[k], rtol=1e-12, atol=1e-18)
+    # the written-back state is the optimizer's own: a plain step afterwards works
+    for p in nets[0].parameters():
+        p.grad = torch.ones_like(p)
+    opts[0].step()
+    assert float(opts[0].state[next(nets[0].parameters())]["step"]) == 19
+
+
+def test_zero_supervised_iterations_leave_policy_and_optimizer_alone():
+    from dgps.policy import make_optimizer
+
+    x, mu, P, *_ = _teacher(5, S=10)
+    pol = GlobalPolicy(4, 2, hidden=(3,), dtype=DT)
+    before = [p.clone() for p in pol.parameters()]
+    opt = make_optimizer(pol)
+    assert supervised_step(pol, x, mu, P, iterations=0, optimizer=opt).shape == (0,)
+    assert all(torch.equal(a, b) for a, b in zip(before, pol.parameters())) and not opt.state
