@@ -16,7 +16,13 @@ import torch
 
 __all__ = ["GMM", "fit_gmm", "kmeanspp_init", "moment_match", "safe_cholesky"]
 
-_CHUNK_ELEMS = 1 << 22  # bound the [B, chunk, K, D] whitening temporaries (~32 MB in float64)
+
+def _chunk_rows(z: torch.Tensor, per_row: int) -> int:
+    """Rows per chunk of the E- and M-step's [B, chunk, K, D] temporaries: ~2 MB in float64 on
+    the CPU (cache-sized chunks ran 2-5x faster than one large product on the 2-core machine,
+    bench/NOTES.md change 10), ~32 MB on a GPU (fewer launches)."""
+    elems = (1 << 18) if z.device.type == "cpu" else (1 << 22)
+    return max(1, elems // max(1, per_row))
 
 
 def safe_cholesky(a: torch.Tensor, tries: int = 6) -> torch.Tensor:
@@ -92,7 +98,7 @@ def _component_log_prob(z: torch.Tensor, log_w: torch.Tensor, means: torch.Tenso
     # all K whitenings in one matrix product: column block k of Wt is (L_k^-1)'
     Wt = inv_l.mT.permute(0, 2, 1, 3).reshape(B, D, K * D)
     out = []
-    step = max(1, _CHUNK_ELEMS // max(1, B * K * D))
+    step = _chunk_rows(z, B * K * D)
     for s in range(0, Q, step):
         y = (z[:, s:s + step] @ Wt).view(B, -1, K, D) - a_mu[:, None]
         out.append(const[:, None] - 0.5 * y.square().sum(-1))
@@ -105,7 +111,10 @@ def _m_step(z: torch.Tensor, wr: torch.Tensor, psi: torch.Tensor) -> tuple[torch
     wtot = nk.sum(-1, keepdim=True)
     nk_safe = nk.clamp_min(1e-10 * wtot)  # an empty cluster gets weight 0 and a wide, SPD shape
     means = torch.einsum("bpk,bpd->bkd", wr, z) / nk_safe[..., None]
-    second = torch.einsum("bpk,bpd,bpe->bkde", wr, z, z)
+    B, P, D = z.shape
+    step = _chunk_rows(z, B * wr.shape[-1] * D)
+    second = sum(torch.einsum("bpk,bpd,bpe->bkde", wr[:, s:s + step], z[:, s:s + step], z[:, s:s + step])
+                 for s in range(0, P, step))
     scatter = second - nk[..., None, None] * means[..., :, None] * means[..., None, :]
     eye = torch.eye(z.shape[-1], dtype=z.dtype, device=z.device)
     covs = (scatter + psi[:, None, None, None] * eye) / nk_safe[..., None, None]
