@@ -30,7 +30,7 @@ from dgps.lqg import LinearGaussianPolicy, dualist_update, expected_cost, forwar
 from dgps.noise import exploration_noise
 from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
-from dgps.sampling import Rollouts, linear_gaussian_action, rollout
+from dgps.sampling import Rollouts, linear_gaussian_action, simulate
 from dgps.step_size import adapted_dualist_bounds, update_step_mult
 
 log = logging.getLogger(__name__)
@@ -104,11 +104,11 @@ def _initial_joint_state(comp: Components, ids: torch.Tensor, n_per: int) -> tup
     return q0, torch.zeros_like(q0)
 
 
-def _state_fn(comp: Components, ids: torch.Tensor, n_per: int):
+def _features_fn(comp: Components, ids: torch.Tensor, n_per: int):
     cond = ids.repeat_interleave(n_per)
     # the conditions' frames once per rollout, not once per step
     tgt, obs = comp.task.condition_frames(cond, torch.float64, comp.device)
-    return lambda q, qd: comp.task.state(q, qd, target=tgt, obstacle=obs)
+    return lambda q, qd, pose: comp.task.state_from_pose(q, qd, pose, target=tgt, obstacle=obs)
 
 
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
@@ -120,7 +120,7 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
     act = linear_gaussian_action(rep(local.K), rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
     q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
-    ro = rollout(comp.sim.step, _state_fn(comp, comp.train_ids, N), q0, qd0, T, act)
+    ro = simulate(comp.sim, _features_fn(comp, comp.train_ids, N), q0, qd0, T, act)
     x = ro.x.view(M, N, T, -1)
     u = ro.u.view(M, N, T, dU)
     cost = comp.task.cost.evaluate_trajectory(x, u)
@@ -139,7 +139,7 @@ def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     def act(t, x):
         return net(x).to(torch.float64)
 
-    ro = rollout(comp.sim.step, _state_fn(comp, ids, 1), q0, qd0, comp.cfg.horizon, act)
+    ro = simulate(comp.sim, _features_fn(comp, ids, 1), q0, qd0, comp.cfg.horizon, act)
     x_final = comp.task.state(ro.q[:, -1], ro.qd[:, -1], ids.to(comp.device))
     g = x_final[:, comp.task.layout.g_slice]
     npos = 2 if comp.task.planar else 3

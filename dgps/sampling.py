@@ -88,6 +88,57 @@ def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, h
                     fail_step)
 
 
+FeatureFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def simulate(sim, features: FeatureFn, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+             action: ActionFn) -> Rollouts:
+    """`rollout` through the simulator's closed loop (`physics.ArmDynamics.closed_loop`): one
+    Warp launch per step, which also computes the next EE pose, and no host synchronization
+    inside the loop. Finite trajectories equal `rollout`'s with `sim.step` (tests/test_sampling.py);
+    a trajectory that goes non-finite is flagged with its step, and its rows from that step on
+    are zeros.
+
+    features(q, qd, pose) -> x [B, dX] (e.g. `ReachingTask.state_from_pose`); action(t, x) -> u [B, dU].
+    """
+    from dgps.guards import test_hook_step
+
+    if q0.dim() != 2 or tuple(qd0.shape) != tuple(q0.shape):
+        raise ValueError(f"q0, qd0: expected two tensors of shape [B, n], got {list(q0.shape)} and {list(qd0.shape)}")
+    if horizon < 1:
+        raise ValueError(f"horizon: must be >= 1, got {horizon}")
+    xs, us = [], []
+
+    def controller(t, q, qd, pose):
+        test_hook_step(t)  # crash-test hook (dgps.guards); no-op unless DGPS_TEST_KILL_AT is set
+        x = features(q, qd, pose)
+        u = action(t, x)
+        xs.append(x)
+        us.append(u)
+        return u
+
+    out = sim.closed_loop(q0, qd0, horizon, controller)
+    x, u, q, qd = torch.stack(xs, 1), torch.stack(us, 1), out["q"], out["qd"]
+    B, T = x.shape[:2]
+    # the kernel sees the torques and the state; a non-finite feature counts too
+    steps = torch.arange(T, device=x.device)
+    bad_xu = ~(torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1))  # [B, T]
+    first_xu = torch.where(bad_xu, steps, T).amin(1)
+    fail = torch.where(out["fail_step"] >= 0, out["fail_step"], T).minimum(first_xu)
+    finite = fail >= T
+    if not bool(finite.all()):
+        log.warning("rollout: %d trajectories went non-finite (first at step %d); they are excluded",
+                    int((~finite).sum()), int(fail.min()))
+        dead = steps[None] >= fail[:, None]  # [B, T]
+        x = torch.where(dead[..., None], 0.0, x)
+        u = torch.where(dead[..., None], 0.0, u)
+        dead_q = torch.cat([torch.zeros_like(dead[:, :1]), dead], 1)  # row t + 1 follows step t
+        q = torch.where(dead_q[..., None], 0.0, q)
+        qd = torch.where(dead_q[..., None], 0.0, qd)
+    fail_step = torch.where(finite, -1, fail)
+    return Rollouts(x, u, q, qd, finite, fail_step)
+
+
 def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> ActionFn:
     """u_t = K_t x_t + k_t + chol(C_t) n_t. K [B, T, dU, dX], k [B, T, dU], chol [B, T, dU, dU], noise [B, T, dU]."""
     B, T, dU, dX = K.shape if K.dim() == 4 else (None,) * 4

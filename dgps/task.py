@@ -433,6 +433,13 @@ class ReachingTask:
         target, obstacle = self._targets(q.shape[:-1], condition, target, obstacle, q.dtype, q.device)
         return torch.cat([q, qd, self._features(self.ee_pose(q), target, obstacle)], -1)
 
+    def state_from_pose(self, q: torch.Tensor, qd: torch.Tensor, pose: torch.Tensor, *,
+                        target: torch.Tensor, obstacle: torch.Tensor) -> torch.Tensor:
+        """`state` when the EE poses pose [..., 4, 4] of q are already known (the simulator's
+        closed loop computes them with the step); target [..., 4, 4] and obstacle [..., 3] as
+        returned by `condition_frames`. No validation: the per-step path of rollouts."""
+        return torch.cat([q, qd, self._features(pose, target, obstacle)], -1)
+
     def state_jacobian(self, q: torch.Tensor, qd: torch.Tensor, condition=None, *, target=None,
                        obstacle=None) -> torch.Tensor:
         """dx/d[q, qd] [..., dX, 2n] of `state` (same arguments).

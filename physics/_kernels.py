@@ -256,13 +256,12 @@ def build(n: int, scalar) -> SimpleNamespace:
         v = qd[t]
         energy_out[t] = scalar(0.5) * wp.dot(v, M * v) + potential_energy(model, q[t])
 
-    @wp.kernel(module=mod, enable_backward=False)
-    def ee_pose_kernel(model: Model, q: wp.array(dtype=vecn), pose_out: wp.array(dtype=mat44)):
-        t = wp.tid()
+    @wp.func
+    def ee_pose(model: Model, qt: vecn) -> mat44:
+        """End-effector pose [4, 4] in the base frame (forward kinematics)."""
         one = scalar(1.0)
         R = mat33(one, scalar(0.0), scalar(0.0), scalar(0.0), one, scalar(0.0), scalar(0.0), scalar(0.0), one)
         p = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
-        qt = q[t]
         for i in range(wp.static(N)):
             p = p + R * model.pos0[i]
             R = R * model.rot0[i] * axis_rotation(model.axis[i], qt[i])
@@ -274,7 +273,52 @@ def build(n: int, scalar) -> SimpleNamespace:
                 T[r, c] = Re[r, c]
             T[r, 3] = pe[r]
         T[3, 3] = one
-        pose_out[t] = T
+        return T
+
+    @wp.func
+    def all_finite(v: vecn) -> bool:
+        ok = True
+        for i in range(wp.static(N)):
+            ok = ok and wp.isfinite(v[i])
+        return ok
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def ee_pose_kernel(model: Model, q: wp.array(dtype=vecn), pose_out: wp.array(dtype=mat44)):
+        t = wp.tid()
+        pose_out[t] = ee_pose(model, q[t])
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def closed_loop_step_kernel(
+        model: Model,
+        t: int,
+        h: scalar,
+        substeps: int,
+        tau: wp.array2d(dtype=vecn),  # [T, B] time-major; row t written by the controller
+        q_traj: wp.array2d(dtype=vecn),  # [T + 1, B]
+        qd_traj: wp.array2d(dtype=vecn),
+        pose_traj: wp.array2d(dtype=mat44),  # [T + 1, B] EE pose of q_traj
+        fail_step: wp.array(dtype=int),  # [B], -1 while the element is alive
+    ):
+        """Control step t of a closed-loop rollout: integrate, then the EE pose of the new state
+        (the controller's next input). An element whose torque or new state is non-finite records
+        t in fail_step and is held at zero from then on."""
+        b = wp.tid()
+        u = tau[t, b]
+        qi = q_traj[t, b]
+        vi = qd_traj[t, b]
+        ok = fail_step[b] < 0 and all_finite(u)
+        if ok:
+            for _s in range(substeps):
+                qi, vi = substep(model, qi, vi, u, h)
+            ok = all_finite(qi) and all_finite(vi)
+        if not ok:
+            if fail_step[b] < 0:
+                fail_step[b] = t
+            qi = vecn()
+            vi = vecn()
+        q_traj[t + 1, b] = qi
+        qd_traj[t + 1, b] = vi
+        pose_traj[t + 1, b] = ee_pose(model, qi)
 
     return SimpleNamespace(
         n=n,
@@ -290,4 +334,5 @@ def build(n: int, scalar) -> SimpleNamespace:
         rollout_kernel=rollout_kernel,
         terms_kernel=terms_kernel,
         ee_pose_kernel=ee_pose_kernel,
+        closed_loop_step_kernel=closed_loop_step_kernel,
     )

@@ -296,6 +296,57 @@ class ArmDynamics:
         bad = self._flag(q_traj, qd_traj)
         return (q_traj, qd_traj, bad) if return_status else (q_traj, qd_traj)
 
+    def closed_loop(self, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+                    controller: Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+                    ) -> dict[str, torch.Tensor]:
+        """Closed-loop rollout at low per-step cost: controller(t, q_t, qd_t, pose_t) -> tau_t.
+
+        q0, qd0 [B, n]; the controller gets [B, n], [B, n] and the EE poses [B, 4, 4] (read-only
+        views, valid after the call) and returns commanded torques [B, n]. Per step there is one
+        recorded Warp launch (`Launch`, only its step index changes) that integrates and computes
+        the next EE pose, and no host synchronization or validation: an element whose torque or
+        new state is non-finite gets its step in fail_step and is held at zero state afterwards
+        (its later rows are zeros; other elements are unaffected).
+        Returns {"q", "qd": [B, T+1, n], "pose": [B, T+1, 4, 4], "tau": [B, T, n] (commanded,
+        unclipped), "fail_step": [B] long, -1 where the element never failed}.
+        """
+        q0 = self._check("q0", q0, None)
+        B = q0.shape[0]
+        qd0 = self._check("qd0", qd0, B)
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+        T, n, vec, dev = horizon, self.n, self._k.vecn, self._wp_device
+        # time-major buffers: step t's rows are contiguous [B, n] blocks
+        q_tm = q0.new_empty(T + 1, B, n)
+        qd_tm = q0.new_empty(T + 1, B, n)
+        pose_tm = q0.new_empty(T + 1, B, 4, 4)
+        tau_tm = q0.new_zeros(T, B, n)
+        fail = torch.full((B,), -1, dtype=torch.int32, device=self.device)
+        q_tm[0], qd_tm[0] = q0, qd0
+        with self._stream():
+            wp.launch(self._k.ee_pose_kernel, dim=B, inputs=[self._model, self._wp(q0)],
+                      outputs=[wp.from_torch(pose_tm[0], dtype=self._k.mat44)], device=dev)
+            cmd = wp.launch(
+                self._k.closed_loop_step_kernel, dim=B,
+                inputs=[self._model, 0, self._k.scalar(self.h), self.substeps,
+                        wp.from_torch(tau_tm, dtype=vec), wp.from_torch(q_tm, dtype=vec),
+                        wp.from_torch(qd_tm, dtype=vec), wp.from_torch(pose_tm, dtype=self._k.mat44),
+                        wp.from_torch(fail)],
+                device=dev, record_cmd=True)
+            for t in range(T):
+                tau = controller(t, q_tm[t], qd_tm[t], pose_tm[t])
+                if t == 0 and (not isinstance(tau, torch.Tensor) or tuple(tau.shape) != (B, n)):
+                    raise ValueError(f"controller output must be a tensor [B, n] = [{B}, {n}], got "
+                                     f"{getattr(tau, 'shape', type(tau).__name__)}")
+                tau_tm[t].copy_(tau)
+                cmd.set_param_by_name("t", t)
+                cmd.launch()
+        out = {"q": q_tm, "qd": qd_tm, "pose": pose_tm, "tau": tau_tm}
+        out = {k: v.transpose(0, 1).contiguous() for k, v in out.items()}
+        out["fail_step"] = fail.long()
+        self._last_nonfinite = fail >= 0
+        return out
+
     def linearize(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, return_step: bool = False):
         """Exact Jacobians of `step` by Warp reverse-mode autodiff over all recorded substeps.
 

@@ -121,29 +121,29 @@ def test_cost_expansion_over_usable_samples_only():
 # ------------------------------------------------------------------ the loop
 @pytest.fixture
 def blowup(monkeypatch):
-    """Inject NaN into the simulator: local sample 4 (condition 1, sample 1) at step 7 of iteration 1's
-    sampling, and the global policy's rollout from condition 0 at step 5 of iteration 1's evaluation."""
+    """Inject non-finite torques into the simulator's closed loop: local sample 4 (condition 1,
+    sample 1) at step 7 of iteration 1's sampling, and the global policy's rollout from condition 0
+    at step 5 of iteration 1's evaluation (the step kernel flags both)."""
     from physics import ArmDynamics
 
-    orig = ArmDynamics.step
+    orig = ArmDynamics.closed_loop
     calls = {"n": 0}
-    T = 30
 
-    def step(self, q, qd, tau):
-        q2, qd2 = orig(self, q, qd, tau)
-        i = calls["n"]
+    def closed_loop(self, q0, qd0, horizon, controller):
+        it, phase = divmod(calls["n"], 2)  # per iteration: sampling, then evaluation
         calls["n"] += 1
-        # call order per iteration: T sampling steps, then T evaluation steps
-        it, t = divmod(i, 2 * T)
-        if it == 1 and t == 7:
-            q2 = q2.clone()
-            q2[4, 0] = float("nan")
-        if it == 1 and t == T + 5:
-            qd2 = qd2.clone()
-            qd2[0, 1] = float("inf")
-        return q2, qd2
+        row, at = (4, 7) if phase == 0 else (0, 5)
 
-    monkeypatch.setattr(ArmDynamics, "step", step)
+        def poisoned(t, q, qd, pose):
+            tau = controller(t, q, qd, pose)
+            if it == 1 and t == at:
+                tau = tau.clone()
+                tau[row, 0] = float("nan") if phase == 0 else float("inf")
+            return tau
+
+        return orig(self, q0, qd0, horizon, poisoned)
+
+    monkeypatch.setattr(ArmDynamics, "closed_loop", closed_loop)
     return calls
 
 
