@@ -162,10 +162,22 @@ class AlgoState:
     prev: dict | None = None  # last iteration's pbar, new p_i, dynamics and cost, for the step rule
 
 
-def laplace_cost(policy: LinearGaussianPolicy, dynamics, cost) -> torch.Tensor:
-    """Expected cost [M], on the CPU (the step-size bookkeeping lives there on every device)."""
+def laplace_costs(*triples) -> list[torch.Tensor]:
+    """Expected cost [M] of each (policy, dynamics, cost) triple, on the CPU (the step-size
+    bookkeeping lives there on every device). The triples are stacked along the condition axis
+    for one forward pass: its Python loop over t is paid once, not once per triple."""
+    from dgps.lqg import LinearGaussianDynamics, QuadraticCost
+
+    pols, dyns, costs = zip(*triples)
+    dev = pols[0].K.device
+    cat = lambda objs, name: torch.cat([getattr(o, name).to(dev) for o in objs])  # noqa: E731
+    policy = LinearGaussianPolicy(*(cat(pols, n) for n in ("K", "k", "cov")), validate=False,
+                                  chol=cat(pols, "chol"), inv_cov=cat(pols, "inv_cov"))
+    dynamics = LinearGaussianDynamics(*(cat(dyns, n) for n in ("F", "f", "cov", "x0_mean", "x0_cov")),
+                                      validate=False)
+    cost = QuadraticCost(*(cat(costs, n) for n in ("L", "l", "c")), validate=False)
     mu, sigma = forward_pass(policy, dynamics)
-    return expected_cost(mu, sigma, cost)[0].cpu()
+    return list(expected_cost(mu, sigma, cost)[0].cpu().split([p.M for p in pols]))
 
 
 def initial_state(comp: Components) -> AlgoState:
@@ -220,19 +232,28 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
             good = fit_trajectory_distribution(samples, good_idx, a.good_bad_cov) if a.use_good else None
             bad = fit_trajectory_distribution(samples, bad_idx, a.good_bad_cov) if a.use_bad else None
     with timer("step_size"):  # step 7
-        step_mult = st.step_mult
+        # every Laplace expected cost this step needs, in one forward pass
+        adapt = a.adapt_dualist_bounds and (good is not None or bad is not None)
+        triples = {}
         if st.prev is not None:
             p = st.prev
-            step_mult, _, _ = update_step_mult(
-                st.step_mult, laplace_cost(p["pbar"], p["dyn"], p["cost"]),
-                laplace_cost(p["local"], p["dyn"], p["cost"]), laplace_cost(pbar, dyn, cost),
-                a.min_step_mult, a.max_step_mult)
+            triples.update(prev_pbar=(p["pbar"], p["dyn"], p["cost"]),
+                           prev_local=(p["local"], p["dyn"], p["cost"]), pbar=(pbar, dyn, cost))
+        if adapt:
+            triples["cur"] = (st.local, dyn, cost)
+            if bad is not None:
+                triples["bad"] = (bad, dyn, cost)
+        lc = dict(zip(triples, laplace_costs(*triples.values()))) if triples else {}
+        step_mult = st.step_mult
+        if st.prev is not None:
+            step_mult, _, _ = update_step_mult(st.step_mult, lc["prev_pbar"], lc["prev_local"], lc["pbar"],
+                                               a.min_step_mult, a.max_step_mult)
         eps = a.base_kl_step * step_mult * T
         chi = torch.full((M,), a.chi * T, dtype=torch.float64) if good is not None else None
         xi = torch.full((M,), a.xi * T, dtype=torch.float64) if bad is not None else None
-        if a.adapt_dualist_bounds and (chi is not None or xi is not None):
-            cur = laplace_cost(st.local, dyn, cost)
-            bad_cost = laplace_cost(bad, dyn, cost) if bad is not None else cur
+        if adapt:
+            cur = lc["cur"]
+            bad_cost = lc.get("bad", cur)
             chi_a, xi_a = adapted_dualist_bounds(torch.full((M,), a.chi * T, dtype=torch.float64),
                                                  torch.full((M,), a.xi * T, dtype=torch.float64),
                                                  step_mult, bad_cost, cur)

@@ -78,3 +78,17 @@ def test_whole_loop_runs_on_cuda(tmp_path, dynamics):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 3
     assert all(float(r["final_dist_c0"]) >= 0 for r in rows)
+
+
+def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():
+    # the step-size rule evaluates up to five (policy, dynamics, cost) triples in one stacked pass
+    from dgps.lqg import expected_cost, forward_pass
+    from dgps.lqg.testing import random_problem
+    from dgps.mdgps import laplace_costs
+
+    probs = [random_problem(M=M, T=7, dX=3, dU=2, seed=s) for M, s in ((2, 0), (3, 1), (2, 2))]
+    triples = [(prior, dyn, cost) for dyn, cost, prior, _good, _bad in probs]
+    got = laplace_costs(*triples)
+    for (pol, dyn, cost), g in zip(triples, got):
+        ref = expected_cost(*forward_pass(pol, dyn), cost)[0]
+        assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-13, atol=0)
