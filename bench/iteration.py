@@ -100,21 +100,31 @@ def _replicated(cfg, n: int):
 
 def scaling(args) -> int:
     """Seconds per iteration (median of the later ones) and per phase against the number of
-    training conditions."""
-    rows = []
+    training conditions; each row is printed as soon as it is measured (a run that dies at a
+    large M keeps the smaller rows), with the first iteration and the peak memory."""
+    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
+    header = False
     for n in [int(v) for v in args.conditions.split(",") if v]:
         cfg = _config(args)
+        if args.device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
         _comp, per_iter = _phase_seconds(_replicated(cfg, n), args.iterations, args.device)
         later = per_iter[1:] or per_iter
         med = {p: statistics.median(d.get(p, 0.0) for d in later) for p in per_iter[-1]}
-        rows.append((n, sum(med.values()), med))
-    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
-    print(f"# bench.iteration scaling: task={args.task} algo={args.algo} T={args.horizon} "
-          f"N={cfg.samples} device={args.device} ({dev}), median of iterations 2..{args.iterations}")
-    phases = list(rows[0][2])
-    print(f"{'M':>6}{'total [s]':>11}" + "".join(f"{p[:12]:>14}" for p in phases))
-    for n, tot, med in rows:
-        print(f"{n:>6}{tot:>11.3f}" + "".join(f"{med[p]:>14.3f}" for p in phases))
+        if args.device.startswith("cuda"):
+            peak = torch.cuda.max_memory_allocated() / 2**30
+        else:
+            import resource
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # kB -> GiB, process peak
+        if not header:
+            print(f"# bench.iteration scaling: task={args.task} algo={args.algo} T={args.horizon} "
+                  f"N={cfg.samples} device={args.device} ({dev}), median of iterations 2..{args.iterations}"
+                  f"; peak memory: {'GPU allocated' if args.device.startswith('cuda') else 'process RSS so far'}")
+            print(f"{'M':>6}{'total [s]':>11}{'first [s]':>11}{'peak GiB':>10}"
+                  + "".join(f"{p[:12]:>14}" for p in med))
+            header = True
+        print(f"{n:>6}{sum(med.values()):>11.3f}{sum(per_iter[0].values()):>11.3f}{peak:>10.2f}"
+              + "".join(f"{med[p]:>14.3f}" for p in med), flush=True)
     return 0
 
 

@@ -23,6 +23,9 @@ from dgps.gmm import GMM, fit_gmm, moment_match, safe_cholesky
 from dgps.lqg import LinearGaussianDynamics
 from dgps.samples import SampleBatch
 
+# elements of one [m, S, D, D] temporary of the posterior (64 MB in float64): conditions per block
+_POSTERIOR_BLOCK_ELEMS = 1 << 23
+
 __all__ = ["FittedDynamicsConfig", "FittedDynamics", "condition_gaussian", "niw_joint_posterior",
            "fit_initial_state", "transition_tuples"]
 
@@ -218,30 +221,46 @@ class FittedDynamics:
         self.n_updates += 1
         M, N, S, D = z.shape
         w = ok.to(z.dtype)
-        if cfg.per_condition_prior:
-            resp = self.gmm.responsibilities(z.reshape(M, N * S, D)).reshape(M, N, S, -1)
-        else:
-            resp = self.gmm.responsibilities(z.reshape(1, M * N * S, D)).reshape(M, N, S, -1)
-        # prior of (m, t): the mixture reweighted by the mean responsibility of its valid tuples;
-        # a condition with no valid sample falls back to the mixture weights
-        probs = torch.einsum("mn,mnsk->msk", w / w.sum(1, keepdim=True).clamp_min(1), resp)
-        none = ~ok.any(1)
-        if bool(none.any()):
-            base = self.gmm.weights if cfg.per_condition_prior else self.gmm.weights.expand(M, -1)
-            probs = torch.where(none[:, None, None], base[:, None, :].expand_as(probs), probs)
-        if cfg.per_condition_prior:
-            mu0, phi = moment_match(self.gmm, probs)
-        else:
-            mu0, phi = moment_match(self.gmm, probs.reshape(1, M * S, -1))
-            mu0, phi = mu0.reshape(M, S, D), phi.reshape(M, S, D, D)
-        mean, sigma = niw_joint_posterior(z, w, mu0, phi, cfg.strength)
-        F, f, W = condition_gaussian(mean, sigma, dX + dU, cfg.reg)
+        # the per-(m, t) posterior in blocks of conditions: its [m, S, D, D] temporaries would
+        # take ~20 GB at M = 1024 in one piece
+        block = max(1, _POSTERIOR_BLOCK_ELEMS // max(1, S * D * D))
+        parts = [self._posterior_dynamics(z[m0:m0 + block], w[m0:m0 + block], ok[m0:m0 + block],
+                                          slice(m0, m0 + block), dX + dU)
+                 for m0 in range(0, M, block)]
+        F, f, W = (torch.cat(t, 0) for t in zip(*parts))
         # step T-1 has no successor: repeat the last fitted step (unused by the forward pass)
         F = torch.cat([F, F[:, -1:]], 1)
         f = torch.cat([f, f[:, -1:]], 1)
         W = torch.cat([W, W[:, -1:]], 1)
         x0_mean, x0_cov = fit_initial_state(samples.x[:, :, 0].to(cfg.torch_dtype), ok, cfg.x0_var_floor)
         return LinearGaussianDynamics(F, f, W, x0_mean, x0_cov, dtype=cfg.torch_dtype)
+
+    def _posterior_dynamics(self, z: torch.Tensor, w: torch.Tensor, ok: torch.Tensor, rows: slice,
+                            d_in: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """F, f, W [m, S, ...] of a block of m conditions (z [m, N, S, D], w, ok [m, N]; `rows`
+        their place in the mixture's condition axis when there is one mixture per condition)."""
+        cfg = self.config
+        M, N, S, D = z.shape
+        gmm = self.gmm
+        if cfg.per_condition_prior:
+            gmm = GMM(gmm.weights[rows], gmm.means[rows], gmm.covs[rows])
+            resp = gmm.responsibilities(z.reshape(M, N * S, D)).reshape(M, N, S, -1)
+        else:
+            resp = gmm.responsibilities(z.reshape(1, M * N * S, D)).reshape(M, N, S, -1)
+        # prior of (m, t): the mixture reweighted by the mean responsibility of its valid tuples;
+        # a condition with no valid sample falls back to the mixture weights
+        probs = torch.einsum("mn,mnsk->msk", w / w.sum(1, keepdim=True).clamp_min(1), resp)
+        none = ~ok.any(1)
+        if bool(none.any()):
+            base = gmm.weights if cfg.per_condition_prior else gmm.weights.expand(M, -1)
+            probs = torch.where(none[:, None, None], base[:, None, :].expand_as(probs), probs)
+        if cfg.per_condition_prior:
+            mu0, phi = moment_match(gmm, probs)
+        else:
+            mu0, phi = moment_match(gmm, probs.reshape(1, M * S, -1))
+            mu0, phi = mu0.reshape(M, S, D), phi.reshape(M, S, D, D)
+        mean, sigma = niw_joint_posterior(z, w, mu0, phi, cfg.strength)
+        return condition_gaussian(mean, sigma, d_in, cfg.reg)
 
     # checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -187,3 +187,20 @@ def test_paper_size_fit_is_well_posed():
     assert (torch.linalg.eigvalsh(dyn.cov) > 0).all() and torch.isfinite(dyn.F).all()
     # the dynamics are well identified here: F_t close to [A, B] in the middle of the horizon
     assert (dyn.F[:, 100:400] - torch.cat([A, Bm], 1)).abs().mean() < 0.05
+
+
+@pytest.mark.parametrize("per_condition", [False, True])
+def test_posterior_in_blocks_of_conditions_equals_one_block(monkeypatch, per_condition):
+    # FittedDynamics.update fits the per-(m, t) posterior in blocks of conditions (memory at
+    # M = 1024); one condition per block must give the one-block result
+    import dgps.dynamics_fit as dfit
+
+    F, f, W = _system(9)
+    samples = _rollouts(F, f, W, 4, seed=9)
+    fits = []
+    for elems in (dfit._POSTERIOR_BLOCK_ELEMS, 1):
+        monkeypatch.setattr(dfit, "_POSTERIOR_BLOCK_ELEMS", elems)
+        fd = FittedDynamics(FittedDynamicsConfig(**CFG, per_condition_prior=per_condition))
+        fits.append(fd.update(samples))
+    for name in ("F", "f", "cov", "x0_mean", "x0_cov"):
+        assert torch.allclose(getattr(fits[0], name), getattr(fits[1], name), rtol=1e-12, atol=1e-14), name
