@@ -16,7 +16,7 @@ want lqg && timeout "${LQG_TIMEOUT:-150}" python3 -m bench.lqg --device cuda --s
   --ref-repeats 1 --skip-loop 2>&1 | grep -v '^Module' | tee "$OUT/bench_lqg_cuda.txt"
 want iteration && timeout "${ITER_TIMEOUT:-150}" python3 -m bench.iteration --device cuda --iterations 3 2>&1 \
   | grep -v 'infeasible\|^Module' | tee "$OUT/bench_iteration_cuda.txt"
-want scaling && timeout "${SCALING_TIMEOUT:-240}" python3 -m bench.iteration --device cuda --iterations 3 \
+want scaling && timeout "${SCALING_TIMEOUT:-240}" python3 -m bench.iteration --device cuda --iterations "${SCALING_ITERS:-3}" \
   --conditions 4,64,1024 2>&1 | grep -v 'infeasible\|^Module' | tee "$OUT/bench_scaling_cuda.txt"
 want profile && timeout "${PROFILE_TIMEOUT:-120}" python3 -m bench.gpu_profile --conditions 4 2>&1 \
   | grep -v 'infeasible\|^Module' | tee "$OUT/gpu_profile.txt"

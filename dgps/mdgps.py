@@ -162,22 +162,40 @@ class AlgoState:
     prev: dict | None = None  # last iteration's pbar, new p_i, dynamics and cost, for the step rule
 
 
-def laplace_costs(*triples) -> list[torch.Tensor]:
+def laplace_costs(*triples, block: int = 64) -> list[torch.Tensor]:
     """Expected cost [M] of each (policy, dynamics, cost) triple, on the CPU (the step-size
-    bookkeeping lives there on every device). The triples are stacked along the condition axis
-    for one forward pass: its Python loop over t is paid once, not once per triple."""
-    from dgps.lqg import LinearGaussianDynamics, QuadraticCost
+    bookkeeping lives there on every device).
 
-    pols, dyns, costs = zip(*triples)
-    dev = pols[0].K.device
-    cat = lambda objs, name: torch.cat([getattr(o, name).to(dev) for o in objs])  # noqa: E731
-    policy = LinearGaussianPolicy(*(cat(pols, n) for n in ("K", "k", "cov")), validate=False,
-                                  chol=cat(pols, "chol"), inv_cov=cat(pols, "inv_cov"))
-    dynamics = LinearGaussianDynamics(*(cat(dyns, n) for n in ("F", "f", "cov", "x0_mean", "x0_cov")),
-                                      validate=False)
-    cost = QuadraticCost(*(cat(costs, n) for n in ("L", "l", "c")), validate=False)
-    mu, sigma = forward_pass(policy, dynamics)
-    return list(expected_cost(mu, sigma, cost)[0].cpu().split([p.M for p in pols]))
+    The triples' conditions are cut into pieces and packed into blocks of at most `block`
+    conditions, one forward pass per block: at M = 4 the step-size rule's five triples share one
+    pass (its Python loop over t is paid once), at M = 1024 memory stays bounded (the state
+    marginals alone are ~3 MB per condition; the joint [x; u] covariance is never formed).
+    """
+    from dgps.lqg import LinearGaussianDynamics, QuadraticCost
+    from dgps.lqg.forward import expected_cost_batched, state_marginals
+
+    pieces = [(i, m0, min(m0 + block, pol.M)) for i, (pol, _, _) in enumerate(triples)
+              for m0 in range(0, pol.M, block)]
+    blocks, cur, size = [], [], 0
+    for pc in pieces:
+        if cur and size + pc[2] - pc[1] > block:
+            blocks.append(cur)
+            cur, size = [], 0
+        cur.append(pc)
+        size += pc[2] - pc[1]
+    blocks.append(cur)
+    dev = triples[0][0].K.device
+    out = []
+    for blk in blocks:
+        def cat(j, names):
+            return [torch.cat([getattr(triples[i][j], n)[m0:m1].to(dev) for i, m0, m1 in blk])
+                    for n in names]
+        K, k, C = cat(0, ("K", "k", "cov"))
+        dyn = LinearGaussianDynamics(*cat(1, ("F", "f", "cov", "x0_mean", "x0_cov")), validate=False)
+        cost = QuadraticCost(*cat(2, ("L", "l", "c")), validate=False)
+        mu_x, S_x = state_marginals(K, k, C, dyn)
+        out.append(expected_cost_batched(K, k, C, mu_x, S_x, cost).cpu())
+    return list(torch.cat(out).split([pol.M for pol, _, _ in triples]))
 
 
 def initial_state(comp: Components) -> AlgoState:

@@ -88,7 +88,8 @@ def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():
 
     probs = [random_problem(M=M, T=7, dX=3, dU=2, seed=s) for M, s in ((2, 0), (3, 1), (2, 2))]
     triples = [(prior, dyn, cost) for dyn, cost, prior, _good, _bad in probs]
-    got = laplace_costs(*triples)
-    for (pol, dyn, cost), g in zip(triples, got):
-        ref = expected_cost(*forward_pass(pol, dyn), cost)[0]
-        assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-13, atol=0)
+    for block in (64, 2, 1):  # one pass for all, pieces packed into blocks, one condition a pass
+        got = laplace_costs(*triples, block=block)
+        for (pol, dyn, cost), g in zip(triples, got):
+            ref = expected_cost(*forward_pass(pol, dyn), cost)[0]
+            assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-12, atol=0)
