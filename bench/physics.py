@@ -110,7 +110,10 @@ def main(argv=None) -> int:
             J, J_fd = torch.cat([A, Bm], 2), torch.cat([A_fd, B_fd], 2)
             rel = ((J - J_fd).flatten(1).abs().amax(1) / J_fd.flatten(1).abs().amax(1)).max().item()
             lin_rows.append((name, B, 1e3 * t_ad / B, 1e3 * t_fd / B, t_fd / t_ad, rel))
-            print(f"  done {name} B={B}", file=sys.stderr, flush=True)
+            # each row as soon as it is measured: a run stopped at a large B keeps the rest
+            print(f"  {name} B={B}: rollout {wall:.3f} s ({B * args.horizon / wall:,.0f} steps/s); "
+                  f"linearize autodiff {1e3 * t_ad / B:.4f} ms, FD {1e3 * t_fd / B:.4f} ms per state, "
+                  f"max rel diff {rel:.1e}", flush=True)
 
     print("\nrollout throughput")
     print(f"{'robot':<8} {'B':>6} {'T':>5} {'wall [s]':>10} {'control steps/s':>16}")
