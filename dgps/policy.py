@@ -247,26 +247,29 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch
     hyper = dict(amsgrad=False, lr=g["lr"], beta1=b1, beta2=b2, weight_decay=g["weight_decay"],
                  eps=g["eps"], maximize=False, grad_scale=None, found_inf=None)
     threshold_backward = torch.ops.aten.threshold_backward.grad_input
-    for start in range(0, iterations, chunk):
-        stop = min(iterations, start + chunk)
-        Xc, Mc, Pc = _minibatches(xs1, neg_mus, P2, idx_all, start, stop)
-        for j in range(stop - start):
-            acts[0] = Xc[j]
-            for l in range(L - 1):
-                torch.mm(acts[l], W_t[l], out=pre[l])
-                torch.clamp_min(pre[l], 0, out=hidden[l + 1])
-            torch.addmm(Mc[j], acts[L - 1], W_t[L - 1], out=d)   # d = mu_theta(x) - mu
-            torch.bmm(Pc[j], d_col, out=Pd_col)                   # d loss / d output
-            torch.dot(Pd_flat, d_flat, out=loss_at[start + j])    # (2 / B) sum_s d' P d
-            gout, gout_t = Pd, Pd_t
-            for l in range(L - 1, -1, -1):
-                torch.mm(gout_t, acts[l], out=dW[l])
-                if l:
-                    torch.mm(gout, W_no_bias[l], out=back[l])
-                    threshold_backward(back[l], hidden[l], 0, grad_input=back[l])
-                    gout, gout_t = back[l], back_t[l]
-            torch._fused_adam_([theta], [grad], [exp_avg], [exp_avg_sq], [], [step_at[start + j]],
-                               **hyper)
+    # the loop's buffers and views were made above, outside: inside, only in-place writes to
+    # them (allowed on normal tensors) and temporaries; no version counters or autograd dispatch
+    with torch.inference_mode():
+        for start in range(0, iterations, chunk):
+            stop = min(iterations, start + chunk)
+            Xc, Mc, Pc = _minibatches(xs1, neg_mus, P2, idx_all, start, stop)
+            for j in range(stop - start):
+                acts[0] = Xc[j]
+                for l in range(L - 1):
+                    torch.mm(acts[l], W_t[l], out=pre[l])
+                    torch.clamp_min(pre[l], 0, out=hidden[l + 1])
+                torch.addmm(Mc[j], acts[L - 1], W_t[L - 1], out=d)   # d = mu_theta(x) - mu
+                torch.bmm(Pc[j], d_col, out=Pd_col)                   # d loss / d output
+                torch.dot(Pd_flat, d_flat, out=loss_at[start + j])    # (2 / B) sum_s d' P d
+                gout, gout_t = Pd, Pd_t
+                for l in range(L - 1, -1, -1):
+                    torch.mm(gout_t, acts[l], out=dW[l])
+                    if l:
+                        torch.mm(gout, W_no_bias[l], out=back[l])
+                        threshold_backward(back[l], hidden[l], 0, grad_input=back[l])
+                        gout, gout_t = back[l], back_t[l]
+                torch._fused_adam_([theta], [grad], [exp_avg], [exp_avg_sq], [], [step_at[start + j]],
+                                   **hyper)
     losses.mul_(0.5)
     step = step_at[-1]
     for v, m1, m2, lin in zip(W, blocks(exp_avg), blocks(exp_avg_sq), linears):
