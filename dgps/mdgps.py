@@ -26,7 +26,7 @@ import torch
 
 from dgps.config import Config
 from dgps.guards import mean_expansion_over_usable
-from dgps.lqg import LinearGaussianPolicy, dualist_update, expected_cost, forward_pass
+from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
 from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
@@ -250,7 +250,7 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
             good = fit_trajectory_distribution(samples, good_idx, a.good_bad_cov) if a.use_good else None
             bad = fit_trajectory_distribution(samples, bad_idx, a.good_bad_cov) if a.use_bad else None
     with timer("step_size"):  # step 7
-        # every Laplace expected cost this step needs, in one forward pass
+        # every Laplace expected cost this step needs, batched (laplace_costs)
         adapt = a.adapt_dualist_bounds and (good is not None or bad is not None)
         triples = {}
         if st.prev is not None:

@@ -190,10 +190,10 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch
     Layer l is the contiguous [out, in + 1] block [W | b] of the vector and every activation
     buffer carries a trailing ones column, so the bias rides in the matrix products (forward and
     gradient) and one fused-Adam call per step updates every parameter. All buffers are
-    preallocated and written with `out=`: a step is 5 + 4 (L - 1) ops for L layers, against
-    about 35 ops and Adam.step's Python layer before (bench/NOTES.md, change 9). At the end the
-    parameters and the optimizer state are written back as `opt.step()` would have left them
-    (same elementwise Adam; tests/test_policy.py compares with the plain loop).
+    preallocated and written with `out=`: a step is 5 L ops for L layers (15 for two hidden
+    layers), against about 35 ops and Adam.step's Python layer before (bench/NOTES.md, change
+    9). At the end the parameters and the optimizer state are written back as `opt.step()` would
+    have left them (same elementwise Adam; tests/test_policy.py compares with the plain loop).
     """
     dt, dev = xs.dtype, xs.device
     if iterations == 0:

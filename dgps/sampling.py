@@ -44,7 +44,10 @@ class Rollouts:
 
 def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
             action: ActionFn) -> Rollouts:
-    """Run `horizon` control steps. q0, qd0 [B, n]; action(t, x [B, dX]) -> u [B, dU]."""
+    """Run `horizon` control steps. q0, qd0 [B, n]; action(t, x [B, dX]) -> u [B, dU].
+
+    The step-by-step reference for any `step`/`state` pair; the loop itself runs `simulate`
+    (the simulator's closed loop), which tests/test_sampling.py checks against this."""
     if q0.dim() != 2 or tuple(qd0.shape) != tuple(q0.shape):
         raise ValueError(f"q0, qd0: expected two tensors of shape [B, n], got {list(q0.shape)} and {list(qd0.shape)}")
     if horizon < 1:
