@@ -191,3 +191,27 @@ def test_cap_fallback_batched_equals_one_at_a_time_and_satisfies_box_kkt():
     assert torch.equal(full.omega, torch.full((3,), 0.1, dtype=torch.float64))
     assert full.nu[1] == 2.0 and full.kl_bad[1] < xi[1]
     assert (full.nu[[0, 2]] == 0).all() and (full.kl_bad[[0, 2]] >= xi[[0, 2]]).all()
+
+
+@pytest.mark.parametrize("infeasible", ["relax", "cap"])
+def test_condition_blocks_equal_one_batch(infeasible):
+    """condition_block solves consecutive blocks of conditions (bounded memory at large M): the
+    same multipliers, KLs, policies, fallbacks and statuses as one batch; passes add up."""
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        8, [2.0, 3.0, 4.0, 1.5, 2.5], [0.05, 0.0, 0.08, 0.0, 0.03], [0.3, 0.2, 0.0, 0.0, 0.1],
+        slack_good=(1,), slack_bad=(2,))
+    chi = chi.clone()
+    chi[3] = 1e-6  # unreachable: condition 3 takes the fallback
+    kw = dict(eps=eps, chi=chi, xi=xi, infeasible=infeasible,
+              eta_init=torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64))
+    one = dualist_update(dyn, cost, prior, good, bad, condition_block=5, **kw)
+    blk = dualist_update(dyn, cost, prior, good, bad, condition_block=2, **kw)
+    assert one.fallback[3] != "none" and blk.fallback == one.fallback and blk.status == one.status
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "expected_cost"):
+        torch.testing.assert_close(getattr(blk, n), getattr(one, n), rtol=1e-12, atol=0)
+    for n in ("K", "k", "cov", "chol", "inv_cov", "logdet"):
+        torch.testing.assert_close(getattr(blk.policy, n), getattr(one.policy, n), rtol=1e-12, atol=0)
+    assert torch.equal(blk.feasible, one.feasible) and torch.equal(blk.ok, one.ok)
+    assert blk.n_passes > one.n_passes  # three blocks' sweeps, one after another
+    with pytest.raises(ValueError, match="^condition_block:"):
+        dualist_update(dyn, cost, prior, good, bad, condition_block=0, **kw)

@@ -348,6 +348,19 @@ def _evaluate_pairs(prob: _Problem, x, omega, nu, live, max_candidates: int) -> 
     return out
 
 
+def _concat_results(parts: list[DualistResult]) -> DualistResult:
+    """One result of consecutive blocks of conditions (sweeps and candidates add up)."""
+    cat = lambda n: torch.cat([getattr(p, n) for p in parts])  # noqa: E731
+    pol = LinearGaussianPolicy(*(torch.cat([getattr(p.policy, n) for p in parts])
+                                 for n in ("K", "k", "cov")), validate=False,
+                               chol=torch.cat([p.policy.chol for p in parts]),
+                               inv_cov=torch.cat([p.policy.inv_cov for p in parts]))
+    return DualistResult(policy=pol, **{n: cat(n) for n in (
+        "eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "expected_cost", "feasible", "ok")},
+        n_passes=sum(p.n_passes for p in parts), n_candidates=sum(p.n_candidates for p in parts),
+        fallback=[f for p in parts for f in p.fallback], status=[s for p in parts for s in p.status])
+
+
 def _as_bound(v, M: int, name: str, like: torch.Tensor) -> torch.Tensor:
     t = torch.as_tensor(v, dtype=like.dtype, device=like.device)
     if t.dim() == 0:
@@ -521,7 +534,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    n_eta: int = 8, n_eta_pair: int = 3, max_eta_sweeps: int = 12,
                    max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
                    max_candidates: int = 4096, infeasible: str = "relax",
-                   backend: str = "auto") -> DualistResult:
+                   backend: str = "auto", condition_block: int | None = None) -> DualistResult:
     """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
 
     dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
@@ -539,6 +552,10 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     backend: "warp" (the fused sweep kernel of fused.py, float64 on cpu/cuda), "torch" (the
     batched torch sweep, any dtype) or "auto" (warp where available). Both give the same
     results to rounding.
+    condition_block: solve at most this many conditions at a time (None: 128 on the CPU, all at
+    once on a GPU). The stacked quadratic terms are [M, T, 4, dZ + 1, dZ + 1] (about 1 MB per
+    condition and term at T = 500), so at M = 1024 one piece would hold several GiB; the results
+    are the same either way, since conditions do not interact.
     """
     _check_pair(prior, dynamics)
     for n, q in (("good", good), ("bad", bad)):
@@ -567,6 +584,23 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         raise ValueError("eps: must be > 0")
     chi_t = None if chi is None else _as_bound(chi, M, "chi", like)
     xi_t = None if xi is None else _as_bound(xi, M, "xi", like)
+    if condition_block is None:
+        condition_block = M if like.device.type == "cuda" else 128
+    if condition_block < 1:
+        raise ValueError(f"condition_block: must be >= 1 (or None), got {condition_block}")
+    if M > condition_block:
+        part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
+        eta0 = None if eta_init is None else torch.as_tensor(eta_init, dtype=like.dtype,
+                                                                 device=like.device).expand(M)
+        return _concat_results([
+            dualist_update(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b),
+                           eps_t[a:b], part(chi_t, a, b), part(xi_t, a, b), max_omega=max_omega,
+                           max_nu=max_nu, min_eta=min_eta, max_eta=max_eta, kl_tol=kl_tol,
+                           eta_init=part(eta0, a, b), n_eta=n_eta, n_eta_pair=n_eta_pair,
+                           max_eta_sweeps=max_eta_sweeps, max_rounds=max_rounds, grid=grid,
+                           pair_eta_decades=pair_eta_decades, max_candidates=max_candidates,
+                           infeasible=infeasible, backend=backend, condition_block=condition_block)
+            for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
     opt = dict(max_omega=float(max_omega), max_nu=float(max_nu), min_eta=float(min_eta),
                max_eta=float(max_eta), kl_tol=float(kl_tol), n_eta=int(n_eta),
                n_eta_pair=int(n_eta_pair), max_eta_sweeps=int(max_eta_sweeps),
