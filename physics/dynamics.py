@@ -242,7 +242,9 @@ class ArmDynamics:
             q0, qd0: [B, n] initial state.
             torques: either a tensor [B, T, n] of commanded torques (one Warp launch for the whole
                 rollout), or a callback f(t, q_t, qd_t) -> tau_t [B, n] called at t = 0..T-1
-                (then `horizon` = T is required).
+                (then `horizon` = T is required): `closed_loop` with each torque validated, and an
+                element that went non-finite NaN from then on (the others go on; the callback
+                sees it held at zero state).
         Returns:
             q [B, T+1, n], qd [B, T+1, n] with q[:, 0] = q0 (and [B] non-finite flags if asked).
             The commanded (unclipped) torques are kept in `self.last_torques` [B, T, n] (useful for a
@@ -254,25 +256,18 @@ class ArmDynamics:
         if callable(torques):
             if not (isinstance(horizon, int) and horizon >= 1):
                 raise ValueError(f"horizon must be an int >= 1 when torques is a callback, got {horizon!r}")
-            q_traj = q0.new_empty(B, horizon + 1, self.n)
-            qd_traj = q0.new_empty(B, horizon + 1, self.n)
-            taus = q0.new_empty(B, horizon, self.n)
-            q_traj[:, 0], qd_traj[:, 0] = q0, qd0
-            q, qd = q0, qd0
-            dead = torch.zeros(B, dtype=torch.bool, device=self.device)
-            for t in range(horizon):
-                tau = torques(t, q, qd)
-                if isinstance(tau, torch.Tensor) and tau.shape == (B, self.n) and bool(dead.any()):
-                    tau = torch.where(dead[:, None], 0.0, tau)  # dead rows: NaN state in, ignored
-                tau = self._check(f"torques callback output at t={t}", tau, B)
-                taus[:, t] = tau
-                # per-element failure: a dead element is stepped from zeros and stays NaN
-                q, qd = self.step(torch.where(dead[:, None], 0.0, q), torch.where(dead[:, None], 0.0, qd), tau)
-                dead |= self._last_nonfinite
-                q = torch.where(dead[:, None], torch.nan, q)
-                qd = torch.where(dead[:, None], torch.nan, qd)
-                q_traj[:, t + 1], qd_traj[:, t + 1] = q, qd
-            self.last_torques = taus
+
+            def controller(t, q, qd, pose):  # validated every step (`closed_loop` does not)
+                return self._check(f"torques callback output at t={t}", torques(t, q, qd), B)
+
+            out = self.closed_loop(q0, qd0, horizon, controller)
+            q_traj, qd_traj, fail = out["q"], out["qd"], out["fail_step"]
+            if bool((fail >= 0).any()):  # a dead element's rows after its failing step read NaN
+                rows = torch.arange(horizon + 1, device=self.device)
+                dead = ((fail >= 0)[:, None] & (rows[None] > fail[:, None]))[..., None]
+                q_traj = torch.where(dead, torch.nan, q_traj)
+                qd_traj = torch.where(dead, torch.nan, qd_traj)
+            self.last_torques = out["tau"]
         else:
             if not isinstance(torques, torch.Tensor) or torques.ndim != 3 or torques.shape[1] < 1:
                 raise ValueError(f"torques must be a tensor [B, T, n] = [{B}, T>=1, {self.n}] or a callback")

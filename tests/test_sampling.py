@@ -21,15 +21,23 @@ def _start(n, B, seed):
 
 
 @pytest.mark.parametrize("name", ["planar3", "arm7"])
-def test_closed_loop_equals_callback_rollout_and_poses_equal_fk(name):
+def test_closed_loop_equals_stepping_and_poses_equal_fk(name):
     sim = ArmDynamics(load_robot(name))
     n, B, T = sim.n, 5, 12
     q0, qd0 = _start(n, B, 0)
     K = torch.randn(T, B, n, n, generator=torch.Generator().manual_seed(1), dtype=F64)
     ctrl = lambda t, q, qd: (K[t] @ q.unsqueeze(-1)).squeeze(-1) - 2.0 * qd  # noqa: E731
     out = sim.closed_loop(q0, qd0, T, lambda t, q, qd, pose: ctrl(t, q, qd))
-    q_ref, qd_ref = sim.rollout(q0, qd0, ctrl, horizon=T)
+    # reference: one validated `step` per control step
+    qs, qds, q, qd = [q0], [qd0], q0, qd0
+    for t in range(T):
+        q, qd = sim.step(q, qd, ctrl(t, q, qd))
+        qs.append(q)
+        qds.append(qd)
+    q_ref, qd_ref = torch.stack(qs, 1), torch.stack(qds, 1)
     assert torch.equal(out["q"], q_ref) and torch.equal(out["qd"], qd_ref)
+    q_cb, qd_cb = sim.rollout(q0, qd0, ctrl, horizon=T)  # the validated callback rollout
+    assert torch.equal(q_cb, q_ref) and torch.equal(qd_cb, qd_ref)
     assert torch.equal(out["tau"], sim.last_torques)
     assert torch.equal(out["pose"], sim.ee_pose(q_ref.reshape(-1, n)).reshape(B, T + 1, 4, 4))
     assert out["fail_step"].tolist() == [-1] * B
