@@ -57,7 +57,11 @@ def main(argv=None) -> int:
     print(f"# bench.gpu_profile: {a.task} {a.algo} M={a.conditions} on {torch.cuda.get_device_name()}"
           f", torch {torch.__version__}; one iteration after {a.warmup} warm-up iterations")
     print(f"wall {wall:.3f} s; GPU kernels {gpu_us / 1e6:.3f} s ({gpu_us / 1e6 / wall:.1%} of the wall)")
-    print("phase seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in timer.seconds.items()))
+    print("phase seconds: " + ", ".join(f"{k}{'*' if k in timer.background else ''} {v:.3f}"
+                                        for k, v in timer.seconds.items()))
+    if timer.background:
+        print("(* ran in the pipeline thread during the previous, unprofiled iteration; the profiled"
+              " window holds the next iteration's instead)")
     print(f"\n{'top GPU kernels':60s} {'calls':>8s} {'GPU s':>8s}")
     for e in sorted(kernels, key=lambda e: -e.self_device_time_total)[:a.top]:
         print(f"{e.key[:60]:60s} {e.count:8d} {e.self_device_time_total / 1e6:8.3f}")

@@ -32,18 +32,22 @@ def main(argv=None) -> int:
 
     cfg = _config(args)
     comp, per_iter = _phase_seconds(cfg, args.iterations, args.device)
-    phases = list(per_iter[-1].keys())
     dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
     print(f"# bench.iteration: task={args.task} algo={args.algo} dynamics={args.dynamics} T={cfg.horizon} "
           f"M={comp.task.n_train} N={cfg.samples} device={args.device} ({dev}), torch {torch.__version__}, "
           f"threads={torch.get_num_threads()}")
     later = per_iter[1:] or per_iter
+    phases = list(dict.fromkeys(p for d in per_iter for p in d))
     print(f"{'phase':<16}{'first iter [s]':>16}{'median later [s]':>18}{'share':>8}")
-    total_med = statistics.median(sum(d.values()) for d in later)
+    total_med = statistics.median(_total(d) for d in later)
     for p in phases:
         med = statistics.median(d.get(p, 0.0) for d in later)
-        print(f"{p:<16}{per_iter[0].get(p, 0.0):>16.3f}{med:>18.3f}{med / total_med:>8.1%}")
-    print(f"{'total':<16}{sum(per_iter[0].values()):>16.3f}{total_med:>18.3f}{1:>8.0%}")
+        share = "" if p.endswith("*") else f"{med / total_med:.1%}"
+        print(f"{p:<16}{per_iter[0].get(p, 0.0):>16.3f}{med:>18.3f}{share:>8}")
+    print(f"{'total':<16}{_total(per_iter[0]):>16.3f}{total_med:>18.3f}{1:>8.0%}")
+    if any(p.endswith("*") for p in phases):
+        print("* ran in the pipeline thread beside the previous iteration's supervised step and evaluation "
+              "(pipeline=true); not in the total, the wait for it (background_wait) is")
     return 0
 
 
@@ -76,8 +80,14 @@ def _phase_seconds(cfg, iterations: int, device: str):
         st, _out = iteration(comp, st, opt, gen, timer)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        per_iter.append(dict(timer.seconds))
+        # phases that ran in the pipeline thread (beside the previous iteration) are shown with a
+        # "*" and left out of the total; the wait for that thread is in it
+        per_iter.append({(f"{n}*" if n in timer.background else n): v for n, v in timer.seconds.items()})
     return comp, per_iter
+
+
+def _total(d: dict) -> float:
+    return sum(v for n, v in d.items() if not n.endswith("*"))
 
 
 def _replicated(cfg, n: int):
@@ -111,6 +121,7 @@ def scaling(args) -> int:
         _comp, per_iter = _phase_seconds(_replicated(cfg, n), args.iterations, args.device)
         later = per_iter[1:] or per_iter
         med = {p: statistics.median(d.get(p, 0.0) for d in later) for p in per_iter[-1]}
+        tot = statistics.median(_total(d) for d in later)
         if args.device.startswith("cuda"):
             peak = torch.cuda.max_memory_allocated() / 2**30
         else:
@@ -123,7 +134,7 @@ def scaling(args) -> int:
             print(f"{'M':>6}{'total [s]':>11}{'first [s]':>11}{'peak GiB':>10}"
                   + "".join(f"{p[:12]:>14}" for p in med))
             header = True
-        print(f"{n:>6}{sum(med.values()):>11.3f}{sum(per_iter[0].values()):>11.3f}{peak:>10.2f}"
+        print(f"{n:>6}{tot:>11.3f}{_total(per_iter[0]):>11.3f}{peak:>10.2f}"
               + "".join(f"{med[p]:>14.3f}" for p in med), flush=True)
     return 0
 

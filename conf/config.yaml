@@ -21,6 +21,7 @@ figures: true
 progress: true
 checkpoint_every: 1
 threads: 1         # torch CPU threads (small batched ops run best on one)
+pipeline: true     # CPU: sample + fit dynamics of iteration k+1 in a thread beside k's supervised step (same numbers)
 resume: null
 
 # Shared by every algorithm variant (the authors' values); algo/*.yaml set what differs.

@@ -130,12 +130,13 @@ class Config:
     progress: bool = True
     checkpoint_every: int = 1
     threads: int = 1  # torch CPU threads: the solver's many small batched ops run best on one
+    pipeline: bool = True  # next iteration's sampling + dynamics fit beside this one's steps 9-10
     resume: Optional[str] = None
 
 
 # fields that may change when a run is resumed: they do not change the numbers of the run
 RUN_CONTROL_FIELDS = ("iterations", "device", "record", "spawn_viewer", "record_stride", "figures", "progress",
-                      "checkpoint_every", "resume")
+                      "checkpoint_every", "resume", "pipeline")
 
 
 def to_typed(cfg: DictConfig | dict, check_task: bool = True) -> Config:

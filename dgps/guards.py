@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import threading
 from typing import Any
 
 import torch
@@ -115,7 +116,9 @@ def _parse_hook(spec: str) -> dict[str, str]:
     return out
 
 
-_where: dict[str, Any] = {"iteration": None, "phase": None}
+# the point each thread last reached: the pipeline thread samples the next iteration while the
+# main thread is in the supervised step
+_where = threading.local()
 
 
 def _fire(spec: str, h: dict[str, str]) -> None:
@@ -129,7 +132,7 @@ def test_hook(point: str, iteration: int) -> None:
     if not spec:
         return
     h = _parse_hook(spec)
-    _where.update(iteration=int(iteration), phase=point)
+    _where.iteration, _where.phase = int(iteration), point
     if h["phase"] != point or int(h["iteration"]) != int(iteration) or spec in _fired or "step" in h:
         return
     _fire(spec, h)
@@ -141,8 +144,9 @@ def test_hook_step(t: int) -> None:
     if not spec:
         return
     h = _parse_hook(spec)
-    if "step" not in h or spec in _fired or h["phase"] != _where["phase"] or _where["iteration"] is None \
-            or int(h["iteration"]) != _where["iteration"] or int(h["step"]) != t:
+    it, phase = getattr(_where, "iteration", None), getattr(_where, "phase", None)
+    if "step" not in h or spec in _fired or h["phase"] != phase or it is None \
+            or int(h["iteration"]) != it or int(h["step"]) != t:
         return
     _fire(spec, h)
 

@@ -15,6 +15,7 @@ which samples step 9 sees; the exploration noise is identical across variants.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import logging
 import time
 from contextlib import contextmanager
@@ -38,13 +39,26 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class PhaseTimer:
+    """Seconds per phase. Phases in `background` ran in the pipeline thread beside the previous
+    iteration's supervised step and evaluation: they are reported, but not part of `total()`
+    (that iteration's `background_wait` is)."""
+
     seconds: dict[str, float] = field(default_factory=dict)
+    background: set[str] = field(default_factory=set)
 
     @contextmanager
     def __call__(self, name: str):
         t0 = time.perf_counter()
         yield
         self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+    def total(self) -> float:
+        """Seconds on the iteration's own critical path."""
+        return sum(v for n, v in self.seconds.items() if n not in self.background)
+
+    def for_iteration(self, k: int) -> "PhaseTimer":
+        """A fresh timer for work done ahead for iteration k (hooks see k)."""
+        return PhaseTimer()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -160,6 +174,9 @@ class AlgoState:
     step_mult: torch.Tensor  # [M]
     eta: torch.Tensor  # [M], warm start of the dual solver
     prev: dict | None = None  # last iteration's pbar, new p_i, dynamics and cost, for the step rule
+    # steps 3-4 of this iteration, done ahead by the pipeline (not checkpointed: a resumed run
+    # redoes them from `model_state`, the dynamics model's state before they ran)
+    ahead: dict | None = None
 
 
 def laplace_costs(*triples, block: int = 64) -> list[torch.Tensor]:
@@ -232,12 +249,12 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     cfg, a, task = comp.cfg, comp.cfg.algo, comp.task
     k, T, M = st.iteration, cfg.horizon, task.n_train
 
-    with timer("sampling"):  # step 3
-        samples, ro = sample_local(comp, st.local, k)
-    with timer("dynamics_fit"):  # step 4
-        dyn = comp.dynamics_model.update(samples)
-    with timer("cost_expansion"):
-        cost = mean_expansion_over_usable(task.cost, samples)
+    if st.ahead is not None:  # steps 3-4 ran beside the previous iteration's steps 9-10
+        samples, ro, dyn, cost = (st.ahead[n] for n in ("samples", "rollouts", "dynamics", "cost"))
+        timer.seconds.update(st.ahead["seconds"])
+        timer.background.update(st.ahead["seconds"])
+    else:
+        samples, ro, dyn, cost = collect(comp, st.local, k, timer)
     if k == 0:  # catch pi_theta up to the initial controllers before linearizing it
         with timer("supervised"):
             supervised_update(comp, samples, st.local, optimizer, generator)
@@ -282,10 +299,28 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
                              max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback)
         ok = res.ok if res.ok is not None else torch.ones(M, dtype=torch.bool)
         new_local = _keep_failed(res.policy, st.local, ok)
-    with timer("supervised"):  # step 9
-        sl_loss = supervised_update(comp, samples, new_local, optimizer, generator)
-    with timer("evaluation"):
-        gro, dist = sample_global(comp)
+    # the next iteration's steps 3-4 need only new_local (seeded noise, the dynamics model's own
+    # state): a thread runs them beside steps 9-10 (torch and Warp release the GIL in their
+    # kernels). CPU only: Warp's scoped CUDA stream is per device, not per thread.
+    ahead = None
+    pending = None
+    if cfg.pipeline and comp.device.type == "cpu" and k + 1 < cfg.iterations:
+        model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
+        bg_timer = timer.for_iteration(k + 1)
+        pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
+    try:
+        with timer("supervised"):  # step 9
+            sl_loss = supervised_update(comp, samples, new_local, optimizer, generator)
+        with timer("evaluation"):
+            gro, dist = sample_global(comp)
+    finally:
+        if pending is not None:
+            with timer("background_wait"):
+                concurrent.futures.wait([pending])  # never return while it still changes the model
+    if pending is not None:
+        s1, ro1, dyn1, cost1 = pending.result()  # re-raises its error here
+        ahead = {"iteration": k + 1, "samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
+                 "seconds": dict(bg_timer.seconds), "model_state": model_state}
 
     d = task.cost.distance(samples.x)  # [M, N, T]
     safe = task.cost.safe_distance_cost(samples.x)  # [M, N]
@@ -318,9 +353,30 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"status_c{i}"] = res.status[i] if res.status else "none"
         m[f"update_ok_c{i}"] = int(bool(ok[i]))
     new = AlgoState(k + 1, new_local, step_mult, torch.where(ok.cpu(), res.eta.cpu(), st.eta.cpu()),
-                    prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost})
+                    prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost}, ahead=ahead)
     extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
     return new, {"metrics": m, **extras}
+
+
+def collect(comp: Components, local: LinearGaussianPolicy, k: int, timer: PhaseTimer):
+    """Steps 3-4 of iteration k: (samples, rollouts, fitted dynamics, mean cost expansion)."""
+    with timer("sampling"):  # step 3
+        samples, ro = sample_local(comp, local, k)
+    with timer("dynamics_fit"):  # step 4
+        dyn = comp.dynamics_model.update(samples)
+    with timer("cost_expansion"):
+        cost = mean_expansion_over_usable(comp.task.cost, samples)
+    return samples, ro, dyn, cost
+
+
+_PIPELINE: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:
+    global _PIPELINE
+    if _PIPELINE is None:
+        _PIPELINE = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dgps-pipeline")
+    return _PIPELINE
 
 
 def _keep_failed(new: LinearGaussianPolicy, old: LinearGaussianPolicy, ok: torch.Tensor) -> LinearGaussianPolicy:
@@ -391,7 +447,8 @@ def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows
         "optimizer": _to(optimizer.state_dict(), "cpu"),
         "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
         "numpy_rng": np.random.get_state(), "python_rng": random.getstate(),
-        "dynamics_model": _to(comp.dynamics_model.state_dict(), "cpu"), "metrics": rows,
+        "dynamics_model": _to(st.ahead["model_state"] if st.ahead is not None
+                              else comp.dynamics_model.state_dict(), "cpu"), "metrics": rows,
     }
     if comp.device.type == "cuda":
         ck["cuda_rng"] = torch.cuda.get_rng_state_all()
@@ -473,6 +530,9 @@ class _HookedTimer(PhaseTimer):
     """PhaseTimer that also passes each phase start to the crash-test hook (dgps.guards.test_hook)."""
 
     iteration: int = 0
+
+    def for_iteration(self, k: int) -> "PhaseTimer":
+        return _HookedTimer(iteration=k)
 
     @contextmanager
     def __call__(self, name: str):
@@ -580,7 +640,7 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
                 rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt, label="policy")
             for name, sec in timer.seconds.items():
                 m[f"seconds_{name}"] = sec
-            m["seconds_iteration"] = sum(timer.seconds.values())
+            m["seconds_iteration"] = timer.total()
             m, nonfinite = clean_metrics(m)
             m["n_nonfinite_metrics"] = len(nonfinite)
             if nonfinite:

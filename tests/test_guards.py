@@ -127,11 +127,14 @@ def blowup(monkeypatch):
     from physics import ArmDynamics
 
     orig = ArmDynamics.closed_loop
-    calls = {"n": 0}
+    calls = {0: 0, 1: 0}  # per kind of rollout: the iteration it belongs to
 
     def closed_loop(self, q0, qd0, horizon, controller):
-        it, phase = divmod(calls["n"], 2)  # per iteration: sampling, then evaluation
-        calls["n"] += 1
+        # sampling rolls out M * N = 4 * 3 trajectories, the evaluation one per condition; the
+        # pipeline runs iteration k + 1's sampling beside iteration k's evaluation
+        phase = 0 if q0.shape[0] == 12 else 1
+        it = calls[phase]
+        calls[phase] += 1
         row, at = (4, 7) if phase == 0 else (0, 5)
 
         def poisoned(t, q, qd, pose):

@@ -1,6 +1,6 @@
 """Crash safety: runs killed (SIGKILL) mid-sampling, mid-solve, mid-checkpoint-write and after the
 metrics write, or stopped by SIGTERM, resume to metrics and weights bitwise equal to an uninterrupted
-run of the same seed (CPU). Kill points come from the DGPS_TEST_KILL_AT hook (dgps.guards)."""
+run of the same seed (CPU); the pipelined loop equals the sequential one. Kill points come from the DGPS_TEST_KILL_AT hook (dgps.guards)."""
 import csv
 import os
 import signal
@@ -67,8 +67,9 @@ def killed(p):
 def test_sigkill_at_several_points_then_resume_is_bitwise_identical(reference, tmp_path):
     d = tmp_path / "run"
     ck = d / "checkpoints" / "last.pt"
-    # mid-sampling: control step 10 of iteration 1's rollouts
-    p = train(d, kill="iteration=1,phase=sampling,step=10")
+    # mid-sampling: control step 10 of iteration 2's rollouts, which the pipeline thread runs
+    # beside iteration 1's supervised step (before iteration 1's checkpoint)
+    p = train(d, kill="iteration=2,phase=sampling,step=10")
     assert killed(p), p.stderr[-2000:]
     assert load_checkpoint(ck)["iteration"] == 1 and len(metrics(d)) == 1
     # mid-solve: iteration 1 entering the dual solve
@@ -134,3 +135,12 @@ def test_linear_gaussian_objects_roundtrip_bitwise_with_cached_factors():
         assert type(back) is type(obj)
         for n, t in obj._all_tensors().items():
             assert torch.equal(getattr(back, n), t), n
+
+
+def test_pipeline_off_gives_the_same_run(reference, tmp_path):
+    """pipeline=false (steps 3-4 of iteration k+1 after iteration k, not beside its steps 9-10):
+    metrics and weights bitwise those of the default pipelined run."""
+    d = tmp_path / "sequential"
+    p = train(d, "pipeline=false")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert_same_run(reference, d)
