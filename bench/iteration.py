@@ -132,7 +132,7 @@ def scaling(args) -> int:
                   f"N={cfg.samples} device={args.device} ({dev}), median of iterations 2..{args.iterations}"
                   f"; peak memory: {'GPU allocated' if args.device.startswith('cuda') else 'process RSS so far'}")
             print(f"{'M':>6}{'total [s]':>11}{'first [s]':>11}{'peak GiB':>10}"
-                  + "".join(f"{p[:12]:>14}" for p in med))
+                  + "".join(f"{p[:13]:>14}" for p in med))
             header = True
         print(f"{n:>6}{tot:>11.3f}{_total(per_iter[0]):>11.3f}{peak:>10.2f}"
               + "".join(f"{med[p]:>14.3f}" for p in med), flush=True)
