@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU batch of the suite (run on the lent machine after bench/gpu_setup.sh): CUDA tests, then
 # the physics, lqg and whole-iteration benchmarks, the iteration scaling table over the number of
-# conditions and a profile of one iteration. Outputs go to $OUT (or ./gpu_out).
+# conditions after a profile of one iteration (the profile is shorter; rows of the table print as
+# they finish). Outputs go to $OUT (or ./gpu_out).
 # SKIP="physics lqg" skips parts (names: tests physics lqg iteration scaling profile).
 set -uo pipefail
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -16,8 +17,8 @@ want lqg && timeout "${LQG_TIMEOUT:-150}" python3 -m bench.lqg --device cuda --s
   --ref-repeats 1 --skip-loop 2>&1 | grep -v '^Module' | tee "$OUT/bench_lqg_cuda.txt"
 want iteration && timeout "${ITER_TIMEOUT:-150}" python3 -m bench.iteration --device cuda --iterations 3 2>&1 \
   | grep -v 'infeasible\|^Module' | tee "$OUT/bench_iteration_cuda.txt"
-want scaling && timeout "${SCALING_TIMEOUT:-240}" python3 -m bench.iteration --device cuda --iterations "${SCALING_ITERS:-3}" \
-  --conditions 4,64,1024 2>&1 | grep -v 'infeasible\|^Module' | tee "$OUT/bench_scaling_cuda.txt"
 want profile && timeout "${PROFILE_TIMEOUT:-120}" python3 -m bench.gpu_profile --conditions 4 2>&1 \
   | grep -v 'infeasible\|^Module' | tee "$OUT/gpu_profile.txt"
+want scaling && timeout "${SCALING_TIMEOUT:-240}" python3 -m bench.iteration --device cuda --iterations "${SCALING_ITERS:-3}" \
+  --conditions 4,64,1024 2>&1 | grep -v 'infeasible\|^Module' | tee "$OUT/bench_scaling_cuda.txt"
 exit 0

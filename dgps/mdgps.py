@@ -318,9 +318,14 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
             with timer("background_wait"):
                 concurrent.futures.wait([pending])  # never return while it still changes the model
     if pending is not None:
-        s1, ro1, dyn1, cost1 = pending.result()  # re-raises its error here
-        ahead = {"iteration": k + 1, "samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
-                 "seconds": dict(bg_timer.seconds), "model_state": model_state}
+        try:
+            s1, ro1, dyn1, cost1 = pending.result()
+            ahead = {"iteration": k + 1, "samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
+                     "seconds": dict(bg_timer.seconds), "model_state": model_state}
+        except Exception as e:  # noqa: BLE001 - iteration k+1 redoes the work and raises it there,
+            # after this iteration's checkpoint, exactly as with pipeline=false
+            comp.dynamics_model.load_state_dict(model_state)
+            log.info("pipeline: iteration %d's sampling/dynamics fit failed ahead (%s); redone in its turn", k + 1, e)
 
     d = task.cost.distance(samples.x)  # [M, N, T]
     safe = task.cost.safe_distance_cost(samples.x)  # [M, N]

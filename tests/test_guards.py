@@ -214,3 +214,28 @@ def test_interrupted_atomic_write_leaves_the_old_file(tmp_path):
         save_checkpoint(p, {"iteration": 2}, before_replace=interrupt)
     assert load_checkpoint(p)["iteration"] == 1
     assert [x.name for x in tmp_path.iterdir()] == ["last.pt"]
+
+
+def test_a_failure_in_the_pipeline_thread_surfaces_in_its_own_iteration(tmp_path, monkeypatch):
+    """Iteration 1's dynamics fit fails (deterministically: the model's second update). The
+    pipeline runs it ahead during iteration 0; the error must still come from iteration 1, after
+    iteration 0's checkpoint, with the model as it was (as with pipeline=false)."""
+    from dgps.dynamics_fit import FittedDynamics
+    from dgps.mdgps import run
+
+    orig, seen = FittedDynamics.update, []
+
+    def update(self, samples):
+        seen.append(self.n_updates)
+        if self.n_updates == 1:
+            raise ValueError("samples: planted failure of the second fit")
+        return orig(self, samples)
+
+    monkeypatch.setattr(FittedDynamics, "update", update)
+    cfg = small_config("iterations=3", "record=false", "figures=false")
+    with pytest.raises(ValueError, match="planted failure"):
+        run(cfg, tmp_path)
+    assert seen == [0, 1, 1]  # ahead in iteration 0's pipeline thread, then again in iteration 1
+    ck = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert ck["iteration"] == 1 and len(ck["metrics"]) == 1
+    assert ck["dynamics_model"]["n_updates"] == 1
