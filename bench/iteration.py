@@ -3,6 +3,11 @@
 `python -m bench.iteration [--device cpu] [--task planar3] [--iterations 4] [--algo dmdgps]`
 prints the median over iterations (the first one, which also trains the policy on the initial
 controllers and compiles kernels, is reported apart).
+
+Side by side against a baseline (these machines are noisy: alternate, compare medians):
+`--baseline-rev REV` runs that git revision (a temporary worktree) and `--baseline-overrides
+pipeline=false` this checkout with other config overrides; `--rounds` alternating rounds of one
+fresh process each, then a table of both medians per phase and their ratio.
 """
 from __future__ import annotations
 
@@ -26,7 +31,18 @@ def main(argv=None) -> int:
     ap.add_argument("--conditions", default="",
                     help="comma list of training-condition counts for a scaling table (the task's "
                          "conditions cycled, each copy's target shifted by a few mm), e.g. 4,64,1024")
+    ap.add_argument("--baseline-rev", default=None,
+                    help="git revision to time side by side with this checkout (temporary worktree)")
+    ap.add_argument("--baseline-overrides", nargs="*", default=None,
+                    help="config overrides of the side-by-side baseline, e.g. pipeline=false")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating rounds of the side-by-side mode")
     args = ap.parse_args(argv)
+    if args.baseline_rev is not None or args.baseline_overrides is not None:
+        if args.conditions:
+            ap.error("--conditions: not with a baseline (one table at a time)")
+        if args.rounds < 1:
+            ap.error(f"--rounds: must be >= 1, got {args.rounds}")
+        return side_by_side(args)
     if args.conditions:
         return scaling(args)
 
@@ -136,6 +152,84 @@ def scaling(args) -> int:
             header = True
         print(f"{n:>6}{tot:>11.3f}{_total(per_iter[0]):>11.3f}{peak:>10.2f}"
               + "".join(f"{med[p]:>14.3f}" for p in med), flush=True)
+    return 0
+
+
+def _parse_table(out: str) -> dict[str, float]:
+    """{phase: median seconds} from the table this module prints (any revision: name, first,
+    median, share); the total under "total"."""
+    rows, on = {}, False
+    for line in out.splitlines():
+        parts = line.split()
+        if parts[:1] == ["phase"]:
+            on = True
+        elif on and len(parts) >= 3:
+            try:
+                rows[parts[0]] = float(parts[2])
+            except ValueError:
+                continue
+            if parts[0] == "total":
+                break
+    if "total" not in rows:
+        raise RuntimeError(f"bench.iteration: no table in the output:\n{out[-2000:]}")
+    return rows
+
+
+def side_by_side(args) -> int:
+    import os
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    common = ["--device", args.device, "--task", args.task, "--algo", args.algo, "--dynamics", args.dynamics,
+              "--iterations", str(args.iterations), "--horizon", str(args.horizon)]
+    tmp = Path(tempfile.mkdtemp(prefix="dgps-bench-"))
+    base_dir, label = root, "baseline (" + " ".join(args.baseline_overrides or []) + ")"
+    if args.baseline_rev is not None:
+        base_dir, label = tmp / "baseline", f"baseline {args.baseline_rev}"
+        subprocess.run(["git", "worktree", "add", "--detach", str(base_dir), args.baseline_rev], cwd=root,
+                       check=True, capture_output=True, text=True)
+    runs = {"baseline": (base_dir, [*args.overrides, *(args.baseline_overrides or [])]),
+            "this checkout": (root, args.overrides)}
+    results = {name: [] for name in runs}
+    try:
+        for r in range(args.rounds):
+            for name, (cwd, ov) in runs.items():
+                env = dict(os.environ, PYTHONPATH=str(cwd),
+                           WARP_CACHE_PATH=str(tmp / "warp_baseline") if cwd != root
+                           else os.environ.get("WARP_CACHE_PATH", str(root / ".cache" / "warp")))
+                cmd = [sys.executable, "-m", "bench.iteration", *common] + (["--overrides", *ov] if ov else [])
+                p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+                if p.returncode != 0:
+                    raise RuntimeError(f"{name}: {' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+                results[name].append(_parse_table(p.stdout))
+                print(f"round {r + 1}/{args.rounds}, {name}: {results[name][-1]['total']:.3f} s per iteration",
+                      flush=True)
+    finally:
+        if args.baseline_rev is not None:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=root, capture_output=True)
+    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
+    print(f"# bench.iteration side by side: task={args.task} algo={args.algo} T={args.horizon} device={args.device} "
+          f"({dev}); {args.rounds} alternating rounds, each the median of iterations 2..{args.iterations}; "
+          f"baseline = {label}")
+    phases = list(dict.fromkeys(p.rstrip("*") for res in results.values() for d in res for p in d))
+    phases = [p for p in phases if p != "total"] + ["total"]
+    print(f"{'phase':<16}{'baseline [s]':>14}{'this [s]':>12}{'ratio':>8}   rounds (baseline | this)")
+
+    def val(d, p):  # a phase's own row (0 in later iterations when pipelined) plus its "*" row
+        return d.get(p, 0.0) + d.get(p + "*", 0.0)
+
+    for p in phases:
+        b = [val(d, p) for d in results["baseline"]]
+        c = [val(d, p) for d in results["this checkout"]]
+        mb, mc = statistics.median(b), statistics.median(c)
+        ratio = f"{mb / mc:.2f}x" if mc > 0 else "-"
+        star = "*" if any(p + "*" in d for res in results.values() for d in res) else ""
+        print(f"{p + star:<16}{mb:>14.3f}{mc:>12.3f}{ratio:>8}   "
+              + " ".join(f"{v:.3f}" for v in b) + " | " + " ".join(f"{v:.3f}" for v in c))
+    print("ratio = baseline / this (above 1: this checkout is faster); * ran in the pipeline thread in at "
+          "least one of them, not in its total")
     return 0
 
 
