@@ -45,9 +45,10 @@ figures: $(STAMP)
 N_JOBS ?= 2
 SEEDS  ?= 0,1,2,3,4
 SWEEP_ARGS = --multirun hydra/launcher=joblib hydra.launcher.n_jobs=$(N_JOBS) seed=$(SEEDS) \
-	record=false figures=false progress=false
+	record=false figures=false progress=false pipeline=false
 sweeps: sweep-planar3 sweep-arm7 sweep-dynamics
-# one solver thread per job: N_JOBS processes already share the cores (results do not depend on it)
+# one solver thread and no pipeline thread per job: N_JOBS processes already share the cores
+# (results do not depend on either)
 sweep-planar3 sweep-arm7 sweep-dynamics: export DGPS_LQG_THREADS = 1
 
 sweep-planar3: $(STAMP)
