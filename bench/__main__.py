@@ -6,6 +6,10 @@ import importlib
 import sys
 
 SUITE = ["bench.physics", "bench.lqg", "bench.iteration"]
+# the suite's side-by-side baseline of each benchmark where it is not built in (physics: autodiff
+# against finite differences, lqg: the sequential original scheme); on the CPU the iteration runs
+# against the sequential loop (the pipeline is CPU-only)
+CPU_BASELINE = {"bench.iteration": ["--baseline-overrides", "pipeline=false", "--rounds", "2"]}
 
 
 def main() -> int:
@@ -22,7 +26,8 @@ def main() -> int:
         except ModuleNotFoundError as e:
             print(f"(skipped: {e})")
             continue
-        rc = mod.main(["--device", args.device, *rest])
+        extra = CPU_BASELINE.get(name, []) if args.device == "cpu" and not rest else []
+        rc = mod.main(["--device", args.device, *extra, *rest])
         if rc:
             failed.append(name)
     if failed:
