@@ -48,7 +48,7 @@ def main(argv=None) -> int:
 
     cfg = _config(args)
     comp, per_iter = _phase_seconds(cfg, args.iterations, args.device)
-    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
+    dev = _device_name(args.device)
     print(f"# bench.iteration: task={args.task} algo={args.algo} dynamics={args.dynamics} T={cfg.horizon} "
           f"M={comp.task.n_train} N={cfg.samples} device={args.device} ({dev}), torch {torch.__version__}, "
           f"threads={torch.get_num_threads()}")
@@ -102,6 +102,10 @@ def _phase_seconds(cfg, iterations: int, device: str):
     return comp, per_iter
 
 
+def _device_name(device: str) -> str:
+    return torch.cuda.get_device_name() if device.startswith("cuda") else platform.processor() or "cpu"
+
+
 def _total(d: dict) -> float:
     return sum(v for n, v in d.items() if not n.endswith("*"))
 
@@ -128,7 +132,7 @@ def scaling(args) -> int:
     """Seconds per iteration (median of the later ones) and per phase against the number of
     training conditions; each row is printed as soon as it is measured (a run that dies at a
     large M keeps the smaller rows), with the first iteration and the peak memory."""
-    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
+    dev = _device_name(args.device)
     header = False
     for n in [int(v) for v in args.conditions.split(",") if v]:
         cfg = _config(args)
@@ -177,6 +181,7 @@ def _parse_table(out: str) -> dict[str, float]:
 
 def side_by_side(args) -> int:
     import os
+    import shutil
     import subprocess
     import tempfile
     from pathlib import Path
@@ -209,7 +214,8 @@ def side_by_side(args) -> int:
     finally:
         if args.baseline_rev is not None:
             subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=root, capture_output=True)
-    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or "cpu"
+        shutil.rmtree(tmp, ignore_errors=True)
+    dev = _device_name(args.device)
     print(f"# bench.iteration side by side: task={args.task} algo={args.algo} T={args.horizon} device={args.device} "
           f"({dev}); {args.rounds} alternating rounds, each the median of iterations 2..{args.iterations}; "
           f"baseline = {label}")

@@ -320,7 +320,7 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     if pending is not None:
         try:
             s1, ro1, dyn1, cost1 = pending.result()
-            ahead = {"iteration": k + 1, "samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
+            ahead = {"samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
                      "seconds": dict(bg_timer.seconds), "model_state": model_state}
         except Exception as e:  # noqa: BLE001 - iteration k+1 redoes the work and raises it there,
             # after this iteration's checkpoint, exactly as with pipeline=false

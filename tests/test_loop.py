@@ -92,4 +92,4 @@ def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():
         got = laplace_costs(*triples, block=block)
         for (pol, dyn, cost), g in zip(triples, got):
             ref = expected_cost(*forward_pass(pol, dyn), cost)[0]
-            assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-12, atol=0)
+            assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-13, atol=0)

@@ -588,26 +588,29 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         condition_block = M if like.device.type == "cuda" else 128
     if condition_block < 1:
         raise ValueError(f"condition_block: must be >= 1 (or None), got {condition_block}")
-    if M > condition_block:
-        part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
-        eta0 = None if eta_init is None else torch.as_tensor(eta_init, dtype=like.dtype,
-                                                                 device=like.device).expand(M)
-        return _concat_results([
-            dualist_update(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b),
-                           eps_t[a:b], part(chi_t, a, b), part(xi_t, a, b), max_omega=max_omega,
-                           max_nu=max_nu, min_eta=min_eta, max_eta=max_eta, kl_tol=kl_tol,
-                           eta_init=part(eta0, a, b), n_eta=n_eta, n_eta_pair=n_eta_pair,
-                           max_eta_sweeps=max_eta_sweeps, max_rounds=max_rounds, grid=grid,
-                           pair_eta_decades=pair_eta_decades, max_candidates=max_candidates,
-                           infeasible=infeasible, backend=backend, condition_block=condition_block)
-            for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
     opt = dict(max_omega=float(max_omega), max_nu=float(max_nu), min_eta=float(min_eta),
                max_eta=float(max_eta), kl_tol=float(kl_tol), n_eta=int(n_eta),
                n_eta_pair=int(n_eta_pair), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
                max_candidates=int(max_candidates), infeasible=infeasible)
-    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t,
-                    _resolve_backend(backend, like))
+    backend = _resolve_backend(backend, like)
+    if M <= condition_block:
+        return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend)
+    eta0 = None if eta_init is None else torch.as_tensor(eta_init, dtype=like.dtype, device=like.device).expand(M)
+    part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
+    return _concat_results([
+        _solve_block(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b), eps_t[a:b],
+                     part(chi_t, a, b), part(xi_t, a, b), part(eta0, a, b), opt, backend)
+        for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
+
+
+def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt: dict,
+                 backend: str) -> DualistResult:
+    """Steps 1-4 of the module docstring for one block of conditions (arguments checked)."""
+    M, like = dynamics.M, dynamics.F
+    kl_tol, infeasible = opt["kl_tol"], opt["infeasible"]
+    min_eta, max_eta = opt["min_eta"], opt["max_eta"]
+    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, backend)
     dt, dev = like.dtype, like.device
     lmin, lmax = math.log(min_eta), math.log(max_eta)
 
