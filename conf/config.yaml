@@ -22,6 +22,7 @@ progress: true
 checkpoint_every: 1
 threads: 1         # torch CPU threads (small batched ops run best on one)
 pipeline: true     # CPU: sample + fit dynamics of iteration k+1 in a thread beside k's supervised step (same numbers)
+supervised_worker: true  # with the pipeline: the supervised step's Adam loop in a child process (same numbers)
 resume: null
 
 # Shared by every algorithm variant (the authors' values); algo/*.yaml set what differs.

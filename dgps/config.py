@@ -131,12 +131,13 @@ class Config:
     checkpoint_every: int = 1
     threads: int = 1  # torch CPU threads: the solver's many small batched ops run best on one
     pipeline: bool = True  # next iteration's sampling + dynamics fit beside this one's steps 9-10
+    supervised_worker: bool = True  # with the pipeline: step 9's Adam loop in a child process (no shared GIL)
     resume: Optional[str] = None
 
 
 # fields that may change when a run is resumed: they do not change the numbers of the run
 RUN_CONTROL_FIELDS = ("iterations", "device", "record", "spawn_viewer", "record_stride", "figures", "progress",
-                      "checkpoint_every", "resume", "pipeline")
+                      "checkpoint_every", "resume", "pipeline", "supervised_worker")
 
 
 def to_typed(cfg: DictConfig | dict, check_task: bool = True) -> Config:

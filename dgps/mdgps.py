@@ -15,6 +15,7 @@ which samples step 9 sees; the exploration noise is identical across variants.
 """
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import logging
 import time
@@ -104,6 +105,8 @@ def build(cfg: Config) -> Components:
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
                                  cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)
+    if cfg.pipeline and cfg.supervised_worker and device.type == "cpu" and cfg.iterations > 1:
+        supervised_worker(cfg.threads)  # the child imports torch while iteration 0 runs
     torch.manual_seed(cfg.seed)
     policy = GlobalPolicy(task.dX, task.dU, hidden=tuple(cfg.task.policy.hidden)).to(device)
     return Components(cfg, robot, task, sim, model, policy, device, train_ids, test_ids)
@@ -229,14 +232,15 @@ def initial_state(comp: Components) -> AlgoState:
 
 
 def supervised_update(comp: Components, samples: SampleBatch, local: LinearGaussianPolicy,
-                      optimizer: torch.optim.Optimizer, generator: torch.Generator) -> float:
-    """Step 9 (eq. 13): fit pi_theta to the local controllers at every kept sample state."""
+                      optimizer: torch.optim.Optimizer, generator: torch.Generator, worker=None) -> float:
+    """Step 9 (eq. 13): fit pi_theta to the local controllers at every kept sample state
+    (the Adam loop in `worker`'s process if given: same numbers)."""
     from dgps.policy import closed_form_covariance, supervised_step, supervised_targets
 
     pc = comp.cfg.task.policy
     x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst)
     losses = supervised_step(comp.policy, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size,
-                             lr=pc.lr, generator=generator, optimizer=optimizer)
+                             lr=pc.lr, generator=generator, optimizer=optimizer, worker=worker)
     comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True).to(comp.policy.action_cov))
     return float(losses[-50:].mean()) if len(losses) else float("nan")
 
@@ -304,13 +308,16 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     # kernels). CPU only: Warp's scoped CUDA stream is per device, not per thread.
     ahead = None
     pending = None
+    worker = None
     if cfg.pipeline and comp.device.type == "cpu" and k + 1 < cfg.iterations:
         model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
         bg_timer = timer.for_iteration(k + 1)
         pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
+        # the Adam loop's small ops would share this process's GIL with the thread's
+        worker = supervised_worker(cfg.threads) if cfg.supervised_worker else None
     try:
         with timer("supervised"):  # step 9
-            sl_loss = supervised_update(comp, samples, new_local, optimizer, generator)
+            sl_loss = supervised_update(comp, samples, new_local, optimizer, generator, worker)
         with timer("evaluation"):
             gro, dist = sample_global(comp)
     finally:
@@ -382,6 +389,23 @@ def _pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:
     if _PIPELINE is None:
         _PIPELINE = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dgps-pipeline")
     return _PIPELINE
+
+
+_WORKER = None
+
+
+def supervised_worker(threads: int):
+    """The process-wide `SupervisedWorker` (started on first use, or early by `build`; replaced
+    if the thread count changes; closed when this process exits)."""
+    global _WORKER
+    from dgps.supervised_worker import SupervisedWorker
+
+    if _WORKER is None or _WORKER.threads != threads:
+        if _WORKER is not None:
+            _WORKER.close()
+        _WORKER = SupervisedWorker(threads)
+        atexit.register(_WORKER.close)
+    return _WORKER
 
 
 def _keep_failed(new: LinearGaussianPolicy, old: LinearGaussianPolicy, ok: torch.Tensor) -> LinearGaussianPolicy:

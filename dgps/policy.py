@@ -16,6 +16,7 @@ from torch import nn
 
 from dgps.good_bad import drop_worst_mask
 from dgps.lqg import LinearGaussianPolicy
+from dgps.packed_adam import minibatches as _minibatches, packed_adam_loop
 from dgps.samples import SampleBatch
 
 __all__ = ["GlobalPolicy", "eq13_loss", "supervised_step", "closed_form_covariance",
@@ -91,13 +92,15 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
                     precision: torch.Tensor, iterations: int = 5000, batch_size: int | None = 128,
                     lr: float = 1e-3, generator: torch.Generator | None = None,
                     optimizer: torch.optim.Optimizer | None = None,
-                    weight_decay: float = 0.0) -> torch.Tensor:
+                    weight_decay: float = 0.0, worker=None) -> torch.Tensor:
     """Minimize the eq. 13 mean term by Adam (minibatches drawn with `generator`).
 
     x [S, dX], mu_target [S, dU], precision [S, dU, dU] (SPD). batch_size None: full batch.
     Sets the input standardization from x on first use. Pass `optimizer` to keep Adam's state
     across iterations of the algorithm (else a fresh Adam). Returns losses [iterations]
     (minibatch loss before each update; on the inputs' device, no host sync inside the loop).
+    worker: a `dgps.supervised_worker.SupervisedWorker` to run the Adam loop in (CPU, fused Adam
+    from `make_optimizer`; the same numbers, without sharing this process's GIL).
     """
     S = x.shape[0]
     if x.dim() != 2 or x.shape[1] != policy.dX:
@@ -128,20 +131,11 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
     chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + 1 + policy.dU * (1 + policy.dU)))))
     policy.train()
     if _packed_adam_applies(opt, linears):
-        losses = _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+        losses = _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker)
     else:
         losses = _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
     policy.eval()
     return losses
-
-
-def _minibatches(xs, mus, P, idx_all, start, stop):
-    """Minibatches start..stop-1 as lists of [B, .] views (one gather per chunk, not 3 per step)."""
-    if idx_all is None:  # full batch
-        n = stop - start
-        return [xs] * n, [mus] * n, [P] * n
-    i = idx_all[start:stop]
-    return xs[i].unbind(0), mus[i].unbind(0), P[i].unbind(0)
 
 
 def _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch.Tensor:
@@ -184,16 +178,11 @@ def _packed_adam_applies(opt: torch.optim.Optimizer, linears: list[nn.Linear]) -
 
 
 @torch.no_grad()
-def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch.Tensor:
-    """The supervised loop with the parameters and Adam's moments packed into one flat vector.
-
-    Layer l is the contiguous [out, in + 1] block [W | b] of the vector and every activation
-    buffer carries a trailing ones column, so the bias rides in the matrix products (forward and
-    gradient) and one fused-Adam call per step updates every parameter. All buffers are
-    preallocated and written with `out=`: a step is 5 L ops for L layers (15 for two hidden
-    layers), against about 35 ops and Adam.step's Python layer before (bench/NOTES.md, change
-    9). At the end the parameters and the optimizer state are written back as `opt.step()` would
-    have left them (same elementwise Adam; tests/test_policy.py compares with the plain loop).
+def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=None) -> torch.Tensor:
+    """The supervised loop on the parameters and Adam's moments packed into one flat vector
+    (`dgps.packed_adam.packed_adam_loop`; in `worker`'s process if given). At the end the
+    parameters and the optimizer state are written back as `opt.step()` would have left them
+    (same elementwise Adam; tests/test_policy.py compares with the plain loop).
     """
     dt, dev = xs.dtype, xs.device
     if iterations == 0:
@@ -222,57 +211,14 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch
         exp_avg_sq = pack(lambda l: opt.state[l.weight]["exp_avg_sq"],
                           lambda l: opt.state[l.bias]["exp_avg_sq"])
         step = opt.state[linears[0].weight]["step"].detach().clone()
-    # Adam's step counter for every step of the loop, precomputed (no increment op per step)
-    step_at = (step + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)).unbind(0)
-    grad = torch.zeros_like(theta)
-    W, dW = blocks(theta), blocks(grad)
-    W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
-    W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
-    B = xs.shape[0] if idx_all is None else idx_all.shape[1]
-    L = len(linears)
-    ones = torch.ones(xs.shape[0], 1, dtype=dt, device=dev)
-    xs1 = torch.cat([xs, ones], 1)            # inputs with the ones column
-    acts = [None] + [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
-    hidden = [None] + [a[:, :-1] for a in acts[1:]]
-    pre = [torch.empty(B, o, dtype=dt, device=dev) for o, _ in shapes[:-1]]
-    back = [None] + [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
-    back_t = [None] + [b.t() for b in back[1:]]
-    d, Pd = torch.empty(B, shapes[-1][0], dtype=dt, device=dev), torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
-    d_col, Pd_col, d_flat, Pd_flat, Pd_t = d.unsqueeze(-1), Pd.unsqueeze(-1), d.view(-1), Pd.view(-1), Pd.t()
-    # the output gradient is (2 / B) P d: scale P once, subtract mu inside the last product
-    P2, neg_mus = P * (2.0 / B), -mus
-    losses = torch.empty(iterations, dtype=dt, device=dev)
-    loss_at = losses.unbind(0)
-    b1, b2 = g["betas"]
-    hyper = dict(amsgrad=False, lr=g["lr"], beta1=b1, beta2=b2, weight_decay=g["weight_decay"],
-                 eps=g["eps"], maximize=False, grad_scale=None, found_inf=None)
-    threshold_backward = torch.ops.aten.threshold_backward.grad_input
-    # the loop's buffers and views were made above, outside: inside, only in-place writes to
-    # them (allowed on normal tensors) and temporaries; no version counters or autograd dispatch
-    with torch.inference_mode():
-        for start in range(0, iterations, chunk):
-            stop = min(iterations, start + chunk)
-            Xc, Mc, Pc = _minibatches(xs1, neg_mus, P2, idx_all, start, stop)
-            for j in range(stop - start):
-                acts[0] = Xc[j]
-                for l in range(L - 1):
-                    torch.mm(acts[l], W_t[l], out=pre[l])
-                    torch.clamp_min(pre[l], 0, out=hidden[l + 1])
-                torch.addmm(Mc[j], acts[L - 1], W_t[L - 1], out=d)   # d = mu_theta(x) - mu
-                torch.bmm(Pc[j], d_col, out=Pd_col)                   # d loss / d output
-                torch.dot(Pd_flat, d_flat, out=loss_at[start + j])    # (2 / B) sum_s d' P d
-                gout, gout_t = Pd, Pd_t
-                for l in range(L - 1, -1, -1):
-                    torch.mm(gout_t, acts[l], out=dW[l])
-                    if l:
-                        torch.mm(gout, W_no_bias[l], out=back[l])
-                        threshold_backward(back[l], hidden[l], 0, grad_input=back[l])
-                        gout, gout_t = back[l], back_t[l]
-                torch._fused_adam_([theta], [grad], [exp_avg], [exp_avg_sq], [], [step_at[start + j]],
-                                   **hyper)
-    losses.mul_(0.5)
-    step = step_at[-1]
-    for v, m1, m2, lin in zip(W, blocks(exp_avg), blocks(exp_avg_sq), linears):
+    hyper = {k: g[k] for k in ("lr", "betas", "eps", "weight_decay")}
+    args = (theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, chunk, hyper)
+    if worker is not None and dev.type == "cpu":
+        theta, exp_avg, exp_avg_sq, losses = worker.run(*args)
+    else:
+        losses = packed_adam_loop(*args)
+    step = step + iterations
+    for v, m1, m2, lin in zip(blocks(theta), blocks(exp_avg), blocks(exp_avg_sq), linears):
         for p, sl in ((lin.weight, (slice(None), slice(None, -1))), (lin.bias, (slice(None), -1))):
             p.copy_(v[sl])
             opt.state[p] = {"step": step.clone(), "exp_avg": m1[sl].contiguous(),

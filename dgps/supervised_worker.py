@@ -1,0 +1,126 @@
+"""A child process for the supervised step's Adam loop (`dgps.packed_adam.packed_adam_loop`).
+
+With `pipeline=true` a thread samples and fits the next iteration while the main thread runs the
+supervised step. Both issue thousands of small torch ops, each of which takes the GIL to parse
+its arguments, so in one process they slow each other down (bench/NOTES.md, change 14). In a
+child process the loop has its own interpreter: the main thread only waits on a pipe.
+
+The child runs the same ops on the same inputs with the same number of torch threads, compiled
+by TorchScript (it holds the GIL throughout, which here is the child's alone), so its results are
+bitwise those of the in-process eager loop (tests/test_supervised_worker.py). It is a
+plain `python -m dgps.supervised_worker` subprocess, not multiprocessing's spawn, which would
+re-import the parent's main module (hydra, warp) in the child. Messages are pickled tuples over
+two pipes; a child that died is restarted once per call, and its error is raised here.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import threading
+import traceback
+
+__all__ = ["SupervisedWorker", "WorkerError"]
+
+
+class WorkerError(RuntimeError):
+    """The worker process failed or exited; the message carries its traceback or exit code."""
+
+
+class SupervisedWorker:
+    """Runs `packed_adam_loop(*args)` in a child process: `run(*args)` returns the updated
+    (theta, exp_avg, exp_avg_sq, losses). threads: torch CPU threads in the child (as the
+    parent's, for bitwise-equal results). The child starts at construction (importing torch
+    takes seconds) and exits on `close()` or when this process ends (its pipe closes)."""
+
+    def __init__(self, threads: int = 1):
+        if threads < 1:
+            raise ValueError(f"threads: must be >= 1, got {threads}")
+        self.threads = int(threads)
+        self._lock = threading.Lock()
+        self._proc = None
+        self._start()
+
+    def _start(self) -> None:
+        to_child_r, to_child_w = os.pipe()
+        from_child_r, from_child_w = os.pipe()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "dgps.supervised_worker", str(to_child_r), str(from_child_w), str(self.threads)],
+            pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL)
+        os.close(to_child_r)
+        os.close(from_child_w)
+        self._send = os.fdopen(to_child_w, "wb")
+        self._recv = os.fdopen(from_child_r, "rb")
+
+    def _call(self, args):
+        pickle.dump(args, self._send, protocol=pickle.HIGHEST_PROTOCOL)
+        self._send.flush()
+        return pickle.load(self._recv)
+
+    def run(self, *args):
+        with self._lock:
+            try:
+                out = self._call(args)
+            except (BrokenPipeError, EOFError, OSError):  # the child died: one fresh one
+                self._close_pipes()
+                code = self._proc.wait()
+                self._start()
+                try:
+                    out = self._call(args)
+                except (BrokenPipeError, EOFError, OSError) as e:
+                    raise WorkerError(f"supervised worker exited (code {self._proc.poll()}, "
+                                      f"before that {code})") from e
+        if isinstance(out, str):
+            raise WorkerError("supervised worker failed:\n" + out)
+        return out
+
+    def _close_pipes(self) -> None:
+        for f in (self._send, self._recv):
+            try:
+                f.close()
+            except OSError:
+                pass
+
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        self._close_pipes()
+        try:
+            self._proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._proc = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
+    import torch
+
+    from dgps.packed_adam import packed_adam_loop
+
+    torch.set_num_threads(threads)
+    recv, send = os.fdopen(recv_fd, "rb"), os.fdopen(send_fd, "wb")
+    while True:
+        try:
+            args = pickle.load(recv)
+        except EOFError:  # the parent closed the pipe or exited
+            return
+        try:
+            theta, exp_avg, exp_avg_sq = args[0], args[1], args[2]
+            losses = packed_adam_loop(*args, scripted=True)  # the GIL is this process's alone
+            out = (theta, exp_avg, exp_avg_sq, losses)
+        except Exception:  # noqa: BLE001 - reported to the parent, which raises it
+            out = traceback.format_exc()
+        pickle.dump(out, send, protocol=pickle.HIGHEST_PROTOCOL)
+        send.flush()
+
+
+if __name__ == "__main__":
+    _serve(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))
