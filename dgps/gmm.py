@@ -85,38 +85,76 @@ class GMM:
         return GMM(*(t.to(device=device, dtype=dtype) for t in (self.weights, self.means, self.covs)))
 
 
-def _component_log_prob(z: torch.Tensor, log_w: torch.Tensor, means: torch.Tensor,
-                        chol: torch.Tensor) -> torch.Tensor:
-    """[B, Q, D] points, log_w [B, K], means [B, K, D], chol [B, K, D, D] -> [B, Q, K]."""
-    B, Q, D = z.shape
-    K = means.shape[1]
-    inv_l = torch.linalg.solve_triangular(
-        chol, torch.eye(D, dtype=z.dtype, device=z.device).expand_as(chol), upper=False)
-    a_mu = (inv_l @ means.unsqueeze(-1)).squeeze(-1)  # L^-1 mu  [B, K, D]
-    half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)  # [B, K]
-    const = log_w - half_logdet - 0.5 * D * math.log(2 * math.pi)
-    # all K whitenings in one matrix product: column block k of Wt is (L_k^-1)'
-    Wt = inv_l.mT.permute(0, 2, 1, 3).reshape(B, D, K * D)
-    out = []
-    step = _chunk_rows(z, B * K * D)
-    for s in range(0, Q, step):
-        y = (z[:, s:s + step] @ Wt).view(B, -1, K, D) - a_mu[:, None]
-        out.append(const[:, None] - 0.5 * y.square().sum(-1))
-    return torch.cat(out, dim=1)
+def _quadratic_features(z: torch.Tensor) -> torch.Tensor:
+    """phi(z) = [z_i z_j for i <= j (row-major upper triangle), z, 1]: z [..., D] -> [..., D(D+1)/2 + D + 1].
+
+    A Gaussian's log-density and a cluster's weighted moments are both linear in phi(z), so the
+    E-step is one product phi(z) @ coefficients and the M-step one product resp' @ phi(z)
+    (bench/NOTES.md, change 16)."""
+    D = z.shape[-1]
+    return torch.cat([z[..., i:i + 1] * z[..., i:] for i in range(D)] + [z, torch.ones_like(z[..., :1])], -1)
 
 
-def _m_step(z: torch.Tensor, wr: torch.Tensor, psi: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """MAP update. z [B, P, D], wr [B, P, K] (weight x responsibility), psi [B] -> weights, means, covs."""
-    nk = wr.sum(1)  # [B, K]
+class _Features:
+    """phi of the points z [B, P, D], computed once and kept when it fits in `cache_bytes`, else
+    recomputed per chunk of rows at every use (per-condition mixtures at large M)."""
+
+    def __init__(self, z: torch.Tensor, cache_bytes: int = 1 << 28):
+        B, P, D = z.shape
+        self.z, self.P = z, P
+        self.F = D * (D + 1) // 2 + D + 1
+        whole = B * P * self.F * z.element_size() <= cache_bytes
+        self.step = P if whole else _chunk_rows(z, B * self.F)
+        self._cached = _quadratic_features(z) if whole else None
+
+    def chunks(self):
+        """(row slice, phi [B, rows, F]) pairs covering the P points in order."""
+        if self._cached is not None:
+            yield slice(0, self.P), self._cached
+            return
+        for s in range(0, self.P, self.step):
+            yield slice(s, s + self.step), _quadratic_features(self.z[:, s:s + self.step])
+
+
+def _log_prob_coefficients(log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """Coefficients c [B, F, K] with phi(z) @ c = log pi_k + log N(z | mu_k, L_k L_k'), from
+    log_w [B, K], means [B, K, D], chol [B, K, D, D]: -1/2 (z - mu)' P (z - mu) expanded in z."""
+    D = means.shape[-1]
+    prec = torch.cholesky_inverse(chol)  # [B, K, D, D]
+    b = (prec @ means.unsqueeze(-1)).squeeze(-1)  # P mu
+    half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)
+    const = log_w - half_logdet - 0.5 * D * math.log(2 * math.pi) - 0.5 * (b * means).sum(-1)
+    iu, ju = torch.triu_indices(D, D, device=means.device)
+    twice_off = torch.where(iu == ju, 0.5, 1.0).to(means.dtype)  # z_i z_j appears twice when i != j
+    quad = -prec[..., iu, ju] * twice_off
+    return torch.cat([quad, b, const[..., None]], -1).mT
+
+
+def _component_log_prob(z, log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """z [B, Q, D] points (or their `_Features`), log_w [B, K], means [B, K, D], chol [B, K, D, D]
+    -> log pi_k + log N(z | mu_k, Sigma_k), [B, Q, K]."""
+    feats = z if isinstance(z, _Features) else _Features(z, cache_bytes=0)
+    coef = _log_prob_coefficients(log_w, means, chol)
+    return torch.cat([phi @ coef for _, phi in feats.chunks()], dim=1)
+
+
+def _m_step(feats: _Features, wr: torch.Tensor, psi: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """MAP update. feats: phi of the points z [B, P, D]; wr [B, P, K] (weight x responsibility),
+    psi [B] -> weights, means, covs. resp' phi gives every cluster's weight, first and (upper
+    triangle of the) second moments at once."""
+    D = feats.z.shape[-1]
+    acc = sum(wr[:, rows].mT @ phi for rows, phi in feats.chunks())  # [B, K, F]
+    n_tri = D * (D + 1) // 2
+    nk = acc[..., -1]  # [B, K]
     wtot = nk.sum(-1, keepdim=True)
     nk_safe = nk.clamp_min(1e-10 * wtot)  # an empty cluster gets weight 0 and a wide, SPD shape
-    means = torch.einsum("bpk,bpd->bkd", wr, z) / nk_safe[..., None]
-    B, P, D = z.shape
-    step = _chunk_rows(z, B * wr.shape[-1] * D)
-    second = sum(torch.einsum("bpk,bpd,bpe->bkde", wr[:, s:s + step], z[:, s:s + step], z[:, s:s + step])
-                 for s in range(0, P, step))
+    means = acc[..., n_tri:n_tri + D] / nk_safe[..., None]
+    iu, ju = torch.triu_indices(D, D, device=wr.device)
+    second = acc.new_empty(*acc.shape[:-1], D, D)
+    second[..., iu, ju] = acc[..., :n_tri]
+    second[..., ju, iu] = acc[..., :n_tri]
     scatter = second - nk[..., None, None] * means[..., :, None] * means[..., None, :]
-    eye = torch.eye(z.shape[-1], dtype=z.dtype, device=z.device)
+    eye = torch.eye(D, dtype=wr.dtype, device=wr.device)
     covs = (scatter + psi[:, None, None, None] * eye) / nk_safe[..., None, None]
     covs = 0.5 * (covs + covs.mT)
     return nk / wtot, means, covs
@@ -182,6 +220,7 @@ def fit_gmm(z: torch.Tensor, w: torch.Tensor | None = None, *, n_clusters: int =
     K = n_clusters
     off, scale = _standardize(z, w)
     zs = (z - off[:, None]) / scale[:, None]
+    feats = _Features(zs)
     psi = reg * w.sum(-1) / K
 
     if init is not None:
@@ -196,13 +235,13 @@ def fit_gmm(z: torch.Tensor, w: torch.Tensor | None = None, *, n_clusters: int =
         centers = kmeanspp_init(zs, w, K, generator)
         d2 = ((zs[:, :, None] - centers[:, None]) ** 2).sum(-1)  # [B, P, K]
         hard = torch.nn.functional.one_hot(d2.argmin(-1), K).to(z.dtype)
-        pi, mu, cov = _m_step(zs, w[..., None] * hard, psi)
+        pi, mu, cov = _m_step(feats, w[..., None] * hard, psi)
 
     hist = []
     wsum = w.sum(-1)
     for it in range(iters + 1):
         chol = safe_cholesky(cov)
-        lp = _component_log_prob(zs, pi.log(), mu, chol)
+        lp = _component_log_prob(feats, pi.log(), mu, chol)
         lse = torch.logsumexp(lp, dim=-1)
         prec_tr = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1).sum((-1, -2))  # sum_k tr
         obj = ((w * lse).sum(-1) - 0.5 * psi * prec_tr) / wsum
@@ -210,7 +249,7 @@ def fit_gmm(z: torch.Tensor, w: torch.Tensor | None = None, *, n_clusters: int =
         if it == iters or (it > 0 and bool(((obj - hist[-2]) < tol * obj.abs().clamp_min(1.0)).all())):
             break
         resp = torch.exp(lp - lse[..., None])
-        pi, mu, cov = _m_step(zs, w[..., None] * resp, psi)
+        pi, mu, cov = _m_step(feats, w[..., None] * resp, psi)
     gmm = GMM(pi, mu * scale[:, None] + off[:, None],
               cov * scale[:, None, :, None] * scale[:, None, None, :])
     return gmm, torch.stack(hist, -1)

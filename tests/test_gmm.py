@@ -25,9 +25,11 @@ def _mixture(seed: int, P: int = 1500):
 def test_em_never_decreases_objective(K):
     z, *_ = _mixture(0)
     gen = torch.Generator().manual_seed(1)
-    _, hist = fit_gmm(z[None], n_clusters=K, iters=60, tol=0.0, reg=1e-3, generator=gen)
+    # a slightly negative tolerance never stops early, not even at a fixed point, where roundoff
+    # can make one iteration's change -1e-17
+    _, hist = fit_gmm(z[None], n_clusters=K, iters=60, tol=-1e-12, reg=1e-3, generator=gen)
     h = hist[0]
-    assert h.shape[0] == 61  # tol 0 never stops early
+    assert h.shape[0] == 61
     assert torch.isfinite(h).all()
     assert (h[1:] - h[:-1] >= -1e-10).all(), (h[1:] - h[:-1]).min()
     assert h[-1] > h[0] + 1e-3  # it actually improved
@@ -113,3 +115,51 @@ def test_safe_cholesky_rescues_semidefinite_elements():
     assert torch.isfinite(L).all()
     assert torch.allclose(L[0], torch.eye(3, dtype=DT))
     assert torch.allclose(L[1] @ L[1].T, a[1], atol=1e-6)
+
+
+def _ill_conditioned(D=12, K=4, Q=400, seed=0):
+    """Components with covariance eigenvalues from 1e-6 to 10 (as the dynamics tuples' nearly
+    dependent coordinates give), points around them and far away."""
+    g = torch.Generator().manual_seed(seed)
+    Qm, _ = torch.linalg.qr(torch.randn(K, D, D, generator=g, dtype=DT))
+    ev = torch.logspace(-6, 1, D, dtype=DT)
+    covs = (Qm * ev) @ Qm.mT
+    covs = 0.5 * (covs + covs.mT)
+    means = torch.randn(K, D, generator=g, dtype=DT)
+    z = torch.cat([means[torch.arange(Q) % K] + 0.1 * torch.randn(Q, D, generator=g, dtype=DT),
+                   3.0 * torch.randn(Q // 4, D, generator=g, dtype=DT)])
+    w = torch.softmax(torch.randn(K, generator=g, dtype=DT), -1)
+    return z, GMM(w[None], means[None], covs[None])
+
+
+def test_component_log_prob_matches_direct_densities_when_ill_conditioned():
+    # the E-step's expanded quadratic form against torch's whitened log-density
+    from dgps.gmm import _component_log_prob, safe_cholesky
+
+    z, gmm = _ill_conditioned()
+    lp = _component_log_prob(z[None], gmm.weights.log(), gmm.means, safe_cholesky(gmm.covs))[0]
+    ref = torch.stack([gmm.weights[0, k].log() + torch.distributions.MultivariateNormal(
+        gmm.means[0, k], gmm.covs[0, k]).log_prob(z) for k in range(gmm.K)], -1)
+    assert torch.allclose(lp, ref, rtol=1e-9, atol=1e-7), (lp - ref).abs().max()
+
+
+def test_m_step_moments_and_chunked_features_match_direct_sums():
+    from dgps.gmm import _Features, _m_step
+
+    g = torch.Generator().manual_seed(1)
+    B, P, D, K = 2, 20000, 5, 3  # > one chunk of rows
+    z = torch.randn(B, P, D, generator=g, dtype=DT) * 2 + 1
+    wr = torch.rand(B, P, K, generator=g, dtype=DT)
+    psi = torch.tensor([1e-3, 2e-3], dtype=DT)
+    whole, chunked = _Features(z), _Features(z, cache_bytes=0)
+    assert whole.step == P and chunked.step < P
+    pi, mu, cov = _m_step(whole, wr, psi)
+    nk = wr.sum(1)
+    mu_ref = torch.einsum("bpk,bpd->bkd", wr, z) / nk[..., None]
+    dz = z[:, :, None] - mu_ref[:, None]  # [B, P, K, D], centred: no cancellation
+    cov_ref = (torch.einsum("bpk,bpkd,bpke->bkde", wr, dz, dz) + psi[:, None, None, None] * torch.eye(D, dtype=DT)
+               ) / nk[..., None, None]
+    assert torch.allclose(pi, nk / nk.sum(-1, keepdim=True), atol=1e-14)
+    assert torch.allclose(mu, mu_ref, atol=1e-12) and torch.allclose(cov, cov_ref, atol=1e-11)
+    for a, b in zip(_m_step(chunked, wr, psi), (pi, mu, cov)):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-13)
