@@ -125,7 +125,7 @@ def _features_fn(comp: Components, ids: torch.Tensor, n_per: int):
     cond = ids.repeat_interleave(n_per)
     # the conditions' frames once per rollout, not once per step
     tgt, obs = comp.task.condition_frames(cond, torch.float64, comp.device)
-    return lambda q, qd, pose: comp.task.state_from_pose(q, qd, pose, target=tgt, obstacle=obs)
+    return comp.task.pose_state_fn(tgt, obs)
 
 
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
@@ -151,7 +151,7 @@ def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     """Noise-free rollouts of pi_theta from every condition (train then test); final EE distance [C]."""
     ids = torch.arange(len(comp.task.conditions))
     q0, qd0 = _initial_joint_state(comp, ids, 1)
-    net = comp.policy
+    net = comp.policy.rollout_fn()  # the forward pass without nn.Module's per-call layers
 
     def act(t, x):
         return net(x).to(torch.float64)

@@ -73,6 +73,25 @@ class GlobalPolicy(nn.Module):
         dt = self.x_mean.dtype
         return self.net((x.to(dt) - self.x_mean) / self.x_std)
 
+    def rollout_fn(self):
+        """fn(x) = self(x) for the per-step use of rollouts: the same ops (linear, relu) on the
+        current parameters, without nn.Module's call machinery around each layer (about half the
+        forward's time at a batch of 5). Valid until the parameters are replaced."""
+        layers = [(m.weight, m.bias) for m in self.net if isinstance(m, nn.Linear)]
+        last = len(layers) - 1
+        mean, std, dt = self.x_mean, self.x_std, self.x_mean.dtype
+        linear = torch.nn.functional.linear
+
+        def fn(x: torch.Tensor) -> torch.Tensor:
+            h = (x.to(dt) - mean) / std
+            for i, (w, b) in enumerate(layers):
+                h = linear(h, w, b)
+                if i < last:
+                    h = torch.relu(h)
+            return h
+
+        return fn
+
     @property
     def param_dtype(self) -> torch.dtype:
         return self.x_mean.dtype

@@ -396,16 +396,25 @@ class ReachingTask:
 
     def _features(self, T, target, obstacle):
         """Pose features [g, o] [..., 2p] from EE poses T [..., 4, 4]."""
+        return self._pose_features(T, *self._target_terms(target, obstacle))
+
+    def _target_terms(self, target, obstacle):
+        """What the features need of the target poses [..., 4, 4] and obstacles [..., 3]:
+        position and yaw (planar) or position and R' (spatial), and the obstacle's position."""
+        if self.planar:
+            return target[..., :2, 3], torch.atan2(target[..., 1, 0], target[..., 0, 0]), obstacle[..., :2]
+        return target[..., :3, 3], target[..., :3, :3].mT, obstacle
+
+    def _pose_features(self, T, t_pos, t_rot, o_pos):
         if self.planar:
             p = T[..., :2, 3]
             yaw = torch.atan2(T[..., 1, 0], T[..., 0, 0])
-            tyaw = torch.atan2(target[..., 1, 0], target[..., 0, 0])
-            g = torch.cat([p - target[..., :2, 3], wrap_angle(yaw - tyaw)[..., None]], -1)
-            o = torch.cat([p - obstacle[..., :2], wrap_angle(yaw)[..., None]], -1)
+            g = torch.cat([p - t_pos, wrap_angle(yaw - t_rot)[..., None]], -1)
+            o = torch.cat([p - o_pos, wrap_angle(yaw)[..., None]], -1)
         else:
             p, R = T[..., :3, 3], T[..., :3, :3]
-            g = torch.cat([p - target[..., :3, 3], rotation_log(target[..., :3, :3].mT @ R)], -1)
-            o = torch.cat([p - obstacle, rotation_log(R)], -1)
+            g = torch.cat([p - t_pos, rotation_log(t_rot @ R)], -1)
+            o = torch.cat([p - o_pos, rotation_log(R)], -1)
         return torch.cat([g, o], -1)
 
     def _check_joint_state(self, q, qd):
@@ -439,6 +448,13 @@ class ReachingTask:
         closed loop computes them with the step); target [..., 4, 4] and obstacle [..., 3] as
         returned by `condition_frames`. No validation: the per-step path of rollouts."""
         return torch.cat([q, qd, self._features(pose, target, obstacle)], -1)
+
+    def pose_state_fn(self, target: torch.Tensor, obstacle: torch.Tensor):
+        """`state_from_pose` with these target poses [B, 4, 4] and obstacles [B, 3] fixed:
+        fn(q, qd, pose) -> x [B, dX], the targets' own terms (yaw, R') computed once, not at
+        every step of a rollout (same numbers)."""
+        terms = self._target_terms(target, obstacle)
+        return lambda q, qd, pose: torch.cat([q, qd, self._pose_features(pose, *terms)], -1)
 
     def state_jacobian(self, q: torch.Tensor, qd: torch.Tensor, condition=None, *, target=None,
                        obstacle=None) -> torch.Tensor:

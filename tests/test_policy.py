@@ -282,3 +282,17 @@ def test_zero_supervised_iterations_leave_policy_and_optimizer_alone():
     opt = make_optimizer(pol)
     assert supervised_step(pol, x, mu, P, iterations=0, optimizer=opt).shape == (0,)
     assert all(torch.equal(a, b) for a, b in zip(before, pol.parameters())) and not opt.state
+
+
+def test_rollout_fn_is_bitwise_the_forward_pass_and_follows_updates():
+    torch.manual_seed(0)
+    pol = GlobalPolicy(6, 2, (8, 5))
+    x = torch.randn(40, 6, dtype=torch.float64)
+    pol.set_standardization(x)
+    fn = pol.rollout_fn()
+    with torch.no_grad():
+        assert torch.equal(fn(x), pol(x))
+        # a supervised step updates the parameters in place: the function sees the new ones
+        supervised_step(pol, x, torch.randn(40, 2, dtype=torch.float64),
+                        torch.eye(2, dtype=torch.float64).expand(40, 2, 2), iterations=5)
+        assert torch.equal(fn(x), pol(x))

@@ -301,3 +301,19 @@ def test_warp_fk_gives_the_same_states_as_pytorch_kinematics(which, planar, arm)
     # float32 or autograd inputs fall back to pytorch-kinematics
     q32 = q.float()
     assert torch.allclose(fast.ee_pose(q32), task.ee_pose(q32))
+
+
+@pytest.mark.parametrize("which", ["planar", "arm"])
+def test_pose_state_fn_is_bitwise_state_from_pose_and_state(which, planar, arm):
+    # rollouts fix the targets' terms once (pose_state_fn); the states must not change by a bit
+    task = planar if which == "planar" else arm
+    g = torch.Generator().manual_seed(1)
+    n = task.robot.n_joints
+    q = (torch.rand(9, n, generator=g, dtype=torch.float64) - 0.5) * 3.0
+    qd = torch.randn(9, n, generator=g, dtype=torch.float64)
+    cond = torch.arange(9) % len(task.conditions)
+    tgt, obs = task.condition_frames(cond)
+    pose = task.ee_pose(q)
+    x = task.pose_state_fn(tgt, obs)(q, qd, pose)
+    assert torch.equal(x, task.state_from_pose(q, qd, pose, target=tgt, obstacle=obs))
+    assert torch.equal(x, task.state(q, qd, cond))
