@@ -38,7 +38,7 @@ def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: tor
     idx_all [iterations, B] minibatch rows (None: full batch); chunk: minibatches gathered at once;
     hyper: lr, betas, eps, weight_decay. Returns losses [iterations] (minibatch loss before each
     update). All buffers are preallocated and written with `out=`: a step is 5 L ops.
-    scripted: run each chunk's steps in TorchScript (`_steps_scripted`, the same ops without the
+    scripted: run each chunk's steps compiled by TorchScript (`_scripted()`, the same ops without the
     Python interpreter between them; it holds the GIL throughout, so only for a process of its own).
     """
     dt, dev = xs.dtype, xs.device
@@ -54,53 +54,30 @@ def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: tor
     W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
     W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
     B = xs.shape[0] if idx_all is None else idx_all.shape[1]
-    L = len(shapes)
     ones = torch.ones(xs.shape[0], 1, dtype=dt, device=dev)
     xs1 = torch.cat([xs, ones], 1)            # inputs with the ones column
-    acts = [None] + [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
-    hidden = [None] + [a[:, :-1] for a in acts[1:]]
+    # layer l's activation buffers carry the ones column; layer 0's input is the minibatch itself
+    acts = [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
+    hidden = [a[:, :-1] for a in acts]
     pre = [torch.empty(B, o, dtype=dt, device=dev) for o, _ in shapes[:-1]]
-    back = [None] + [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
-    back_t = [None] + [b.t() for b in back[1:]]
+    back = [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
+    back_t = [b.t() for b in back]
     d, Pd = torch.empty(B, shapes[-1][0], dtype=dt, device=dev), torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
-    d_col, Pd_col, d_flat, Pd_flat, Pd_t = d.unsqueeze(-1), Pd.unsqueeze(-1), d.view(-1), Pd.view(-1), Pd.t()
     # the output gradient is (2 / B) P d: scale P once, subtract mu inside the last product
     P2, neg_mus = P * (2.0 / B), -mus
     losses = torch.empty(iterations, dtype=dt, device=dev)
     loss_at = losses.unbind(0)
     b1, b2 = hyper["betas"]
-    fused = dict(amsgrad=False, lr=hyper["lr"], beta1=b1, beta2=b2, weight_decay=hyper["weight_decay"],
-                 eps=hyper["eps"], maximize=False, grad_scale=None, found_inf=None)
-    threshold_backward = torch.ops.aten.threshold_backward.grad_input
+    steps = _scripted() if scripted else _steps
     # the loop's buffers and views were made above, outside: inside, only in-place writes to
     # them (allowed on normal tensors) and temporaries; no version counters or autograd dispatch
     with torch.inference_mode():
         for start in range(0, iterations, chunk):
             stop = min(iterations, start + chunk)
             Xc, Mc, Pc = minibatches(xs1, neg_mus, P2, idx_all, start, stop)
-            if scripted:
-                _scripted()(list(Xc), list(Mc), list(Pc), W_t, W_no_bias, dW, acts[1:], hidden[1:], pre,
-                            back[1:], back_t[1:], d, Pd, [theta], [grad], [exp_avg], [exp_avg_sq],
-                            list(step_at[start:stop]), list(loss_at[start:stop]), fused["lr"], b1, b2,
-                            fused["weight_decay"], fused["eps"])
-                continue
-            for j in range(stop - start):
-                acts[0] = Xc[j]
-                for l in range(L - 1):
-                    torch.mm(acts[l], W_t[l], out=pre[l])
-                    torch.clamp_min(pre[l], 0, out=hidden[l + 1])
-                torch.addmm(Mc[j], acts[L - 1], W_t[L - 1], out=d)   # d = mu_theta(x) - mu
-                torch.bmm(Pc[j], d_col, out=Pd_col)                   # d loss / d output
-                torch.dot(Pd_flat, d_flat, out=loss_at[start + j])    # (2 / B) sum_s d' P d
-                gout, gout_t = Pd, Pd_t
-                for l in range(L - 1, -1, -1):
-                    torch.mm(gout_t, acts[l], out=dW[l])
-                    if l:
-                        torch.mm(gout, W_no_bias[l], out=back[l])
-                        threshold_backward(back[l], hidden[l], 0, grad_input=back[l])
-                        gout, gout_t = back[l], back_t[l]
-                torch._fused_adam_([theta], [grad], [exp_avg], [exp_avg_sq], [], [step_at[start + j]],
-                                   **fused)
+            steps(list(Xc), list(Mc), list(Pc), W_t, W_no_bias, dW, acts, hidden, pre, back, back_t, d, Pd,
+                  [theta], [grad], [exp_avg], [exp_avg_sq], list(step_at[start:stop]),
+                  list(loss_at[start:stop]), hyper["lr"], b1, b2, hyper["weight_decay"], hyper["eps"])
     return losses.mul_(0.5)
 
 
@@ -130,9 +107,10 @@ def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor
            steps: List[torch.Tensor],
            losses: List[torch.Tensor], lr: float, beta1: float, beta2: float, weight_decay: float,
            eps: float) -> None:
-    """The eager loop's body for len(Xs) steps, op for op (acts, hidden, back, back_t: the
-    lists without their layer-0 entries, which TorchScript cannot hold as None; theta, grad and
-    the moments: one-element lists)."""
+    """len(Xs) Adam steps on preallocated buffers, 5 ops per layer: forward, loss, backward by
+    hand, one fused Adam update (eager Python, or compiled by `_scripted`: the same ops).
+    acts, hidden, back, back_t: the buffers of layers 1..L-1 (layer 0's input is Xs[j]);
+    theta, grad and the moments: one-element lists."""
     L = len(W_t)
     d_col, Pd_col, d_flat, Pd_flat, Pd_t = d.unsqueeze(-1), Pd.unsqueeze(-1), d.view(-1), Pd.view(-1), Pd.t()
     for j in range(len(Xs)):
@@ -141,9 +119,9 @@ def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor
             torch.mm(a, W_t[l], out=pre[l])
             torch.clamp_min(pre[l], 0, out=hidden[l])
             a = acts[l]
-        torch.addmm(Ms[j], a, W_t[L - 1], out=d)
-        torch.bmm(Ps[j], d_col, out=Pd_col)
-        torch.dot(Pd_flat, d_flat, out=losses[j])
+        torch.addmm(Ms[j], a, W_t[L - 1], out=d)  # d = mu_theta(x) - mu
+        torch.bmm(Ps[j], d_col, out=Pd_col)  # d loss / d output
+        torch.dot(Pd_flat, d_flat, out=losses[j])  # (2 / B) sum_s d' P d
         gout, gout_t = Pd, Pd_t
         for k in range(L):
             l = L - 1 - k
