@@ -9,6 +9,7 @@ diagonal Sigma_theta, 1 / diag(mean of C_p^-1).
 """
 from __future__ import annotations
 
+import warnings
 from typing import Sequence
 
 import torch
@@ -232,9 +233,15 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
         step = opt.state[linears[0].weight]["step"].detach().clone()
     hyper = {k: g[k] for k in ("lr", "betas", "eps", "weight_decay")}
     args = (theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, chunk, hyper)
+    losses = None
     if worker is not None and dev.type == "cpu":
-        theta, exp_avg, exp_avg_sq, losses = worker.run(*args)
-    else:
+        from dgps.supervised_worker import WorkerExited
+
+        try:
+            theta, exp_avg, exp_avg_sq, losses = worker.run(*args)
+        except WorkerExited as e:  # the same loop here: same numbers, only slower beside the pipeline
+            warnings.warn(f"{e}; running the supervised step in this process")
+    if losses is None:
         losses = packed_adam_loop(*args)
     step = step + iterations
     for v, m1, m2, lin in zip(blocks(theta), blocks(exp_avg), blocks(exp_avg_sq), linears):

@@ -10,7 +10,7 @@ by TorchScript (it holds the GIL throughout, which here is the child's alone), s
 bitwise those of the in-process eager loop (tests/test_supervised_worker.py). It is a
 plain `python -m dgps.supervised_worker` subprocess, not multiprocessing's spawn, which would
 re-import the parent's main module (hydra, warp) in the child. Messages are pickled tuples over
-two pipes; a child that died is restarted once per call, and its error is raised here.
+two pipes; a child that died is restarted once per call, and an error in it is raised here.
 """
 from __future__ import annotations
 
@@ -21,11 +21,20 @@ import sys
 import threading
 import traceback
 
-__all__ = ["SupervisedWorker", "WorkerError"]
+__all__ = ["SupervisedWorker", "WorkerError", "WorkerExited"]
 
 
 class WorkerError(RuntimeError):
-    """The worker process failed or exited; the message carries its traceback or exit code."""
+    """The loop raised in the worker process; the message carries its traceback."""
+
+
+class WorkerExited(WorkerError):
+    """The worker process exited (or could not start) twice in one call; the caller may run the
+    loop itself, since the inputs it sent are unchanged."""
+
+
+# what a dead child looks like from here: a broken or closed pipe, or a message cut short
+_DEAD = (OSError, EOFError, ValueError, pickle.UnpicklingError)
 
 
 class SupervisedWorker:
@@ -62,15 +71,16 @@ class SupervisedWorker:
         with self._lock:
             try:
                 out = self._call(args)
-            except (BrokenPipeError, EOFError, OSError):  # the child died: one fresh one
+            except _DEAD:  # the child died (or an earlier call closed its pipes): one fresh one
                 self._close_pipes()
                 code = self._proc.wait()
                 self._start()
                 try:
                     out = self._call(args)
-                except (BrokenPipeError, EOFError, OSError) as e:
-                    raise WorkerError(f"supervised worker exited (code {self._proc.poll()}, "
-                                      f"before that {code})") from e
+                except _DEAD as e:
+                    self._close_pipes()
+                    raise WorkerExited(f"supervised worker exited (code {self._proc.wait()}, "
+                                       f"before that {code})") from e
         if isinstance(out, str):
             raise WorkerError("supervised worker failed:\n" + out)
         return out

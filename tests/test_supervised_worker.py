@@ -96,3 +96,21 @@ def test_scripted_steps_are_bitwise_the_eager_loop(dtype, n_layers):
     assert not torch.equal(outs[1][1], theta0) and bool((outs[1][3] > 0).any())
     for a, b in zip(*outs):
         assert torch.equal(a, b)
+
+
+def test_a_child_that_cannot_start_falls_back_to_this_process(monkeypatch):
+    import sys
+
+    from dgps.supervised_worker import WorkerExited
+
+    with SupervisedWorker(threads=1) as w:
+        w._proc.kill()
+        w._proc.wait()
+        monkeypatch.setattr(sys, "executable", "/bin/false")  # every restart exits at once
+        with pytest.raises(WorkerExited, match="exited"):
+            w.run(torch.zeros(1))
+        with pytest.warns(UserWarning, match="in this process"):
+            got = _train(w)
+        ref = _train(None)
+        assert torch.equal(ref[0], got[0])
+        assert all(torch.equal(ref[1][k], got[1][k]) for k in ref[1])
