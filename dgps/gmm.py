@@ -116,11 +116,13 @@ class _Features:
             yield slice(s, s + self.step), _quadratic_features(self.z[:, s:s + self.step])
 
 
-def _log_prob_coefficients(log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+def _log_prob_coefficients(log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor,
+                           prec: torch.Tensor | None = None) -> torch.Tensor:
     """Coefficients c [B, F, K] with phi(z) @ c = log pi_k + log N(z | mu_k, L_k L_k'), from
-    log_w [B, K], means [B, K, D], chol [B, K, D, D]: -1/2 (z - mu)' P (z - mu) expanded in z."""
+    log_w [B, K], means [B, K, D], chol [B, K, D, D] (and prec = (L L')^-1 if already known):
+    -1/2 (z - mu)' P (z - mu) expanded in z."""
     D = means.shape[-1]
-    prec = torch.cholesky_inverse(chol)  # [B, K, D, D]
+    prec = torch.cholesky_inverse(chol) if prec is None else prec  # [B, K, D, D]
     b = (prec @ means.unsqueeze(-1)).squeeze(-1)  # P mu
     half_logdet = torch.diagonal(chol, dim1=-2, dim2=-1).log().sum(-1)
     const = log_w - half_logdet - 0.5 * D * math.log(2 * math.pi) - 0.5 * (b * means).sum(-1)
@@ -130,11 +132,12 @@ def _log_prob_coefficients(log_w: torch.Tensor, means: torch.Tensor, chol: torch
     return torch.cat([quad, b, const[..., None]], -1).mT
 
 
-def _component_log_prob(z, log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+def _component_log_prob(z, log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor,
+                        prec: torch.Tensor | None = None) -> torch.Tensor:
     """z [B, Q, D] points (or their `_Features`), log_w [B, K], means [B, K, D], chol [B, K, D, D]
-    -> log pi_k + log N(z | mu_k, Sigma_k), [B, Q, K]."""
+    (prec: its inverse, if known) -> log pi_k + log N(z | mu_k, Sigma_k), [B, Q, K]."""
     feats = z if isinstance(z, _Features) else _Features(z, cache_bytes=0)
-    coef = _log_prob_coefficients(log_w, means, chol)
+    coef = _log_prob_coefficients(log_w, means, chol, prec)
     return torch.cat([phi @ coef for _, phi in feats.chunks()], dim=1)
 
 
@@ -241,9 +244,10 @@ def fit_gmm(z: torch.Tensor, w: torch.Tensor | None = None, *, n_clusters: int =
     wsum = w.sum(-1)
     for it in range(iters + 1):
         chol = safe_cholesky(cov)
-        lp = _component_log_prob(feats, pi.log(), mu, chol)
+        prec = torch.cholesky_inverse(chol)
+        lp = _component_log_prob(feats, pi.log(), mu, chol, prec)
         lse = torch.logsumexp(lp, dim=-1)
-        prec_tr = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1).sum((-1, -2))  # sum_k tr
+        prec_tr = prec.diagonal(dim1=-2, dim2=-1).sum((-1, -2))  # sum_k tr
         obj = ((w * lse).sum(-1) - 0.5 * psi * prec_tr) / wsum
         hist.append(obj)
         if it == iters or (it > 0 and bool(((obj - hist[-2]) < tol * obj.abs().clamp_min(1.0)).all())):

@@ -105,7 +105,7 @@ def build(cfg: Config) -> Components:
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
                                  cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)
-    if cfg.pipeline and cfg.supervised_worker and device.type == "cpu" and cfg.iterations > 1:
+    if _pipelined(cfg, device) and cfg.iterations > 1 and cfg.supervised_worker:
         supervised_worker(cfg.threads)  # the child imports torch while iteration 0 runs
     torch.manual_seed(cfg.seed)
     policy = GlobalPolicy(task.dX, task.dU, hidden=tuple(cfg.task.policy.hidden)).to(device)
@@ -309,7 +309,7 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     ahead = None
     pending = None
     worker = None
-    if cfg.pipeline and comp.device.type == "cpu" and k + 1 < cfg.iterations:
+    if _pipelined(cfg, comp.device) and k + 1 < cfg.iterations:
         model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
         bg_timer = timer.for_iteration(k + 1)
         pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
@@ -382,6 +382,11 @@ def collect(comp: Components, local: LinearGaussianPolicy, k: int, timer: PhaseT
 
 
 _PIPELINE: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _pipelined(cfg: Config, device: torch.device) -> bool:
+    """Whether the loop overlaps iterations (`pipeline`; CPU only, see `iteration`)."""
+    return cfg.pipeline and device.type == "cpu"
 
 
 def _pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:

@@ -14,7 +14,12 @@ from typing import List
 
 import torch
 
-__all__ = ["packed_adam_loop", "minibatches"]
+__all__ = ["packed_adam_loop", "minibatches", "layer_blocks"]
+
+
+def layer_blocks(flat: torch.Tensor, shapes: list[tuple[int, int]]) -> list[torch.Tensor]:
+    """Views [out_l, in_l + 1] = [W_l | b_l] of a packed vector [sum_l out_l (in_l + 1)]."""
+    return [v.view(o, i + 1) for v, (o, i) in zip(flat.split([o * (i + 1) for o, i in shapes]), shapes)]
 
 
 def minibatches(xs, mus, P, idx_all, start, stop):
@@ -42,15 +47,10 @@ def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: tor
     Python interpreter between them; it holds the GIL throughout, so only for a process of its own).
     """
     dt, dev = xs.dtype, xs.device
-    sizes = [o * (i + 1) for o, i in shapes]
-
-    def blocks(flat):
-        return [v.view(o, i + 1) for v, (o, i) in zip(flat.split(sizes), shapes)]
-
     # Adam's step counter for every step of the loop, precomputed (no increment op per step)
     step_at = (step + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)).unbind(0)
     grad = torch.zeros_like(theta)
-    W, dW = blocks(theta), blocks(grad)
+    W, dW = layer_blocks(theta, shapes), layer_blocks(grad, shapes)
     W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
     W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
     B = xs.shape[0] if idx_all is None else idx_all.shape[1]

@@ -17,8 +17,9 @@ from torch import nn
 
 from dgps.good_bad import drop_worst_mask
 from dgps.lqg import LinearGaussianPolicy
-from dgps.packed_adam import minibatches as _minibatches, packed_adam_loop
+from dgps.packed_adam import layer_blocks, minibatches as _minibatches, packed_adam_loop
 from dgps.samples import SampleBatch
+from dgps.supervised_worker import WorkerExited
 
 __all__ = ["GlobalPolicy", "eq13_loss", "supervised_step", "closed_form_covariance",
            "supervised_targets", "make_optimizer"]
@@ -209,14 +210,9 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
         return torch.empty(0, dtype=dt, device=dev)
     g = opt.param_groups[0]
     shapes = [(lin.out_features, lin.in_features) for lin in linears]
-    sizes = [o * (i + 1) for o, i in shapes]
-
-    def blocks(flat):
-        return [v.view(o, i + 1) for v, (o, i) in zip(flat.split(sizes), shapes)]
-
     def pack(w_of, b_of):
-        flat = torch.empty(sum(sizes), dtype=dt, device=dev)
-        for v, lin in zip(blocks(flat), linears):
+        flat = torch.empty(sum(o * (i + 1) for o, i in shapes), dtype=dt, device=dev)
+        for v, lin in zip(layer_blocks(flat, shapes), linears):
             v[:, :-1].copy_(w_of(lin))
             v[:, -1].copy_(b_of(lin))
         return flat
@@ -235,8 +231,6 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
     args = (theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, chunk, hyper)
     losses = None
     if worker is not None and dev.type == "cpu":
-        from dgps.supervised_worker import WorkerExited
-
         try:
             theta, exp_avg, exp_avg_sq, losses = worker.run(*args)
         except WorkerExited as e:  # the same loop here: same numbers, only slower beside the pipeline
@@ -244,7 +238,7 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
     if losses is None:
         losses = packed_adam_loop(*args)
     step = step + iterations
-    for v, m1, m2, lin in zip(blocks(theta), blocks(exp_avg), blocks(exp_avg_sq), linears):
+    for v, m1, m2, lin in zip(*(layer_blocks(t, shapes) for t in (theta, exp_avg, exp_avg_sq)), linears):
         for p, sl in ((lin.weight, (slice(None), slice(None, -1))), (lin.bias, (slice(None), -1))):
             p.copy_(v[sl])
             opt.state[p] = {"step": step.clone(), "exp_avg": m1[sl].contiguous(),
