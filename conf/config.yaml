@@ -42,6 +42,7 @@ algo:
   adapt_dualist_bounds: false
   pbar_method: regression
   dual_fallback: cap   # infeasible bounds: best dual within the caps (cap) or drop xi, then chi (relax)
+  warm_multipliers: true   # dual solve tries last iteration's (omega, nu) first, kept only if KKT-certified
 
 dynamics:
   n_clusters: 20

@@ -100,6 +100,7 @@ class AlgoConfig:
     adapt_dualist_bounds: bool = False
     pbar_method: str = "regression"  # or "jacobian"
     dual_fallback: str = "cap"  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
+    warm_multipliers: bool = True  # try last iteration's (omega, nu) first; kept only when KKT-certified
 
 
 @dataclass

@@ -180,6 +180,8 @@ class AlgoState:
     # steps 3-4 of this iteration, done ahead by the pipeline (not checkpointed: a resumed run
     # redoes them from `model_state`, the dynamics model's state before they ran)
     ahead: dict | None = None
+    omega: torch.Tensor | None = None  # [M], last multipliers of good / bad: the dual's warm pair
+    nu: torch.Tensor | None = None
 
 
 def laplace_costs(*triples, block: int = 64) -> list[torch.Tensor]:
@@ -300,7 +302,8 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
             xi = xi_a if xi is not None else None
     with timer("dual_solve"):  # step 8
         res = dualist_update(dyn, cost, pbar, good, bad, eps=eps, chi=chi, xi=xi, max_omega=a.max_omega,
-                             max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback)
+                             max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback,
+                             **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
         ok = res.ok if res.ok is not None else torch.ones(M, dtype=torch.bool)
         new_local = _keep_failed(res.policy, st.local, ok)
     # the next iteration's steps 3-4 need only new_local (seeded noise, the dynamics model's own
@@ -364,8 +367,10 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"fallback_c{i}"] = res.fallback[i] if res.fallback else "none"
         m[f"status_c{i}"] = res.status[i] if res.status else "none"
         m[f"update_ok_c{i}"] = int(bool(ok[i]))
-    new = AlgoState(k + 1, new_local, step_mult, torch.where(ok.cpu(), res.eta.cpu(), st.eta.cpu()),
-                    prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost}, ahead=ahead)
+    keep = lambda new, old: torch.where(ok.cpu(), new.cpu(), new.cpu() if old is None else old.cpu())  # noqa: E731
+    new = AlgoState(k + 1, new_local, step_mult, keep(res.eta, st.eta),
+                    prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost}, ahead=ahead,
+                    omega=keep(res.omega, st.omega), nu=keep(res.nu, st.nu))
     extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
     return new, {"metrics": m, **extras}
 
@@ -468,7 +473,7 @@ def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows
 
     Network weights and buffers (input standardization, Sigma_theta), Adam state, the supervised
     step's minibatch generator, torch/NumPy/Python (and CUDA) global RNGs, p_i, step multipliers,
-    the eta warm start, last iteration's pbar/p_i/dynamics/cost for the step rule, the dynamics
+    the eta, omega and nu warm starts, last iteration's pbar/p_i/dynamics/cost for the step rule, the dynamics
     model's state (sample buffer and GMM warm start).
     """
     import random
@@ -477,7 +482,8 @@ def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows
     ck = {
         "format": CHECKPOINT_FORMAT, "config": _config_dict(comp.cfg),
         "iteration": st.iteration, "local": _lg_dict(st.local), "step_mult": st.step_mult.cpu(),
-        "eta": st.eta.cpu(), "prev": prev, "policy": _to(comp.policy.state_dict(), "cpu"),
+        "eta": st.eta.cpu(), "omega": st.omega, "nu": st.nu, "prev": prev,
+        "policy": _to(comp.policy.state_dict(), "cpu"),
         "optimizer": _to(optimizer.state_dict(), "cpu"),
         "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
         "numpy_rng": np.random.get_state(), "python_rng": random.getstate(),
@@ -505,7 +511,7 @@ def restore_state(comp: Components, ck: dict, optimizer, generator) -> AlgoState
     comp.dynamics_model.load_state_dict(_to(ck["dynamics_model"], comp.device))
     prev = None if ck["prev"] is None else {k: _lg_obj(v, comp.device) for k, v in ck["prev"].items()}
     return AlgoState(ck["iteration"], _lg_obj(ck["local"], comp.device), ck["step_mult"].cpu(),
-                     ck["eta"].cpu(), prev)
+                     ck["eta"].cpu(), prev, omega=ck.get("omega"), nu=ck.get("nu"))
 
 
 def _to(obj, device):

@@ -215,3 +215,75 @@ def test_condition_blocks_equal_one_batch(infeasible):
     assert blk.n_passes > one.n_passes  # three blocks' sweeps, one after another
     with pytest.raises(ValueError, match="^condition_block:"):
         dualist_update(dyn, cost, prior, good, bad, condition_block=0, **kw)
+
+
+def _warm_problem():
+    """Five conditions: the dualist optimum (0, 1, 2), and chi unreachable (3, 4: box corner)."""
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        9, [2.0, 3.0, 4.0, 1.5, 2.5], [0.05, 0.0, 0.08, 0.0, 0.03], [0.3, 0.2, 0.0, 0.0, 0.1],
+        slack_good=(1,), slack_bad=(2,))
+    chi = chi.clone()
+    chi[3:] = 1e-6
+    return (dyn, cost, prior, good, bad), dict(eps=eps, chi=chi, xi=xi, infeasible="cap")
+
+
+def test_warm_pair_at_the_solution_is_kept_after_one_eta_search():
+    """Step 0: the previous (omega, nu) at a KKT / box-KKT point is certified and kept; the result
+    meets the same conditions as the cold solve's, with a fraction of its LQG passes."""
+    prob, kw = _warm_problem()
+    cold = dualist_update(*prob, **kw)
+    assert cold.fallback == ["none"] * 3 + ["capped"] * 2
+    warm = dualist_update(*prob, **kw, eta_init=cold.eta * 1.5, omega_init=cold.omega, nu_init=cold.nu)
+    assert torch.equal(warm.omega, cold.omega) and torch.equal(warm.nu, cold.nu)
+    assert warm.fallback == cold.fallback and warm.status == cold.status
+    assert torch.equal(warm.feasible, cold.feasible)
+    assert warm.n_candidates * 2 < cold.n_candidates, (warm.n_candidates, cold.n_candidates)
+    eps, chi, xi = kw["eps"], kw["chi"], kw["xi"]
+    _check_constraints(_Sel(warm, [0, 1, 2]), eps[:3], chi[:3], xi[:3])
+    assert bool(((warm.kl_prior - eps).abs() <= TOL * eps).all())
+    # conditions 3-4: omega at its cap pushed up by KL_good > chi, nu at a bound its gradient pushes
+    assert bool((warm.omega[3:] == 0.1).all()) and bool((warm.kl_good[3:] > chi[3:]).all())
+    g_nu = xi[3:] - warm.kl_bad[3:]
+    assert bool((((warm.nu[3:] <= 0) & (g_nu <= TOL * xi[3:])) | ((warm.nu[3:] >= 2.0) & (g_nu >= -TOL * xi[3:]))
+                 | (g_nu.abs() <= TOL * xi[3:])).all())
+    # the reported KLs are the returned policy's
+    torch.testing.assert_close(warm.kl_good, kl_divergence(warm.policy, prob[3], prob[0]))
+
+
+def test_stale_warm_pair_is_never_kept():
+    """A warm pair that fails its certificate changes nothing: those conditions get exactly the
+    cold solve's result (steps 1-3 on them alone), the certified ones theirs."""
+    prob, kw = _warm_problem()
+    cold = dualist_update(*prob, **kw)
+    stale_w = cold.omega.clone()
+    stale_n = cold.nu.clone()
+    stale_w[0], stale_n[0] = 0.0, 2.0  # condition 0's optimum has omega, nu inside the box
+    stale_w[2] = 0.0  # condition 2 needs omega > 0
+    for infeasible in ("cap", "relax"):
+        k = dict(kw, infeasible=infeasible)
+        ref = dualist_update(*prob, **k)
+        warm = dualist_update(*prob, **k, omega_init=stale_w, nu_init=stale_n)
+        for m in (0, 2):
+            for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+                torch.testing.assert_close(getattr(warm, n)[m], getattr(ref, n)[m], rtol=1e-9, atol=1e-12)
+            assert warm.status[m] == ref.status[m] and warm.fallback[m] == ref.fallback[m]
+        if infeasible == "relax":  # the capped pairs of 3-4 are infeasible: never kept without "cap"
+            assert warm.fallback[3:] == ref.fallback[3:] == ["drop_good_bad"] * 2
+        assert warm.fallback == ref.fallback
+
+
+def test_warm_pair_needs_good_or_bad():
+    """MDGPS (no good, no bad): omega_init / nu_init are ignored, the result is the plain one."""
+    prob, kw = _warm_problem()
+    a = dualist_update(*prob[:3], eps=kw["eps"])
+    b = dualist_update(*prob[:3], eps=kw["eps"], omega_init=0.05, nu_init=1.0)
+    assert torch.equal(a.eta, b.eta) and a.n_candidates == b.n_candidates
+    assert bool((b.omega == 0).all()) and bool((b.nu == 0).all())
+
+
+class _Sel:
+    """The conditions `idx` of a result, for _check_constraints."""
+
+    def __init__(self, r, idx):
+        for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+            setattr(self, n, getattr(r, n)[idx])

@@ -8,6 +8,13 @@ multipliers the Lagrangian minimizer is the max-entropy LQG solution of the augm
 is concave with gradient (KL_prior - eps, KL_good - chi, xi - KL_bad).
 
 Algorithm (every step evaluates many candidates in one batched sweep; `n_passes` counts sweeps):
+0. Warm pair (when omega_init / nu_init are given, with good or bad): the eta-search of step 1 at
+   the previous iteration's (omega, nu), clipped to the box. A condition whose pair is feasible
+   with complementary slackness (a KKT point of the concave dual: optimal), or, with
+   infeasible="cap", usable, infeasible and at the box KKT conditions (the box maximizer, where
+   the zoom below would stop too), is done; steps 1-3 run for the others only. In the authors'
+   regime (chi unreachable, omega at its cap, nu at 0 every iteration) this replaces the ~60
+   candidates of step 1 and the ~160 of the zoom by one eta-search.
 1. eta-search (the MDGPS update). KL_prior is non-increasing in eta (concavity of g in eta). Each
    sweep evaluates E candidates per (condition, (omega, nu) pair) in a log-eta bracket: the first
    sweep a log-spaced grid (full range [min_eta, max_eta], or +-3 decades around the warm start),
@@ -39,7 +46,8 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
 
 Missing good or bad: its multiplier is fixed at 0 and its KL reported as 0.
 Warm start: `eta_init` (the previous iteration's eta) narrows the first eta bracket to +-3 decades;
-omega and nu are always searched over their whole box (cheap, and never stuck at a stale value).
+`omega_init` / `nu_init` are only ever accepted with a certificate (step 0), otherwise omega and
+nu are searched over their whole box, so a stale pair cannot stick.
 Per-condition results do not depend on the other conditions of the batch (frozen once converged),
 so a batched call equals calls one condition at a time.
 """
@@ -531,6 +539,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    bad: LinearGaussianPolicy | None = None, eps=None, chi=None, xi=None, *,
                    max_omega: float = 0.1, max_nu: float = 2.0, min_eta: float = 1e-8,
                    max_eta: float = 1e16, kl_tol: float = 0.1, eta_init=None,
+                   omega_init=None, nu_init=None,
                    n_eta: int = 8, n_eta_pair: int = 3, max_eta_sweeps: int = 12,
                    max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
                    max_candidates: int = 4096, infeasible: str = "relax",
@@ -539,7 +548,9 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
 
     dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
     or [M]); chi is required with good, xi with bad. eta_init ([M] or float): warm start from the
-    previous iteration's eta. See the module docstring for the algorithm and the fallbacks.
+    previous iteration's eta. omega_init / nu_init ([M] or float): the previous iteration's
+    omega and nu, tried first (step 0 of the module docstring); ignored without good and bad.
+    See the module docstring for the algorithm and the fallbacks.
     Options: max_omega / max_nu caps (the authors' 0.1 / 2.0), min_eta / max_eta, kl_tol (relative
     tolerance of every constraint), n_eta (eta candidates per sweep in step 1), n_eta_pair (per
     (omega, nu) pair in step 2), max_eta_sweeps, max_rounds, grid (points per axis of the
@@ -595,33 +606,114 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                max_candidates=int(max_candidates), infeasible=infeasible)
     backend = _resolve_backend(backend, like)
     if M <= condition_block:
-        return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend)
-    eta0 = None if eta_init is None else torch.as_tensor(eta_init, dtype=like.dtype, device=like.device).expand(M)
+        return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend,
+                            omega_init, nu_init)
+    per_m = lambda v: None if v is None else torch.as_tensor(  # noqa: E731
+        v, dtype=like.dtype, device=like.device).expand(M)
+    eta0, w0, n0 = per_m(eta_init), per_m(omega_init), per_m(nu_init)
     part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
     return _concat_results([
         _solve_block(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b), eps_t[a:b],
-                     part(chi_t, a, b), part(xi_t, a, b), part(eta0, a, b), opt, backend)
+                     part(chi_t, a, b), part(xi_t, a, b), part(eta0, a, b), opt, backend,
+                     part(w0, a, b), part(n0, a, b))
         for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
 
 
+def _eta_bracket(eta_init, M: int, opt: dict, like: torch.Tensor):
+    """First log-eta bracket [M, 1] x 2: the whole range, or +-3 decades around the warm start."""
+    lmin, lmax = math.log(opt["min_eta"]), math.log(opt["max_eta"])
+    if eta_init is None:
+        return (torch.full((M, 1), lmin, dtype=like.dtype, device=like.device),
+                torch.full((M, 1), lmax, dtype=like.dtype, device=like.device))
+    e0 = torch.as_tensor(eta_init, dtype=like.dtype, device=like.device).expand(M)
+    e0 = e0.clamp(opt["min_eta"], opt["max_eta"])
+    return ((e0.log() - 3 * math.log(10.0)).clamp(min=lmin)[:, None],
+            (e0.log() + 3 * math.log(10.0)).clamp(max=lmax)[:, None])
+
+
 def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt: dict,
-                 backend: str) -> DualistResult:
-    """Steps 1-4 of the module docstring for one block of conditions (arguments checked)."""
+                 backend: str, omega_init=None, nu_init=None) -> DualistResult:
+    """Steps 0-4 of the module docstring for one block of conditions (arguments checked)."""
     M, like = dynamics.M, dynamics.F
-    kl_tol, infeasible = opt["kl_tol"], opt["infeasible"]
-    min_eta, max_eta = opt["min_eta"], opt["max_eta"]
     prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, backend)
     dt, dev = like.dtype, like.device
-    lmin, lmax = math.log(min_eta), math.log(max_eta)
+    log_eta = torch.zeros(M, dtype=dt, device=dev)
+    omega = torch.zeros(M, dtype=dt, device=dev)
+    nu = torch.zeros(M, dtype=dt, device=dev)
+    fallback, status = ["none"] * M, [""] * M
+    rest = torch.arange(M, device=dev)
+    if (good is not None or bad is not None) and (omega_init is not None or nu_init is not None):
+        done, r0, w0, n0, capped = _warm_pair(prob, eta_init, omega_init, nu_init, opt)
+        log_eta[done], omega[done], nu[done] = r0["log_eta"][done], w0[done], n0[done]
+        for m in torch.nonzero(done).reshape(-1).tolist():
+            status[m] = "infeasible" if bool(capped[m]) else (
+                "dualist" if bool(w0[m] > 0) or bool(n0[m] > 0) else "eta_only")
+            if bool(capped[m]):
+                fallback[m] = "capped"
+                log.info("dualist_update: condition %d infeasible (no multipliers within caps "
+                         "satisfy all constraints); fallback capped (warm pair)", m)
+        rest = torch.nonzero(~done).reshape(-1)
+    if rest.numel():
+        sub = prob if rest.numel() == M else prob.select(rest)
+        e_rest = None if eta_init is None else torch.as_tensor(
+            eta_init, dtype=dt, device=dev).expand(M)[rest]
+        le, om, nv, fb, stt = _cold_search(sub, e_rest, opt)
+        log_eta[rest], omega[rest], nu[rest] = le, om, nv
+        for i, m in enumerate(rest.tolist()):
+            fallback[m], status[m] = fb[i], stt[i]
+
+    # step 4: final sweep at the chosen multipliers
+    eta = log_eta.exp()
+    ev, bp = prob.evaluate(eta[:, None], omega[:, None], nu[:, None])
+    policy = bp.pick(torch.zeros(M, dtype=torch.long, device=dev))
+    feasible = torch.tensor([f == "none" for f in fallback], device=dev) & ev["ok"][:, 0]
+    return DualistResult(policy=policy, eta=eta, omega=omega, nu=nu,
+                         kl_prior=ev["kl_prior"][:, 0], kl_good=ev["kl_good"][:, 0],
+                         kl_bad=ev["kl_bad"][:, 0], expected_cost=ev["cost"][:, 0],
+                         feasible=feasible, n_passes=prob.counter[0],
+                         n_candidates=prob.candidates[0], fallback=fallback,
+                         status=status, ok=ev["ok"][:, 0])
+
+
+def _warm_pair(prob: _Problem, eta_init, omega_init, nu_init, opt: dict):
+    """Step 0: the eta-search at the warm pair (clipped to the box) and its certificate.
+
+    Returns (done [M] bool, the search's dict of [M] tensors, omega [M], nu [M], capped [M]).
+    A condition is done when the pair is feasible and satisfies complementary slackness (a KKT
+    point of the concave dual, so optimal), or, with infeasible="cap", when it is usable,
+    infeasible and satisfies the box KKT conditions: the box maximizer of the dual, at which the
+    zoom also stops once nothing feasible has been found.
+    """
+    M, like = prob.eps.shape[0], prob.eps
+    use_g, use_b = prob.good is not None, prob.bad is not None
+    cap_w = opt["max_omega"] if use_g else 0.0
+    cap_n = opt["max_nu"] if use_b else 0.0
+    as_m = lambda v: torch.zeros(M, dtype=like.dtype, device=like.device) if v is None else \
+        torch.as_tensor(v, dtype=like.dtype, device=like.device).expand(M)  # noqa: E731
+    w0 = torch.nan_to_num(as_m(omega_init), nan=0.0).clamp(0.0, cap_w)
+    n0 = torch.nan_to_num(as_m(nu_init), nan=0.0).clamp(0.0, cap_n)
+    lo, hi = _eta_bracket(eta_init, M, opt, like)
+    r = _eta_search(prob, w0[:, None], n0[:, None], lo, hi, opt)
+    r = {n: v[:, 0] for n, v in r.items()}
+    pt = dict(r, omega=w0, nu=n0)
+    tol = opt["kl_tol"]
+    feas = _feasible({n: v[:, None] for n, v in r.items()}, prob, tol)[:, 0]
+    done = feas & _kkt(pt, prob, cap_w, cap_n, tol)
+    capped = torch.zeros_like(done)
+    if opt["infeasible"] == "cap":
+        capped = ~feas & r["ok"] & _box_kkt(pt, prob, cap_w, cap_n, tol)
+    return done | capped, r, w0, n0, capped
+
+
+def _cold_search(prob: _Problem, eta_init, opt: dict):
+    """Steps 1-3 of the module docstring: (log_eta, omega, nu [m] tensors, fallback, status)."""
+    M, like = prob.eps.shape[0], prob.eps
+    kl_tol, infeasible = opt["kl_tol"], opt["infeasible"]
+    good, bad = prob.good, prob.bad
+    dt, dev = like.dtype, like.device
 
     # step 1: eta only
-    if eta_init is None:
-        lo = torch.full((M, 1), lmin, dtype=dt, device=dev)
-        hi = torch.full((M, 1), lmax, dtype=dt, device=dev)
-    else:
-        e0 = torch.as_tensor(eta_init, dtype=dt, device=dev).expand(M).clamp(min_eta, max_eta)
-        lo = (e0.log() - 3 * math.log(10.0)).clamp(min=lmin)[:, None]
-        hi = (e0.log() + 3 * math.log(10.0)).clamp(max=lmax)[:, None]
+    lo, hi = _eta_bracket(eta_init, M, opt, like)
     z = torch.zeros(M, 1, dtype=dt, device=dev)
     r1 = _eta_search(prob, z, z, lo, hi, opt)
     r1 = {n: v[:, 0] for n, v in r1.items()}
@@ -683,15 +775,4 @@ def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init,
                 log.log(logging.INFO if fallback[m] == "capped" else logging.WARNING,
                         "dualist_update: condition %d infeasible (no multipliers within caps "
                         "satisfy all constraints); fallback %s", m, fallback[m])
-
-    # step 4: final sweep at the chosen multipliers
-    eta = log_eta.exp()
-    ev, bp = prob.evaluate(eta[:, None], omega[:, None], nu[:, None])
-    policy = bp.pick(torch.zeros(M, dtype=torch.long, device=dev))
-    feasible = torch.tensor([f == "none" for f in fallback], device=dev) & ev["ok"][:, 0]
-    return DualistResult(policy=policy, eta=eta, omega=omega, nu=nu,
-                         kl_prior=ev["kl_prior"][:, 0], kl_good=ev["kl_good"][:, 0],
-                         kl_bad=ev["kl_bad"][:, 0], expected_cost=ev["cost"][:, 0],
-                         feasible=feasible, n_passes=prob.counter[0],
-                         n_candidates=prob.candidates[0], fallback=fallback,
-                         status=status, ok=ev["ok"][:, 0])
+    return log_eta, omega, nu, fallback, status
