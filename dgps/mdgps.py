@@ -184,18 +184,24 @@ class AlgoState:
     nu: torch.Tensor | None = None
 
 
-def laplace_costs(*triples, block: int = 64) -> list[torch.Tensor]:
+def laplace_costs(*triples, block: int = 64, backend: str = "auto") -> list[torch.Tensor]:
     """Expected cost [M] of each (policy, dynamics, cost) triple, on the CPU (the step-size
     bookkeeping lives there on every device).
 
-    The triples' conditions are cut into pieces and packed into blocks of at most `block`
-    conditions, one forward pass per block: at M = 4 the step-size rule's five triples share one
-    pass (its Python loop over t is paid once), at M = 1024 memory stays bounded (the state
-    marginals alone are ~3 MB per condition; the joint [x; u] covariance is never formed).
+    backend "warp" (the default where Warp runs float64 on the device): each triple is one launch
+    of the Warp forward-pass kernel (`policy_expected_cost`). "torch": the triples' conditions
+    are cut into pieces and packed into blocks of at most `block` conditions, one torch forward
+    pass per block (its Python loop over t paid once per block; the state marginals alone are
+    ~3 MB per condition, the joint [x; u] covariance is never formed).
     """
     from dgps.lqg import LinearGaussianDynamics, QuadraticCost
-    from dgps.lqg.forward import expected_cost_batched, state_marginals
+    from dgps.lqg.forward import expected_cost_batched, policy_expected_cost, state_marginals
+    from dgps.lqg.fused import available
 
+    dev = triples[0][0].K.device
+    if backend == "warp" or (backend == "auto" and available(dev, triples[0][0].K.dtype)):
+        return [policy_expected_cost(pol.K, pol.k, pol.cov, dyn, cost, backend="warp").cpu()
+                for pol, dyn, cost in triples]
     pieces = [(i, m0, min(m0 + block, pol.M)) for i, (pol, _, _) in enumerate(triples)
               for m0 in range(0, pol.M, block)]
     blocks, cur, size = [], [], 0
@@ -206,7 +212,6 @@ def laplace_costs(*triples, block: int = 64) -> list[torch.Tensor]:
         cur.append(pc)
         size += pc[2] - pc[1]
     blocks.append(cur)
-    dev = triples[0][0].K.device
     out = []
     for blk in blocks:
         def cat(j, names):

@@ -81,15 +81,16 @@ def test_whole_loop_runs_on_cuda(tmp_path, dynamics):
 
 
 def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():
-    # the step-size rule evaluates up to five (policy, dynamics, cost) triples in one stacked pass
+    # the step-size rule evaluates up to five (policy, dynamics, cost) triples at once
     from dgps.lqg import expected_cost, forward_pass
     from dgps.lqg.testing import random_problem
     from dgps.mdgps import laplace_costs
 
     probs = [random_problem(M=M, T=7, dX=3, dU=2, seed=s) for M, s in ((2, 0), (3, 1), (2, 2))]
     triples = [(prior, dyn, cost) for dyn, cost, prior, _good, _bad in probs]
-    for block in (64, 2, 1):  # one pass for all, pieces packed into blocks, one condition a pass
-        got = laplace_costs(*triples, block=block)
+    # torch: one pass for all, pieces packed into blocks, one condition a pass; warp: a launch each
+    for backend, block in (("torch", 64), ("torch", 2), ("torch", 1), ("warp", 64)):
+        got = laplace_costs(*triples, block=block, backend=backend)
         for (pol, dyn, cost), g in zip(triples, got):
             ref = expected_cost(*forward_pass(pol, dyn), cost)[0]
-            assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-13, atol=0)
+            assert g.shape == (pol.M,) and torch.allclose(g, ref, rtol=1e-12, atol=0), (backend, block)

@@ -11,7 +11,8 @@ import torch
 
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
-__all__ = ["forward_pass", "expected_cost", "state_marginals", "expected_cost_batched"]
+__all__ = ["forward_pass", "expected_cost", "state_marginals", "expected_cost_batched",
+           "policy_expected_cost"]
 
 
 def state_marginals(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
@@ -98,6 +99,48 @@ def expected_cost_batched(K, k, cov, mu_x, S_x, cost: QuadraticCost, batch_dims:
           + (Luu * (KS @ K.mT + cov)).sum((-2, -1)))
     lin = (l[..., :dX] * mu_x).sum(-1) + (l[..., dX:] * mu_u).sum(-1)
     return (0.5 * quad_mean + lin + c + 0.5 * tr).sum(-1)
+
+
+def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
+                         dyn: LinearGaussianDynamics, cost: QuadraticCost, backend: str = "auto"
+                         ) -> torch.Tensor:
+    """Laplace expected cost [M] of the policies (K [M, T, dU, dX], k, cov) under `dyn`.
+
+    backend "warp": one thread per policy in a Warp kernel (float64 on the CPU or CUDA; the
+    loop over t inside it); "torch": `state_marginals` + `expected_cost_batched`; "auto": warp
+    where available. Both give the same numbers to rounding; non-finite inputs give non-finite
+    costs on both.
+    """
+    from dgps.lqg.fused import available
+
+    if backend not in ("auto", "warp", "torch"):
+        raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
+    use_warp = backend == "warp" or (backend == "auto" and available(K.device, K.dtype))
+    if not use_warp:
+        mu_x, S_x = state_marginals(K, k, cov, dyn)
+        return expected_cost_batched(K, k, cov, mu_x, S_x, cost)
+    import warp as wp
+
+    from dgps.lqg import _cost_kernels
+
+    if K.dtype != torch.float64:
+        raise ValueError(f"backend: 'warp' needs float64, got {K.dtype}")
+    wp.init()
+    kern = _cost_kernels.build(dyn.dX, dyn.dU)
+    c = lambda t: t.detach().to(K.device, torch.float64).contiguous()  # noqa: E731
+    keep = [c(K), c(k), c(cov), c(dyn.F), c(dyn.f), c(dyn.cov), c(dyn.x0_mean), c(dyn.x0_cov),
+            c(cost.L), c(cost.l), c(cost.c)]
+    types = [kern.mat_ux, kern.vec_u, kern.mat_uu, kern.mat_xz, kern.vec_x, kern.mat_xx, kern.vec_x,
+             kern.mat_xx, kern.mat_zz, kern.vec_z, None]
+    out = torch.empty(dyn.M, dtype=torch.float64, device=K.device)
+    args = [wp.from_torch(t, dtype=d) for t, d in zip(keep, types)] + [dyn.T, wp.from_torch(out)]
+    dev = wp.device_from_torch(K.device)
+    if K.device.type == "cuda":
+        with wp.ScopedStream(wp.stream_from_torch(K.device)):
+            wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=dev)
+    else:
+        wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=dev)
+    return out
 
 
 def _check_pair(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics) -> None:
