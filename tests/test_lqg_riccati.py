@@ -67,3 +67,22 @@ def test_indefinite_quu_is_flagged_not_raised():
     pol, ok = backward_pass(dyn, QuadraticCost(L, cost.l, cost.c))
     assert ok.tolist() == [True, False, True]
     assert bool(torch.isfinite(pol.K).all()) and bool(torch.isfinite(pol.cov).all())
+
+
+def test_stacked_terms_are_the_quadratics_in_augmented_coordinates():
+    """0.5 z_bar' A z_bar with z_bar = [x; 1; u] equals 0.5 z'Lz + l'z with z = [x; u], for the
+    cost and every extra term."""
+    dX = 4
+    _dyn, cost, prior, good, _ = random_problem(M=2, T=5, dX=dX, dU=3, seed=1)
+    terms = [policy_log_density_quadratic(q) for q in (prior, good)]
+    st = stack_terms(cost, terms, dX)
+    n = cost.dZ + 1
+    assert st.shape == (2, 5, 3, n * n)
+    z = torch.randn(2, 5, cost.dZ, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    zb = torch.cat([z[..., :dX], torch.ones_like(z[..., :1]), z[..., dX:]], -1)
+    for j, (L, l) in enumerate([(cost.L, cost.l)] + terms):
+        A = st[:, :, j].reshape(2, 5, n, n)
+        want = 0.5 * (z.unsqueeze(-2) @ L @ z.unsqueeze(-1)).squeeze((-2, -1)) + (l * z).sum(-1)
+        got = 0.5 * (zb.unsqueeze(-2) @ A @ zb.unsqueeze(-1)).squeeze((-2, -1))
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(A, A.mT, rtol=1e-12, atol=1e-15)

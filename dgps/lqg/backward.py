@@ -61,14 +61,21 @@ def stack_terms(cost: QuadraticCost, terms: list[tuple[torch.Tensor, torch.Tenso
     n = 1 + len(terms).
     """
     M, T, dZ = cost.M, cost.T, cost.dZ
-    p = _perm(dX, dZ)
-    rows = []
-    for L, l in [(cost.L, cost.l)] + list(terms):
-        top = torch.cat([L, l.unsqueeze(-1)], -1)
-        bot = torch.cat([l, torch.zeros_like(l[..., :1])], -1).unsqueeze(-2)
-        A = torch.cat([top, bot], -2)[..., p, :][..., :, p]
-        rows.append(A.reshape(M, T, (dZ + 1) ** 2))
-    return torch.stack(rows, dim=2)
+    n = dZ + 1
+    pairs = [(cost.L, cost.l)] + list(terms)
+    out = cost.L.new_empty(M, T, len(pairs), n, n)
+    for j, (L, l) in enumerate(pairs):  # block copies into the [x, 1, u] order (no gathers)
+        A = out[:, :, j]
+        A[..., :dX, :dX] = L[..., :dX, :dX]
+        A[..., :dX, dX + 1:] = L[..., :dX, dX:]
+        A[..., dX + 1:, :dX] = L[..., dX:, :dX]
+        A[..., dX + 1:, dX + 1:] = L[..., dX:, dX:]
+        A[..., :dX, dX] = l[..., :dX]
+        A[..., dX + 1:, dX] = l[..., dX:]
+        A[..., dX, :dX] = l[..., :dX]
+        A[..., dX, dX + 1:] = l[..., dX:]
+        A[..., dX, dX] = 0.0
+    return out.reshape(M, T, len(pairs), n * n)
 
 
 def augmented_dynamics(dynamics: LinearGaussianDynamics) -> torch.Tensor:
