@@ -129,6 +129,8 @@ def test_bad_arguments_raise():
         dualist_update(dyn, cost, prior, eps=0.0)
     with pytest.raises(ValueError, match="^good:"):
         dualist_update(dyn, cost, prior, good.select([0]), eps=1.0, chi=1.0)
+    with pytest.raises(ValueError, match="^n_eta_warm, warm_eta_decades:"):
+        dualist_update(dyn, cost, prior, eps=1.0, n_eta_warm=1)
 
 
 def test_chunked_sweeps_equal_one_batch():
@@ -255,21 +257,23 @@ def test_stale_warm_pair_is_never_kept():
     cold solve's result (steps 1-3 on them alone), the certified ones theirs."""
     prob, kw = _warm_problem()
     cold = dualist_update(*prob, **kw)
-    stale_w = cold.omega.clone()
-    stale_n = cold.nu.clone()
-    stale_w[0], stale_n[0] = 0.0, 2.0  # condition 0's optimum has omega, nu inside the box
-    stale_w[2] = 0.0  # condition 2 needs omega > 0
+    assert cold.status[:3] == ["dualist", "dualist", "eta_only"]
+    stale_w, stale_n = cold.omega.clone(), cold.nu.clone()
+    # pairs that are not the optimum: 0 has omega and nu inside the box, 1 nu at its cap, 2 none
+    stale_w[:3] = torch.tensor([0.0, 0.1, 0.1], dtype=torch.float64)
+    stale_n[:3] = torch.tensor([2.0, 0.0, 2.0], dtype=torch.float64)
     for infeasible in ("cap", "relax"):
         k = dict(kw, infeasible=infeasible)
         ref = dualist_update(*prob, **k)
         warm = dualist_update(*prob, **k, omega_init=stale_w, nu_init=stale_n)
-        for m in (0, 2):
+        # "relax" never keeps an infeasible pair, so the capped pairs of 3-4 are stale there too
+        for m in (0, 1, 2) if infeasible == "cap" else range(5):
             for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
                 torch.testing.assert_close(getattr(warm, n)[m], getattr(ref, n)[m], rtol=1e-9, atol=1e-12)
             assert warm.status[m] == ref.status[m] and warm.fallback[m] == ref.fallback[m]
-        if infeasible == "relax":  # the capped pairs of 3-4 are infeasible: never kept without "cap"
-            assert warm.fallback[3:] == ref.fallback[3:] == ["drop_good_bad"] * 2
         assert warm.fallback == ref.fallback
+        if infeasible == "relax":
+            assert warm.fallback[3:] == ["drop_good_bad"] * 2
 
 
 def test_warm_pair_needs_good_or_bad():

@@ -9,7 +9,8 @@ is concave with gradient (KL_prior - eps, KL_good - chi, xi - KL_bad).
 
 Algorithm (every step evaluates many candidates in one batched sweep; `n_passes` counts sweeps):
 0. Warm pair (when omega_init / nu_init are given, with good or bad): the eta-search of step 1 at
-   the previous iteration's (omega, nu), clipped to the box. A condition whose pair is feasible
+   the previous iteration's (omega, nu), clipped to the box (first bracket +-`warm_eta_decades`
+   around eta_init, `n_eta_warm` candidates a sweep). A condition whose pair is feasible
    with complementary slackness (a KKT point of the concave dual: optimal), or, with
    infeasible="cap", usable, infeasible and at the box KKT conditions (the box maximizer, where
    the zoom below would stop too), is done; steps 1-3 run for the others only. In the authors'
@@ -540,7 +541,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    max_omega: float = 0.1, max_nu: float = 2.0, min_eta: float = 1e-8,
                    max_eta: float = 1e16, kl_tol: float = 0.1, eta_init=None,
                    omega_init=None, nu_init=None,
-                   n_eta: int = 8, n_eta_pair: int = 3, max_eta_sweeps: int = 12,
+                   n_eta: int = 8, n_eta_pair: int = 3, n_eta_warm: int = 4,
+                   warm_eta_decades: float = 1.5, max_eta_sweeps: int = 12,
                    max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
                    max_candidates: int = 4096, infeasible: str = "relax",
                    backend: str = "auto", condition_block: int | None = None) -> DualistResult:
@@ -553,7 +555,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     See the module docstring for the algorithm and the fallbacks.
     Options: max_omega / max_nu caps (the authors' 0.1 / 2.0), min_eta / max_eta, kl_tol (relative
     tolerance of every constraint), n_eta (eta candidates per sweep in step 1), n_eta_pair (per
-    (omega, nu) pair in step 2), max_eta_sweeps, max_rounds, grid (points per axis of the
+    (omega, nu) pair in step 2), n_eta_warm and warm_eta_decades (step 0's candidates per sweep and
+    the half-width of its first bracket around eta_init, in decades), max_eta_sweeps, max_rounds, grid (points per axis of the
     (omega, nu) grid), pair_eta_decades (half-width of a pair's first eta bracket), max_candidates
     (memory bound: conditions are swept in chunks of at most this many candidates).
     infeasible: what an infeasible condition falls back to: "relax" (drop xi, then chi; module
@@ -588,6 +591,9 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         raise ValueError(f"infeasible: expected 'relax' or 'cap', got {infeasible!r}")
     if not (max_omega >= 0 and max_nu >= 0 and 0 < min_eta < max_eta):
         raise ValueError("max_omega, max_nu: must be >= 0; min_eta/max_eta: 0 < min < max")
+    if int(n_eta_warm) < 2 or not warm_eta_decades > 0:
+        raise ValueError(f"n_eta_warm, warm_eta_decades: must be >= 2 and > 0, got {n_eta_warm}, "
+                         f"{warm_eta_decades}")
     M = dynamics.M
     like = dynamics.F
     eps_t = _as_bound(eps, M, "eps", like)
@@ -601,7 +607,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         raise ValueError(f"condition_block: must be >= 1 (or None), got {condition_block}")
     opt = dict(max_omega=float(max_omega), max_nu=float(max_nu), min_eta=float(min_eta),
                max_eta=float(max_eta), kl_tol=float(kl_tol), n_eta=int(n_eta),
-               n_eta_pair=int(n_eta_pair), max_eta_sweeps=int(max_eta_sweeps),
+               n_eta_pair=int(n_eta_pair), n_eta_warm=int(n_eta_warm),
+               warm_eta_decades=float(warm_eta_decades), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
                max_candidates=int(max_candidates), infeasible=infeasible)
     backend = _resolve_backend(backend, like)
@@ -619,16 +626,16 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
 
 
-def _eta_bracket(eta_init, M: int, opt: dict, like: torch.Tensor):
-    """First log-eta bracket [M, 1] x 2: the whole range, or +-3 decades around the warm start."""
+def _eta_bracket(eta_init, M: int, opt: dict, like: torch.Tensor, decades: float = 3.0):
+    """First log-eta bracket [M, 1] x 2: the whole range, or +-decades around the warm start."""
     lmin, lmax = math.log(opt["min_eta"]), math.log(opt["max_eta"])
     if eta_init is None:
         return (torch.full((M, 1), lmin, dtype=like.dtype, device=like.device),
                 torch.full((M, 1), lmax, dtype=like.dtype, device=like.device))
     e0 = torch.as_tensor(eta_init, dtype=like.dtype, device=like.device).expand(M)
     e0 = e0.clamp(opt["min_eta"], opt["max_eta"])
-    return ((e0.log() - 3 * math.log(10.0)).clamp(min=lmin)[:, None],
-            (e0.log() + 3 * math.log(10.0)).clamp(max=lmax)[:, None])
+    return ((e0.log() - decades * math.log(10.0)).clamp(min=lmin)[:, None],
+            (e0.log() + decades * math.log(10.0)).clamp(max=lmax)[:, None])
 
 
 def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt: dict,
@@ -692,8 +699,9 @@ def _warm_pair(prob: _Problem, eta_init, omega_init, nu_init, opt: dict):
         torch.as_tensor(v, dtype=like.dtype, device=like.device).expand(M)  # noqa: E731
     w0 = torch.nan_to_num(as_m(omega_init), nan=0.0).clamp(0.0, cap_w)
     n0 = torch.nan_to_num(as_m(nu_init), nan=0.0).clamp(0.0, cap_n)
-    lo, hi = _eta_bracket(eta_init, M, opt, like)
-    r = _eta_search(prob, w0[:, None], n0[:, None], lo, hi, opt)
+    # the pair's eta moves little between iterations: a narrower first bracket, fewer candidates
+    lo, hi = _eta_bracket(eta_init, M, opt, like, opt["warm_eta_decades"])
+    r = _eta_search(prob, w0[:, None], n0[:, None], lo, hi, dict(opt, n_eta=opt["n_eta_warm"]))
     r = {n: v[:, 0] for n, v in r.items()}
     pt = dict(r, omega=w0, nu=n0)
     tol = opt["kl_tol"]
