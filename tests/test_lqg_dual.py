@@ -291,3 +291,30 @@ class _Sel:
     def __init__(self, r, idx):
         for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
             setattr(self, n, getattr(r, n)[idx])
+
+
+@pytest.mark.parametrize("infeasible,fallback", [("cap", "capped"), ("relax", "drop_good_bad")])
+def test_prior_bound_out_of_reach_stops_the_search(infeasible, fallback):
+    """KL_prior > eps even at max_eta: the eta-search stops once it has evaluated max_eta and
+    the zoom is skipped (no pair can meet eps either); the condition falls back with
+    omega = nu = 0, and the other conditions are solved as on their own."""
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
+        10, [2.0, 3.0, 4.0], [0.05, 0.0, 0.08], [0.3, 0.2, 0.0], slack_good=(1,), slack_bad=(2,))
+    eps = eps.clone()
+    eps[1] = 1e-4  # KL_prior is 1.9e-3 at eta = 10
+    kw = dict(max_eta=10.0, infeasible=infeasible)
+    r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi, **kw)
+    assert r.fallback[1] == fallback and r.status[1] == "infeasible" and not bool(r.feasible[1])
+    assert r.omega[1] == 0 and r.nu[1] == 0 and r.kl_prior[1] > eps[1]
+    torch.testing.assert_close(r.eta[1], torch.tensor(10.0, dtype=torch.float64))
+    s = lambda o: o.select([1])  # noqa: E731
+    one = dualist_update(s(dyn), s(cost), s(prior), s(good), s(bad), eps=eps[1:2], chi=chi[1:2],
+                         xi=xi[1:2], **kw)
+    assert one.n_passes <= 3, one.n_passes  # the first grid reaches max_eta; then the final sweep
+    for m in (0, 2):
+        s = lambda o: o.select([m])  # noqa: E731
+        one = dualist_update(s(dyn), s(cost), s(prior), s(good), s(bad), eps=eps[m:m + 1],
+                             chi=chi[m:m + 1], xi=xi[m:m + 1], **kw)
+        assert one.fallback == [r.fallback[m]] and one.status == [r.status[m]]
+        for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+            torch.testing.assert_close(getattr(one, n)[0], getattr(r, n)[m], rtol=1e-9, atol=1e-12)

@@ -43,6 +43,11 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    found in step 2 (omega and nu pushed towards their caps by the violated constraints, eta
    re-solved for the eps bound): fallback "capped", the penalty solution that the authors'
    projected dual ascent reaches when the bounds cannot be met.
+   When KL_prior > eps even at max_eta (an eps the fitted models cannot reach at all), the
+   eta-search stops sweeping (its bracket could only repeat max_eta) and the condition skips
+   step 2: at that eta, omega and nu change D by less than rounding, so no pair can meet eps
+   either. It gets the fallback the zoom would have ended in (omega = nu = 0, eta from step
+   1), status "infeasible"; only the wasted sweeps are gone.
 4. One final sweep at the chosen multipliers returns the policy and its exact KLs.
 
 Missing good or bad: its multiplier is fixed at 0 and its KL reported as 0.
@@ -243,7 +248,10 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
     Only unconverged pairs are evaluated in a sweep (a converged pair's result is frozen), and
     pairs with active [M, P] False are skipped altogether (their results are not usable).
     Returns dict of [M, P] tensors for the chosen eta of each pair: log_eta, kl_*, cost, dual,
-    ok (a usable candidate was found), converged.
+    ok (a usable candidate was found), converged, out_of_reach (KL > eps, or no usable
+    candidate, even at max_eta: no eta meets the prior bound; such a pair stops being swept,
+    since its bracket can only repeat max_eta; its result is what the remaining sweeps would
+    have left: none usable, log_eta the first bracket's upper end).
     """
     M, P = omega.shape
     E = opt["n_eta"]
@@ -263,6 +271,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
     hi_stats = {n: torch.zeros(M, P, dtype=dt, device=dev) for n in names}
     conv = torch.zeros(M, P, dtype=torch.bool, device=dev) if active is None else ~active
     skipped = conv.clone()
+    reach = torch.zeros_like(conv)  # out of reach: KL > eps at max_eta
     frac = torch.linspace(0.0, 1.0, E, dtype=dt, device=dev)
     unif = torch.full((M, P), first_uniform, dtype=torch.bool, device=dev)
     for sweep in range(opt["max_eta_sweeps"]):
@@ -282,7 +291,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
         off = (frac - 0.5) * 2 * spread  # [-spread, spread]
         x = a + w * (r + off).clamp(0.02, 0.98)
         x = torch.where(unif.unsqueeze(-1), x_unif, x)
-        ev = _evaluate_pairs(prob, x, omega, nu, ~conv, opt["max_candidates"])
+        ev = _evaluate_pairs(prob, x, omega, nu, ~conv & ~reach, opt["max_candidates"])
         kl = torch.where(ev["ok"], ev["kl_prior"], torch.full_like(x, math.inf))
         above = kl > eps.unsqueeze(-1)
         # new lo: largest x with KL > eps; new hi: smallest x with KL <= eps
@@ -306,7 +315,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
         acc = (err <= tol * eps.unsqueeze(-1)) & ev["ok"]
         err = torch.where(acc, err, torch.full_like(err, math.inf))
         e_min = err.min(-1)
-        better = (e_min.values < best_err) & ~conv  # frozen once converged: per-pair results
+        better = (e_min.values < best_err) & ~conv & ~reach  # frozen once converged: per-pair results
         # do not depend on how long other pairs of the batch keep the loop running
         best_err = torch.where(better, e_min.values, best_err)
         best_x = torch.where(better, x.gather(-1, e_min.indices[..., None]).squeeze(-1), best_x)
@@ -314,6 +323,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
             bv = ev[n].gather(-1, e_min.indices[..., None]).squeeze(-1)
             best[n] = torch.where(better, bv, best[n])
         conv |= torch.isfinite(best_err)
+        reach |= ~conv & ~have_hi & have_lo & (lo_x >= lmax - 1e-9)
         # root outside the bracket: move past the evaluated end, 4x wider, within the bounds
         no_hi = ~have_hi & ~conv
         no_lo = ~have_lo & ~conv
@@ -322,7 +332,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
         new_hi = torch.where(no_hi, (hi_x + 4 * width).clamp(max=lmax), lo_x)
         lo_x = torch.where(no_hi | no_lo, new_lo, lo_x)
         hi_x = torch.where(no_hi | no_lo, new_hi, hi_x)
-        if bool(conv.all()):
+        if bool((conv | reach).all()):
             break
         unif = no_hi | no_lo  # re-grid uniformly on a widened bracket
     # unconverged pairs: use the smallest eta known to satisfy KL <= eps (feasible for the prior)
@@ -331,6 +341,7 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
     out["log_eta"] = torch.where(use_hi, hi_x, best_x)
     out["ok"] = (conv | have_hi) & ~skipped
     out["converged"] = conv & ~skipped
+    out["out_of_reach"] = reach & ~skipped
     out["dual"] = torch.where(out["ok"], out["dual"], torch.full_like(out["dual"], -math.inf))
     return out
 
@@ -732,9 +743,17 @@ def _cold_search(prob: _Problem, eta_init, opt: dict):
     status = ["eta_only" if r1["converged"][m] else "eta_unconverged" for m in range(M)]
     feas1 = _feasible({n: v[:, None] for n, v in r1.items()}, prob, kl_tol)[:, 0]
 
-    # step 2: omega/nu zoom where the eta-only solution violates good/bad
+    # step 2: omega/nu zoom where the eta-only solution violates good/bad; not where eps is out
+    # of reach even at max_eta (there omega and nu change D = eta + omega - nu by less than
+    # rounding, so no pair of the box can meet it either)
     if good is not None or bad is not None:
-        need = torch.nonzero(~feas1).reshape(-1)
+        unreach = ~feas1 & r1["out_of_reach"]
+        need = torch.nonzero(~feas1 & ~unreach).reshape(-1)
+        for m in torch.nonzero(unreach).reshape(-1).tolist():
+            fallback[m] = "capped" if infeasible == "cap" else ("drop_bad" if good is None else "drop_good_bad")
+            status[m] = "infeasible"
+            log.warning("dualist_update: condition %d infeasible (KL to the prior above eps even "
+                        "at max_eta); fallback %s", m, fallback[m])
         if need.numel():
             sub = prob.select(need)
             res = _zoom(sub, r1["log_eta"][need], opt)
