@@ -56,7 +56,8 @@ def make_problem(M: int, device: str, T: int = 500, dX: int = 12, dU: int = 3, s
 
 def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"):
     """The dual solve's inputs at iteration `iterations` of a real D-MDGPS run (seed 0, paper
-    settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options)."""
+    settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options); the
+    loop's warm pair (omega_init, nu_init) is left out of options, see `loop_table`."""
     from hydra import compose, initialize_config_dir
 
     import dgps.mdgps as mdgps
@@ -86,7 +87,8 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
         mdgps.dualist_update = real
     kw = captured["kw"]
     eps, chi, xi, eta_init = kw.pop("eps"), kw.pop("chi"), kw.pop("xi"), kw.pop("eta_init")
-    return captured["args"], eps, chi, xi, eta_init, kw
+    warm = {n: kw.pop(n) for n in ("omega_init", "nu_init") if n in kw}
+    return captured["args"], eps, chi, xi, eta_init, dict(kw, _warm=warm)
 
 
 def _pass(prob, m, eta, omega, nu, backend="torch"):
@@ -211,12 +213,12 @@ def main(argv=None):
             refs[backend] = (tr_, rr_)
             rows.append((f"reference, {backend} sweep", tr_, sum(rr_["passes"]),
                          sum(rr_["passes"]), rr_["kl_prior"], rr_["kl_good"], rr_["kl_bad"]))
-    print(f"{'method':26s} {'wall s':>8s} {'sweeps':>7s} {'passes':>7s} {'max viol':>9s}  "
+    print(f"{'method':37s} {'wall s':>8s} {'sweeps':>7s} {'passes':>7s} {'max viol':>9s}  "
           f"KLp/eps  KLg/chi  KLb/xi (per condition)")
     for nm, t, n, nc, kp, kg, kb in rows:
         ratios = " ".join(f"({kp[i] / E[i]:.3f},{kg[i] / Cc[i]:.3f},{kb[i] / X[i]:.3f})"
                           for i in range(4))
-        print(f"{nm:26s} {t:8.3f} {n:7d} {nc:7d} {_violation(kp, kg, kb, E, Cc, X):9.4f}  "
+        print(f"{nm:37s} {t:8.3f} {n:7d} {nc:7d} {_violation(kp, kg, kb, E, Cc, X):9.4f}  "
               f"{ratios}")
     print("# sweeps: sequential batched sweeps; passes: LQG passes (candidates) in all sweeps")
     print(f"# batched multipliers eta={[round(v, 3) for v in el(rb.eta)]} "
@@ -251,20 +253,23 @@ def main(argv=None):
 def loop_table(dev: str, skip_reference: bool) -> None:
     """Both methods on the dual solve's inputs of iteration 3 of a real planar3 D-MDGPS run."""
     prob, eps, chi, xi, eta_init, kw = loop_problem(3, dev)
+    warm = kw.pop("_warm")
     el = lambda t: [float(v) for v in t]  # noqa: E731
     E, Cc, X = el(eps), el(chi), el(xi)
     print(f"\n# inputs of a real D-MDGPS iteration (planar3, seed 0, iteration 3; eps={[round(v, 1) for v in E]}"
           f" chi={Cc[0]:.0f} xi={X[0]:.0f}, warm start eta={[round(v, 1) for v in el(eta_init)]})")
-    print(f"{'method':26s} {'wall s':>8s} {'sweeps':>7s} {'passes':>7s}  KLp/eps  KLg/chi  KLb/xi  "
+    print(f"{'method':37s} {'wall s':>8s} {'sweeps':>7s} {'passes':>7s}  KLp/eps  KLg/chi  KLb/xi  "
           f"(omega, nu) per condition")
     rows = []
-    for backend in ("warp", "torch"):
+    # the first rows search (omega, nu) cold, as the reference does; the last starts at the
+    # loop's warm pair (last iteration's omega, nu: algo.warm_multipliers)
+    for backend, extra in (("warp", {}), ("torch", {}), ("warp", warm)):
         f = lambda: dualist_update(*prob, eps=eps, chi=chi, xi=xi, eta_init=eta_init,  # noqa: E731
-                                   backend=backend, **kw)
+                                   backend=backend, **kw, **extra)
         f()
         t, r = _timed(f, 3)
-        rows.append((f"batched, {backend} sweep", t, r.n_passes, r.n_candidates, el(r.kl_prior),
-                     el(r.kl_good), el(r.kl_bad), el(r.omega), el(r.nu)))
+        rows.append((f"batched, {backend} sweep" + (", warm pair" if extra else ""), t, r.n_passes,
+                     r.n_candidates, el(r.kl_prior), el(r.kl_good), el(r.kl_bad), el(r.omega), el(r.nu)))
     if not skip_reference:
         for backend in ("torch", "warp"):
             t, rr = _timed(lambda: reference_update(prob, eps, chi, xi, backend=backend), 1)
@@ -273,11 +278,11 @@ def loop_table(dev: str, skip_reference: bool) -> None:
     for nm, t, n, nc, kp, kg, kb, om, nu in rows:
         ratios = " ".join(f"({kp[i] / E[i]:.2f},{kg[i] / Cc[i]:.0f},{kb[i] / X[i]:.2f};"
                           f"{om[i]:.3g},{nu[i]:.3g})" for i in range(len(E)))
-        print(f"{nm:26s} {t:8.3f} {n:7d} {nc:7d}  {ratios}")
+        print(f"{nm:37s} {t:8.3f} {n:7d} {nc:7d}  {ratios}")
     if not skip_reference:
         print(f"# speed ratio, original scheme (reference on the torch sweep) / batched on the warp "
-              f"sweep: {rows[2][1] / rows[0][1]:.0f}x; same sweep code (both warp): "
-              f"{rows[3][1] / rows[0][1]:.0f}x")
+              f"sweep: {rows[3][1] / rows[0][1]:.0f}x; same sweep code (both warp): "
+              f"{rows[4][1] / rows[0][1]:.0f}x; with the warm pair: {rows[3][1] / rows[2][1]:.0f}x")
     print("# chi is out of reach within omega <= 0.1 (KL to the good fit ~1e4-1e5): the batched "
           "solver stops at the box-constrained dual's KKT point ('capped'); the reference runs "
           "its 500 passes per condition")
