@@ -15,20 +15,79 @@ import warp as wp
 
 
 @functools.lru_cache(maxsize=None)
-def build(dX: int, dU: int) -> SimpleNamespace:
+def step_funcs(dX: int, dU: int) -> SimpleNamespace:
+    """The matrix types of (dX, dU) and the two per-step Warp functions of a forward pass, shared
+    with the fused sweep kernel (`_sweep_kernels`):
+    step_cost(L, l, c, mu, S, K, k, C): the Laplace expected cost of step t,
+        0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z), z = [mu; K mu + k], Sigma_z = [[S, SK'], [KS, KSK' + C]];
+    propagate(F, f, W, K, k, C, mu, S) -> (mu', S'): mu' = (Fx + Fu K) mu + Fu k + f,
+        S' = A S A' + Fu C Fu' + W with A = Fx + Fu K (not symmetrized).
+    """
     scalar = wp.float64
     dZ = dX + dU
+    t = SimpleNamespace(scalar=scalar)
+    t.mat_ux = wp.types.matrix(shape=(dU, dX), dtype=scalar)
+    t.mat_uu = wp.types.matrix(shape=(dU, dU), dtype=scalar)
+    t.mat_xx = wp.types.matrix(shape=(dX, dX), dtype=scalar)
+    t.mat_xu = wp.types.matrix(shape=(dX, dU), dtype=scalar)
+    t.mat_xz = wp.types.matrix(shape=(dX, dZ), dtype=scalar)
+    t.mat_zz = wp.types.matrix(shape=(dZ, dZ), dtype=scalar)
+    t.vec_x = wp.types.vector(length=dX, dtype=scalar)
+    t.vec_u = wp.types.vector(length=dU, dtype=scalar)
+    t.vec_z = wp.types.vector(length=dZ, dtype=scalar)
+    mat_ux, mat_uu, mat_xx, mat_xu = t.mat_ux, t.mat_uu, t.mat_xx, t.mat_xu
+    mat_xz, mat_zz, vec_x, vec_u, vec_z = t.mat_xz, t.mat_zz, t.vec_x, t.vec_u, t.vec_z
+
+    @wp.func
+    def step_cost(L: mat_zz, l: vec_z, c: scalar, mu: vec_x, S: mat_xx, K: mat_ux, kv: vec_u,
+                  C: mat_uu) -> scalar:
+        mu_u = wp.mul(K, mu) + kv
+        KS = wp.mul(K, S)
+        Suu = wp.mul(KS, wp.transpose(K)) + C
+        z = vec_z()
+        for i in range(dX):
+            z[i] = mu[i]
+        for i in range(dU):
+            z[dX + i] = mu_u[i]
+        tr = scalar(0.0)
+        for i in range(dX):
+            for j in range(dX):
+                tr += L[i, j] * S[i, j]
+        for i in range(dU):
+            for j in range(dX):
+                tr += scalar(2.0) * L[dX + i, j] * KS[i, j]
+            for j in range(dU):
+                tr += L[dX + i, dX + j] * Suu[i, j]
+        return scalar(0.5) * wp.dot(z, wp.mul(L, z)) + wp.dot(l, z) + c + scalar(0.5) * tr
+
+    @wp.func
+    def propagate(Fxz: mat_xz, f: vec_x, W: mat_xx, K: mat_ux, kv: vec_u, C: mat_uu, mu: vec_x,
+                  S: mat_xx):
+        A = mat_xx()
+        Fu = mat_xu()
+        for i in range(dX):
+            for j in range(dX):
+                A[i, j] = Fxz[i, j]
+            for j in range(dU):
+                Fu[i, j] = Fxz[i, dX + j]
+        A = A + wp.mul(Fu, K)
+        mu_n = wp.mul(A, mu) + wp.mul(Fu, kv) + f
+        S_n = wp.mul(wp.mul(A, S), wp.transpose(A)) + wp.mul(wp.mul(Fu, C), wp.transpose(Fu)) + W
+        return mu_n, S_n
+
+    t.step_cost, t.propagate = step_cost, propagate
+    return t
+
+
+@functools.lru_cache(maxsize=None)
+def build(dX: int, dU: int) -> SimpleNamespace:
+    f = step_funcs(dX, dU)
+    scalar = f.scalar
     mod = wp.get_module(f"dgps_lqg_cost_x{dX}_u{dU}")
     wp.set_module_options({"enable_backward": False, "max_unroll": 1}, module=mod)
-    mat_ux = wp.types.matrix(shape=(dU, dX), dtype=scalar)
-    mat_uu = wp.types.matrix(shape=(dU, dU), dtype=scalar)
-    mat_xx = wp.types.matrix(shape=(dX, dX), dtype=scalar)
-    mat_xu = wp.types.matrix(shape=(dX, dU), dtype=scalar)
-    mat_xz = wp.types.matrix(shape=(dX, dZ), dtype=scalar)
-    mat_zz = wp.types.matrix(shape=(dZ, dZ), dtype=scalar)
-    vec_x = wp.types.vector(length=dX, dtype=scalar)
-    vec_u = wp.types.vector(length=dU, dtype=scalar)
-    vec_z = wp.types.vector(length=dZ, dtype=scalar)
+    mat_ux, mat_uu, mat_xx, mat_xz, mat_zz = f.mat_ux, f.mat_uu, f.mat_xx, f.mat_xz, f.mat_zz
+    vec_x, vec_u, vec_z = f.vec_x, f.vec_u, f.vec_z
+    step_cost, propagate = f.step_cost, f.propagate
 
     @wp.kernel(module=mod)
     def expected_cost(
@@ -51,39 +110,9 @@ def build(dX: int, dU: int) -> SimpleNamespace:
         S = S0[m]
         total = scalar(0.0)
         for t in range(T):
-            Kt = K[m, t]
-            mu_u = wp.mul(Kt, mu) + kv[m, t]
-            KS = wp.mul(Kt, S)
-            Suu = wp.mul(KS, wp.transpose(Kt)) + C[m, t]
-            # 0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z), Sigma_z = [[S, SK'], [KS, Suu]]
-            Lt = L[m, t]
-            z = vec_z()
-            for i in range(dX):
-                z[i] = mu[i]
-            for i in range(dU):
-                z[dX + i] = mu_u[i]
-            tr = scalar(0.0)
-            for i in range(dX):
-                for j in range(dX):
-                    tr += Lt[i, j] * S[i, j]
-            for i in range(dU):
-                for j in range(dX):
-                    tr += scalar(2.0) * Lt[dX + i, j] * KS[i, j]
-                for j in range(dU):
-                    tr += Lt[dX + i, dX + j] * Suu[i, j]
-            total += scalar(0.5) * wp.dot(z, wp.mul(Lt, z)) + wp.dot(l[m, t], z) + c[m, t] + scalar(0.5) * tr
+            total += step_cost(L[m, t], l[m, t], c[m, t], mu, S, K[m, t], kv[m, t], C[m, t])
             if t < T - 1:
-                Fxz = F[m, t]
-                A = mat_xx()
-                Fu = mat_xu()
-                for i in range(dX):
-                    for j in range(dX):
-                        A[i, j] = Fxz[i, j]
-                    for j in range(dU):
-                        Fu[i, j] = Fxz[i, dX + j]
-                A = A + wp.mul(Fu, Kt)
-                mu = wp.mul(A, mu) + wp.mul(Fu, kv[m, t]) + f[m, t]
-                S = wp.mul(wp.mul(A, S), wp.transpose(A)) + wp.mul(wp.mul(Fu, C[m, t]), wp.transpose(Fu)) + W[m, t]
+                mu, S = propagate(F[m, t], f[m, t], W[m, t], K[m, t], kv[m, t], C[m, t], mu, S)
         cost_out[m] = total
 
     return SimpleNamespace(expected_cost=expected_cost, mat_ux=mat_ux, mat_uu=mat_uu, mat_xx=mat_xx,

@@ -16,6 +16,8 @@ from types import SimpleNamespace
 
 import warp as wp
 
+from dgps.lqg import _cost_kernels
+
 
 @functools.lru_cache(maxsize=None)
 def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
@@ -33,15 +35,11 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
     mat_nn = wp.types.matrix(shape=(n, n), dtype=scalar)
     mat_aa = wp.types.matrix(shape=(a, a), dtype=scalar)
     mat_ua = wp.types.matrix(shape=(dU, a), dtype=scalar)
-    mat_uu = wp.types.matrix(shape=(dU, dU), dtype=scalar)
-    mat_ux = wp.types.matrix(shape=(dU, dX), dtype=scalar)
-    mat_xx = wp.types.matrix(shape=(dX, dX), dtype=scalar)
-    mat_xz = wp.types.matrix(shape=(dX, dZ), dtype=scalar)
-    mat_xu = wp.types.matrix(shape=(dX, dU), dtype=scalar)
-    mat_zz = wp.types.matrix(shape=(dZ, dZ), dtype=scalar)
-    vec_x = wp.types.vector(length=dX, dtype=scalar)
-    vec_u = wp.types.vector(length=dU, dtype=scalar)
-    vec_z = wp.types.vector(length=dZ, dtype=scalar)
+    # the forward pass's types and per-step functions, shared with the expected-cost kernel
+    fw = _cost_kernels.step_funcs(dX, dU)
+    mat_uu, mat_ux, mat_xx, mat_xz, mat_zz = fw.mat_uu, fw.mat_ux, fw.mat_xx, fw.mat_xz, fw.mat_zz
+    vec_x, vec_u, vec_z = fw.vec_x, fw.vec_u, fw.vec_z
+    step_cost, propagate = fw.step_cost, fw.propagate
 
     @wp.func
     def cholesky(A: mat_uu):
@@ -179,27 +177,7 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                 kv[i] = -solf[i, dX]
                 logdet -= scalar(2.0) * wp.log(Lf[i, i])
             cov = chol_inverse(Lf)
-            mu_u = wp.mul(K, mu) + kv
-            KS = wp.mul(K, S)
-            Suu = wp.mul(KS, wp.transpose(K)) + cov
-            # expected cost: 0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z), Sigma_z = [[S, SK'], [KS, Suu]]
-            L = Lc[m, t]
-            l = lc[m, t]
-            z = vec_z()
-            for i in range(dX):
-                z[i] = mu[i]
-            for i in range(dU):
-                z[dX + i] = mu_u[i]
-            tr = zero
-            for i in range(dX):
-                for j in range(dX):
-                    tr += L[i, j] * S[i, j]
-            for i in range(dU):
-                for j in range(dX):
-                    tr += scalar(2.0) * L[dX + i, j] * KS[i, j]
-                for j in range(dU):
-                    tr += L[dX + i, dX + j] * Suu[i, j]
-            cost += scalar(0.5) * wp.dot(z, wp.mul(L, z)) + wp.dot(l, z) + cc[m, t] + scalar(0.5) * tr
+            cost += step_cost(Lc[m, t], lc[m, t], cc[m, t], mu, S, K, kv, cov)
             # KL(p_t || q_t) under p's state marginal, per reference policy
             for r in range(R):
                 dK = K - Kq[m, r, t]
@@ -219,17 +197,7 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                 kl_out[p, r] = kl_out[p, r] + scalar(0.5) * (
                     trc - scalar(float(dU)) + ldq[m, r, t] - logdet + wp.dot(mv, wp.mul(P, mv)) + trf)
             if t < T - 1:
-                Fxz = F[m, t]
-                A = mat_xx()
-                Fu = mat_xu()
-                for i in range(dX):
-                    for j in range(dX):
-                        A[i, j] = Fxz[i, j]
-                    for j in range(dU):
-                        Fu[i, j] = Fxz[i, dX + j]
-                A = A + wp.mul(Fu, K)
-                mu = wp.mul(A, mu) + wp.mul(Fu, kv) + f[m, t]
-                Sn = wp.mul(wp.mul(A, S), wp.transpose(A)) + wp.mul(wp.mul(Fu, cov), wp.transpose(Fu)) + W[m, t]
+                mu, Sn = propagate(F[m, t], f[m, t], W[m, t], K, kv, cov, mu, S)
                 S = scalar(0.5) * (Sn + wp.transpose(Sn))
         cost_out[p] = cost
         fin = int(1)
