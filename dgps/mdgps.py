@@ -372,10 +372,12 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"fallback_c{i}"] = res.fallback[i] if res.fallback else "none"
         m[f"status_c{i}"] = res.status[i] if res.status else "none"
         m[f"update_ok_c{i}"] = int(bool(ok[i]))
-    keep = lambda new, old: torch.where(ok.cpu(), new.cpu(), new.cpu() if old is None else old.cpu())  # noqa: E731
-    new = AlgoState(k + 1, new_local, step_mult, keep(res.eta, st.eta),
+    def warm(solved, last):  # a failed update keeps the last multiplier (where there is one)
+        return torch.where(ok.cpu(), solved.cpu(), solved.cpu() if last is None else last.cpu())
+
+    new = AlgoState(k + 1, new_local, step_mult, warm(res.eta, st.eta),
                     prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost}, ahead=ahead,
-                    omega=keep(res.omega, st.omega), nu=keep(res.nu, st.nu))
+                    omega=warm(res.omega, st.omega), nu=warm(res.nu, st.nu))
     extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
     return new, {"metrics": m, **extras}
 

@@ -47,11 +47,6 @@ def _prec(prec_chol: torch.Tensor) -> torch.Tensor:
     return prec_chol @ prec_chol.mT
 
 
-def _perm(dX: int, dZ: int) -> list[int]:
-    """Index order [x, 1, u] of the augmented vector z_bar, from [x, u, 1]."""
-    return list(range(dX)) + [dZ] + list(range(dX, dZ))
-
-
 def stack_terms(cost: QuadraticCost, terms: list[tuple[torch.Tensor, torch.Tensor]],
                 dX: int) -> torch.Tensor:
     """Stacks the cost and the extra quadratic terms as augmented matrices.

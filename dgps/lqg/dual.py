@@ -566,8 +566,9 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     See the module docstring for the algorithm and the fallbacks.
     Options: max_omega / max_nu caps (the authors' 0.1 / 2.0), min_eta / max_eta, kl_tol (relative
     tolerance of every constraint), n_eta (eta candidates per sweep in step 1), n_eta_pair (per
-    (omega, nu) pair in step 2), n_eta_warm and warm_eta_decades (step 0's candidates per sweep and
-    the half-width of its first bracket around eta_init, in decades), max_eta_sweeps, max_rounds, grid (points per axis of the
+    (omega, nu) pair in step 2), n_eta_warm and warm_eta_decades (step 0's candidates per sweep
+    and the half-width of its first bracket around eta_init, in decades), max_eta_sweeps,
+    max_rounds, grid (points per axis of the
     (omega, nu) grid), pair_eta_decades (half-width of a pair's first eta bracket), max_candidates
     (memory bound: conditions are swept in chunks of at most this many candidates).
     infeasible: what an infeasible condition falls back to: "relax" (drop xi, then chi; module
@@ -626,9 +627,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     if M <= condition_block:
         return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend,
                             omega_init, nu_init)
-    per_m = lambda v: None if v is None else torch.as_tensor(  # noqa: E731
-        v, dtype=like.dtype, device=like.device).expand(M)
-    eta0, w0, n0 = per_m(eta_init), per_m(omega_init), per_m(nu_init)
+    eta0, w0, n0 = (_per_condition(v, M, like) for v in (eta_init, omega_init, nu_init))
     part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
     return _concat_results([
         _solve_block(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b), eps_t[a:b],
@@ -637,14 +636,18 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
 
 
+def _per_condition(v, M: int, like: torch.Tensor) -> torch.Tensor | None:
+    """A float or [M] tensor as an [M] tensor of like's dtype and device (None stays None)."""
+    return None if v is None else torch.as_tensor(v, dtype=like.dtype, device=like.device).expand(M)
+
+
 def _eta_bracket(eta_init, M: int, opt: dict, like: torch.Tensor, decades: float = 3.0):
     """First log-eta bracket [M, 1] x 2: the whole range, or +-decades around the warm start."""
     lmin, lmax = math.log(opt["min_eta"]), math.log(opt["max_eta"])
     if eta_init is None:
         return (torch.full((M, 1), lmin, dtype=like.dtype, device=like.device),
                 torch.full((M, 1), lmax, dtype=like.dtype, device=like.device))
-    e0 = torch.as_tensor(eta_init, dtype=like.dtype, device=like.device).expand(M)
-    e0 = e0.clamp(opt["min_eta"], opt["max_eta"])
+    e0 = _per_condition(eta_init, M, like).clamp(opt["min_eta"], opt["max_eta"])
     return ((e0.log() - decades * math.log(10.0)).clamp(min=lmin)[:, None],
             (e0.log() + decades * math.log(10.0)).clamp(max=lmax)[:, None])
 
@@ -673,8 +676,7 @@ def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init,
         rest = torch.nonzero(~done).reshape(-1)
     if rest.numel():
         sub = prob if rest.numel() == M else prob.select(rest)
-        e_rest = None if eta_init is None else torch.as_tensor(
-            eta_init, dtype=dt, device=dev).expand(M)[rest]
+        e_rest = None if eta_init is None else _per_condition(eta_init, M, like)[rest]
         le, om, nv, fb, stt = _cold_search(sub, e_rest, opt)
         log_eta[rest], omega[rest], nu[rest] = le, om, nv
         for i, m in enumerate(rest.tolist()):
@@ -706,10 +708,9 @@ def _warm_pair(prob: _Problem, eta_init, omega_init, nu_init, opt: dict):
     use_g, use_b = prob.good is not None, prob.bad is not None
     cap_w = opt["max_omega"] if use_g else 0.0
     cap_n = opt["max_nu"] if use_b else 0.0
-    as_m = lambda v: torch.zeros(M, dtype=like.dtype, device=like.device) if v is None else \
-        torch.as_tensor(v, dtype=like.dtype, device=like.device).expand(M)  # noqa: E731
-    w0 = torch.nan_to_num(as_m(omega_init), nan=0.0).clamp(0.0, cap_w)
-    n0 = torch.nan_to_num(as_m(nu_init), nan=0.0).clamp(0.0, cap_n)
+    w0, n0 = (torch.zeros_like(like) if v is None else torch.nan_to_num(_per_condition(v, M, like), nan=0.0)
+              for v in (omega_init, nu_init))
+    w0, n0 = w0.clamp(0.0, cap_w), n0.clamp(0.0, cap_n)
     # the pair's eta moves little between iterations: a narrower first bracket, fewer candidates
     lo, hi = _eta_bracket(eta_init, M, opt, like, opt["warm_eta_decades"])
     r = _eta_search(prob, w0[:, None], n0[:, None], lo, hi, dict(opt, n_eta=opt["n_eta_warm"]))

@@ -7,6 +7,8 @@ number of leading batch axes that broadcast against the dynamics' [M] axis (the 
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
@@ -134,12 +136,9 @@ def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
              kern.mat_xx, kern.mat_zz, kern.vec_z, None]
     out = torch.empty(dyn.M, dtype=torch.float64, device=K.device)
     args = [wp.from_torch(t, dtype=d) for t, d in zip(keep, types)] + [dyn.T, wp.from_torch(out)]
-    dev = wp.device_from_torch(K.device)
-    if K.device.type == "cuda":
-        with wp.ScopedStream(wp.stream_from_torch(K.device)):
-            wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=dev)
-    else:
-        wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=dev)
+    on_cuda = K.device.type == "cuda"  # on torch's current stream there
+    with wp.ScopedStream(wp.stream_from_torch(K.device)) if on_cuda else contextlib.nullcontext():
+        wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=wp.device_from_torch(K.device))
     return out
 
 

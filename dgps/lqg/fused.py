@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-from dgps.lqg.backward import BatchedPolicy, augmented_dynamics, finish_policy
+from dgps.lqg.backward import augmented_dynamics, finish_policy
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["FusedSweep", "available", "cpu_threads", "set_cpu_threads"]
