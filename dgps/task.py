@@ -75,7 +75,9 @@ def rotation_log(R: torch.Tensor) -> torch.Tensor:
     s2 = (v * v).sum(-1)
     small = s2 < 1e-12
     s = torch.sqrt(torch.where(small, 1.0, s2))
-    ang = torch.atan2(s, c)
+    # the true sin(angle) also where it is tiny: at angle ~pi the angle is atan2(~0, -1) = pi
+    # (the gradient-safe s would give atan2(1, -1) = 3 pi / 4); no gradient flows through it there
+    ang = torch.atan2(torch.where(small, s2.detach().sqrt(), s), c)
     ratio = torch.where(small, 1.0 + s2 / 6.0, ang / torch.where(small, 1.0, s))
     near_pi = c < -0.85
     # axis from the symmetric part, column of the largest diagonal entry

@@ -201,6 +201,12 @@ def test_rotation_log_inverts_exp_including_near_pi_and_zero():
                      torch.tensor([1e-8, 1e-5, 0.3, 2.6, 2.7, 3.0, 3.1, 3.14, 3.1415, 3.14159], dtype=F64)])
     rv = axis * ang[:, None]
     torch.testing.assert_close(rotation_log(_rodrigues(rv)), rv, rtol=0, atol=1e-8)
+    # within 1e-6 rad of pi (sin(angle)^2 below the series threshold) and at pi, where the axis
+    # sign is arbitrary: the angle and the rotation are still right
+    at_pi = axis[:3] * torch.tensor([math.pi - 1e-7, math.pi - 1e-9, math.pi], dtype=F64)[:, None]
+    got = rotation_log(_rodrigues(at_pi))
+    torch.testing.assert_close(got.norm(dim=-1), at_pi.norm(dim=-1), rtol=0, atol=1e-8)
+    torch.testing.assert_close(_rodrigues(got), _rodrigues(at_pi), rtol=0, atol=1e-8)
     # finite gradient at the identity
     R = torch.eye(3, dtype=F64).requires_grad_(True)
     rotation_log(R).sum().backward()
