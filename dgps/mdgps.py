@@ -32,7 +32,7 @@ from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
 from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
-from dgps.sampling import Rollouts, linear_gaussian_action, simulate
+from dgps.sampling import Rollouts, simulate_features, simulate_linear_gaussian
 from dgps.step_size import adapted_dualist_bounds, update_step_mult
 
 log = logging.getLogger(__name__)
@@ -121,11 +121,10 @@ def _initial_joint_state(comp: Components, ids: torch.Tensor, n_per: int) -> tup
     return q0, torch.zeros_like(q0)
 
 
-def _features_fn(comp: Components, ids: torch.Tensor, n_per: int):
-    cond = ids.repeat_interleave(n_per)
-    # the conditions' frames once per rollout, not once per step
-    tgt, obs = comp.task.condition_frames(cond, torch.float64, comp.device)
-    return comp.task.pose_state_fn(tgt, obs)
+def _feature_frames(comp: Components, ids: torch.Tensor, n_per: int) -> dict:
+    """The conditions' target and obstacle terms for the rollout kernels' features, once per rollout."""
+    tgt, obs = comp.task.condition_frames(ids.repeat_interleave(n_per), torch.float64, comp.device)
+    return comp.task.feature_frames(tgt, obs)
 
 
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
@@ -135,9 +134,10 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     noise = exploration_noise(cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU,
                               cfg.task.noise_smooth_sigma).to(comp.device)
     rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
-    act = linear_gaussian_action(rep(local.K), rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
+    offset = rep(local.k) + (rep(local.chol) @ noise.reshape(M * N, T, dU, 1)).squeeze(-1)  # [M*N, T, dU]
     q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
-    ro = simulate(comp.sim, _features_fn(comp, comp.train_ids, N), q0, qd0, T, act)
+    # the whole horizon in one Warp launch: controller and features inside (dgps.rollout_kernels)
+    ro = simulate_linear_gaussian(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, rep(local.K), offset)
     x = ro.x.view(M, N, T, -1)
     u = ro.u.view(M, N, T, dU)
     cost = comp.task.cost.evaluate_trajectory(x, u)
@@ -156,7 +156,7 @@ def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     def act(t, x):
         return net(x).to(torch.float64)
 
-    ro = simulate(comp.sim, _features_fn(comp, ids, 1), q0, qd0, comp.cfg.horizon, act)
+    ro = simulate_features(comp.sim, _feature_frames(comp, ids, 1), q0, qd0, comp.cfg.horizon, act)
     x_final = comp.task.state(ro.q[:, -1], ro.qd[:, -1], ids.to(comp.device))
     g = x_final[:, comp.task.layout.g_slice]
     npos = 2 if comp.task.planar else 3

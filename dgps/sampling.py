@@ -121,13 +121,18 @@ def simulate(sim, features: FeatureFn, q0: torch.Tensor, qd0: torch.Tensor, hori
         return u
 
     out = sim.closed_loop(q0, qd0, horizon, controller)
-    x, u, q, qd = torch.stack(xs, 1), torch.stack(us, 1), out["q"], out["qd"]
+    return _masked(torch.stack(xs, 1), torch.stack(us, 1), out["q"], out["qd"], out["fail_step"])
+
+
+def _masked(x, u, q, qd, kernel_fail) -> Rollouts:
+    """Rollouts with each trajectory's rows zeroed from its first non-finite step on: the
+    kernel's (torque or new state) or the first non-finite x or u."""
     B, T = x.shape[:2]
     # the kernel sees the torques and the state; a non-finite feature counts too
     steps = torch.arange(T, device=x.device)
     bad_xu = ~(torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1))  # [B, T]
     first_xu = torch.where(bad_xu, steps, T).amin(1)
-    fail = torch.where(out["fail_step"] >= 0, out["fail_step"], T).minimum(first_xu)
+    fail = torch.where(kernel_fail >= 0, kernel_fail, T).minimum(first_xu)
     finite = fail >= T
     if not bool(finite.all()):
         log.warning("rollout: %d trajectories went non-finite (first at step %d); they are excluded",
@@ -140,6 +145,120 @@ def simulate(sim, features: FeatureFn, q0: torch.Tensor, qd0: torch.Tensor, hori
         qd = torch.where(dead_q[..., None], 0.0, qd)
     fail_step = torch.where(finite, -1, fail)
     return Rollouts(x, u, q, qd, finite, fail_step)
+
+
+def _frames_wp(sim, frames: dict, B: int):
+    """The Warp arrays of `ReachingTask.feature_frames` (checked against the batch and the sim)."""
+    import warp as wp
+
+    k = sim.kernels
+    shapes = {"target_pos": (B, 3), "target_rot_t": (B, 3, 3), "target_yaw": (B,), "obstacle_pos": (B, 3)}
+    types = {"target_pos": k.vec3, "target_rot_t": k.mat33, "target_yaw": k.scalar, "obstacle_pos": k.vec3}
+    out = []
+    for name, shape in shapes.items():
+        t = frames[name]
+        if tuple(t.shape) != shape:
+            raise ValueError(f"frames[{name!r}]: expected shape {list(shape)}, got {list(t.shape)}")
+        t = t.to(sim.device, sim.dtype).contiguous()
+        out.append((t, wp.from_torch(t, dtype=types[name])))
+    return out
+
+
+def _kernels(sim, frames: dict):
+    from dgps.rollout_kernels import build
+    from physics.dynamics import _WP_SCALAR
+
+    return build(sim.n, _WP_SCALAR[sim.dtype], bool(frames["planar"]))
+
+
+def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, K: torch.Tensor,
+                             offset: torch.Tensor) -> Rollouts:
+    """`simulate` of u_t = K_t x_t + offset_t with the reaching task's features, in one Warp launch
+    for the whole horizon (dgps.rollout_kernels): no torch op per step. The same rollouts as
+    `simulate` with `task.pose_state_fn` and `linear_gaussian_action` (to rounding: the features
+    and K_t x_t are summed in another order), the same failure flags and masked rows.
+
+    frames: `ReachingTask.feature_frames` of the B elements; q0, qd0 [B, n]; K [B, T, n, dX];
+    offset [B, T, n] (k_t + chol(C_t) noise_t)."""
+    import warp as wp
+
+    from dgps.guards import test_hook_step
+
+    q0 = sim._check("q0", q0, None)
+    B, n = q0.shape
+    qd0 = sim._check("qd0", qd0, B)
+    kern = _kernels(sim, frames)
+    dX = kern.dX
+    if K.dim() != 4 or tuple(K.shape[::2]) != (B, n) or K.shape[3] != dX \
+            or tuple(offset.shape) != (B, K.shape[1], n):
+        raise ValueError(f"K, offset: expected [B, T, n, dX] = [{B}, T, {n}, {dX}] and [{B}, T, {n}], got "
+                         f"{list(K.shape)} and {list(offset.shape)}")
+    T = K.shape[1]
+    for t in range(T):  # the crash tests' per-step kill point (a no-op unless armed)
+        test_hook_step(t)
+    K = K.to(sim.device, sim.dtype).contiguous()
+    offset = offset.to(sim.device, sim.dtype).contiguous()
+    q = q0.new_empty(B, T + 1, n)
+    qd = q0.new_empty(B, T + 1, n)
+    q[:, 0], qd[:, 0] = q0, qd0
+    x = q0.new_empty(B, T, dX)
+    u = q0.new_empty(B, T, n)
+    fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
+    fr = _frames_wp(sim, frames, B)
+    vec = sim.kernels.vecn
+    with sim.stream():
+        wp.launch(kern.tvlg_rollout_kernel, dim=B,
+                  inputs=[sim.warp_model, sim.kernels.scalar(sim.h), sim.substeps, T,
+                          wp.from_torch(K, dtype=kern.matux), wp.from_torch(offset, dtype=vec), *(w for _, w in fr)],
+                  outputs=[wp.from_torch(q, dtype=vec), wp.from_torch(qd, dtype=vec),
+                           wp.from_torch(x, dtype=kern.vecx), wp.from_torch(u, dtype=vec), wp.from_torch(fail)],
+                  device=sim.warp_device)
+    return _masked(x, u, q, qd, fail.long())
+
+
+def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+                      action: ActionFn) -> Rollouts:
+    """`simulate` with the reaching task's features computed in the step's Warp launch: per step
+    only action(t, x [B, dX]) -> u [B, n] runs in torch (the global policy's forward pass). The
+    same rollouts as `simulate` with `task.pose_state_fn` (to rounding), flags and masked rows."""
+    import warp as wp
+
+    from dgps.guards import test_hook_step
+
+    q0 = sim._check("q0", q0, None)
+    B, n = q0.shape
+    qd0 = sim._check("qd0", qd0, B)
+    if not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
+    kern = _kernels(sim, frames)
+    T, vec = horizon, sim.kernels.vecn
+    q_tm = q0.new_empty(T + 1, B, n)
+    qd_tm = q0.new_empty(T + 1, B, n)
+    x_tm = q0.new_empty(T + 1, B, kern.dX)
+    u_tm = q0.new_zeros(T, B, n)
+    q_tm[0], qd_tm[0] = q0, qd0
+    fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
+    fr = [w for _, w in _frames_wp(sim, frames, B)]
+    with sim.stream():
+        wp.launch(kern.features_kernel, dim=B, inputs=[sim.warp_model, sim._wp(q0), sim._wp(qd0), *fr],
+                  outputs=[wp.from_torch(x_tm[0], dtype=kern.vecx)], device=sim.warp_device)
+        cmd = wp.launch(kern.features_step_kernel, dim=B,
+                        inputs=[sim.warp_model, 0, sim.kernels.scalar(sim.h), sim.substeps,
+                                wp.from_torch(u_tm, dtype=vec), *fr],
+                        outputs=[wp.from_torch(q_tm, dtype=vec), wp.from_torch(qd_tm, dtype=vec),
+                                 wp.from_torch(x_tm, dtype=kern.vecx), wp.from_torch(fail)],
+                        device=sim.warp_device, record_cmd=True)
+        for t in range(T):
+            test_hook_step(t)
+            u = action(t, x_tm[t])
+            if t == 0 and (not isinstance(u, torch.Tensor) or tuple(u.shape) != (B, n)):
+                raise ValueError(f"action output must be a tensor [B, n] = [{B}, {n}], got "
+                                 f"{getattr(u, 'shape', type(u).__name__)}")
+            u_tm[t].copy_(u)
+            cmd.set_param_by_name("t", t)
+            cmd.launch()
+    t_major = lambda a: a.transpose(0, 1).contiguous()  # noqa: E731
+    return _masked(t_major(x_tm[:T]), t_major(u_tm), t_major(q_tm), t_major(qd_tm), fail.long())
 
 
 def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> ActionFn:

@@ -329,6 +329,9 @@ def build(n: int, scalar) -> SimpleNamespace:
         matn=matn,
         mat44=mat44,
         Model=Model,
+        substep=substep,  # the functions, for kernels built elsewhere (dgps.rollout_kernels)
+        ee_pose=ee_pose,
+        all_finite=all_finite,
         substep_kernel=substep_kernel,
         step_kernel=step_kernel,
         rollout_kernel=rollout_kernel,

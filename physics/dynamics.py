@@ -165,6 +165,26 @@ class ArmDynamics:
         m.ee_pos = k.vec3(*ee[:3, 3].tolist())
         return m
 
+    # ------------------------------------------------------------------ Warp parts
+    # for kernels outside this package that call this chain's Warp functions (dgps.rollout_kernels)
+    @property
+    def kernels(self):
+        """The chain's Warp types, functions and kernels (`physics._kernels.build(n, scalar)`)."""
+        return self._k
+
+    @property
+    def warp_model(self):
+        """The robot as the kernels' `Model` struct (on `warp_device`)."""
+        return self._model
+
+    @property
+    def warp_device(self):
+        return self._wp_device
+
+    def stream(self):
+        """Context to launch on: torch's current CUDA stream of `device` (a no-op on the CPU)."""
+        return self._stream()
+
     # ------------------------------------------------------------------ helpers
     def _stream(self):
         if self.device.type == "cuda":

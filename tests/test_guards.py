@@ -121,32 +121,38 @@ def test_cost_expansion_over_usable_samples_only():
 # ------------------------------------------------------------------ the loop
 @pytest.fixture
 def blowup(monkeypatch):
-    """Inject non-finite torques into the simulator's closed loop: local sample 4 (condition 1,
-    sample 1) at step 7 of iteration 1's sampling, and the global policy's rollout from condition 0
-    at step 5 of iteration 1's evaluation (the step kernel flags both)."""
-    from physics import ArmDynamics
+    """Inject non-finite torques into the loop's rollouts: local sample 4 (condition 1, sample 1)
+    at step 7 of iteration 1's sampling (a NaN in its controller's offset, inside the fused
+    kernel), and the global policy's rollout from condition 0 at step 5 of iteration 1's
+    evaluation (an inf action); the kernels flag both."""
+    import dgps.mdgps as mdgps
 
-    orig = ArmDynamics.closed_loop
+    orig_local, orig_global = mdgps.simulate_linear_gaussian, mdgps.simulate_features
     calls = {0: 0, 1: 0}  # per kind of rollout: the iteration it belongs to
 
-    def closed_loop(self, q0, qd0, horizon, controller):
-        # sampling rolls out M * N = 4 * 3 trajectories, the evaluation one per condition; the
-        # pipeline runs iteration k + 1's sampling beside iteration k's evaluation
-        phase = 0 if q0.shape[0] == 12 else 1
-        it = calls[phase]
-        calls[phase] += 1
-        row, at = (4, 7) if phase == 0 else (0, 5)
+    def local(sim, frames, q0, qd0, K, offset):
+        it = calls[0]
+        calls[0] += 1
+        if it == 1:
+            offset = offset.clone()
+            offset[4, 7, 0] = float("nan")
+        return orig_local(sim, frames, q0, qd0, K, offset)
 
-        def poisoned(t, q, qd, pose):
-            tau = controller(t, q, qd, pose)
-            if it == 1 and t == at:
-                tau = tau.clone()
-                tau[row, 0] = float("nan") if phase == 0 else float("inf")
-            return tau
+    def policy(sim, frames, q0, qd0, horizon, action):
+        it = calls[1]
+        calls[1] += 1
 
-        return orig(self, q0, qd0, horizon, poisoned)
+        def poisoned(t, x):
+            u = action(t, x)
+            if it == 1 and t == 5:
+                u = u.clone()
+                u[0, 0] = float("inf")
+            return u
 
-    monkeypatch.setattr(ArmDynamics, "closed_loop", closed_loop)
+        return orig_global(sim, frames, q0, qd0, horizon, poisoned)
+
+    monkeypatch.setattr(mdgps, "simulate_linear_gaussian", local)
+    monkeypatch.setattr(mdgps, "simulate_features", policy)
     return calls
 
 
