@@ -32,7 +32,7 @@ from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
 from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
-from dgps.sampling import Rollouts, simulate_features, simulate_linear_gaussian
+from dgps.sampling import Rollouts, simulate_features, simulate_linear_gaussian, simulate_mlp
 from dgps.step_size import adapted_dualist_bounds, update_step_mult
 
 log = logging.getLogger(__name__)
@@ -149,14 +149,17 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
 @torch.no_grad()
 def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     """Noise-free rollouts of pi_theta from every condition (train then test); final EE distance [C]."""
+    from dgps.rollout_kernels import MAX_LAYERS
+
     ids = torch.arange(len(comp.task.conditions))
     q0, qd0 = _initial_joint_state(comp, ids, 1)
-    net = comp.policy.rollout_fn()  # the forward pass without nn.Module's per-call layers
-
-    def act(t, x):
-        return net(x).to(torch.float64)
-
-    ro = simulate_features(comp.sim, _feature_frames(comp, ids, 1), q0, qd0, comp.cfg.horizon, act)
+    frames, pol, T = _feature_frames(comp, ids, 1), comp.policy, comp.cfg.horizon
+    layers = pol.relu_mlp_layers() if hasattr(pol, "relu_mlp_layers") else None
+    if layers is not None and len(layers) <= MAX_LAYERS:  # the network inside the kernel: one launch
+        ro = simulate_mlp(comp.sim, frames, q0, qd0, T, layers, pol.x_mean, pol.x_std)
+    else:
+        net = pol.rollout_fn()  # the forward pass without nn.Module's per-call layers
+        ro = simulate_features(comp.sim, frames, q0, qd0, T, lambda t, x: net(x).to(torch.float64))
     x_final = comp.task.state(ro.q[:, -1], ro.qd[:, -1], ids.to(comp.device))
     g = x_final[:, comp.task.layout.g_slice]
     npos = 2 if comp.task.planar else 3

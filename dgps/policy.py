@@ -75,6 +75,17 @@ class GlobalPolicy(nn.Module):
         dt = self.x_mean.dtype
         return self.net((x.to(dt) - self.x_mean) / self.x_std)
 
+    def relu_mlp_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
+        """[(W, b), ...] of the linear layers when the network is exactly Linear, ReLU, ...,
+        Linear in float32 (what the Warp rollout kernel evaluates, `dgps.sampling.simulate_mlp`);
+        None for anything else (a subclass's other layers, float64)."""
+        mods = list(self.net)
+        plain = (len(mods) % 2 == 1 and all(isinstance(m, nn.Linear) for m in mods[::2])
+                 and all(type(m) is nn.ReLU for m in mods[1::2]))
+        if not plain or self.param_dtype != torch.float32 or type(self).forward is not GlobalPolicy.forward:
+            return None
+        return [(m.weight, m.bias) for m in mods[::2]]
+
     def rollout_fn(self):
         """fn(x) = self(x) for the per-step use of rollouts: the same ops (linear, relu) on the
         current parameters, without nn.Module's call machinery around each layer (about half the

@@ -217,5 +217,115 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
         x_traj[t + 1, b] = features(qi, vi, ee_pose(model, qi), t_pos[b], t_rot_t[b], t_yaw[b], o_pos[b])
 
     return SimpleNamespace(phys=phys, dX=dX, vecx=vecx, matux=matux, rotation_log=rotation_log,
+                           features=features, finite_x=finite_x,
                            features_kernel=features_kernel, tvlg_rollout_kernel=tvlg_rollout_kernel,
                            features_step_kernel=features_step_kernel)
+
+
+MAX_LAYERS = 5  # linear layers of the network kernel (four hidden layers)
+
+
+@functools.lru_cache(maxsize=None)
+def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
+    """The closed loop of a ReLU network (`dgps.policy.GlobalPolicy`: standardized input, float32
+    weights) in one launch: widths = (dX, hidden..., n), at most MAX_LAYERS linear layers."""
+    base = build(n, scalar, planar)
+    L = len(widths) - 1
+    if not 1 <= L <= MAX_LAYERS or widths[0] != base.dX or widths[-1] != n:
+        raise ValueError(f"widths: expected (dX = {base.dX}, hidden..., n = {n}) with 1 to {MAX_LAYERS} "
+                         f"linear layers, got {widths}")
+    N, dX = n, base.dX
+    phys = base.phys
+    vecn, vec3, mat33, Model = phys.vecn, phys.vec3, phys.mat33, phys.Model
+    vecx = base.vecx
+    f32 = wp.float32
+    vecw = wp.types.vector(length=max(widths), dtype=f32)
+    w0, w1, w2, w3, w4, w5 = (tuple(widths) + (0,) * 6)[:6]
+    name = "x".join(str(w) for w in widths)
+    mod = wp.get_module(f"dgps_mlp_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}_{name}")
+    substep, ee_pose, all_finite, features, finite_x = (phys.substep, phys.ee_pose, phys.all_finite,
+                                                        base.features, base.finite_x)
+
+    @wp.func
+    def dense(W: wp.array2d(dtype=f32), b: wp.array(dtype=f32), h: vecw, n_in: int, n_out: int,
+              relu: bool) -> vecw:
+        """W h + b (then ReLU, which keeps a NaN as torch.relu does), summed over j in order."""
+        out = vecw()
+        for i in range(n_out):
+            acc = f32(0.0)
+            for j in range(n_in):
+                acc = acc + W[i, j] * h[j]
+            acc = acc + b[i]
+            if relu and acc < f32(0.0):
+                acc = f32(0.0)
+            out[i] = acc
+        return out
+
+    @wp.kernel(module=mod, enable_backward=False)
+    def mlp_rollout_kernel(
+        model: Model,
+        h: phys.scalar,
+        substeps: int,
+        horizon: int,
+        t_pos: wp.array(dtype=vec3),  # [B]
+        t_rot_t: wp.array(dtype=mat33),
+        t_yaw: wp.array(dtype=phys.scalar),
+        o_pos: wp.array(dtype=vec3),
+        x_mean: wp.array(dtype=f32),  # [dX]
+        x_std: wp.array(dtype=f32),
+        W0: wp.array2d(dtype=f32), b0: wp.array(dtype=f32),  # layer l: [w_{l+1}, w_l], [w_{l+1}]
+        W1: wp.array2d(dtype=f32), b1: wp.array(dtype=f32),  # (unused layers: any 1x1 array)
+        W2: wp.array2d(dtype=f32), b2: wp.array(dtype=f32),
+        W3: wp.array2d(dtype=f32), b3: wp.array(dtype=f32),
+        W4: wp.array2d(dtype=f32), b4: wp.array(dtype=f32),
+        q_traj: wp.array2d(dtype=vecn),  # [B, T + 1], row 0 holds q0 on entry
+        qd_traj: wp.array2d(dtype=vecn),
+        x_traj: wp.array2d(dtype=vecx),  # [B, T]
+        u_traj: wp.array2d(dtype=vecn),
+        fail_step: wp.array(dtype=int),  # [B], -1 on entry
+    ):
+        """A whole rollout of u_t = net(x_t), one thread per element; failures as in
+        `tvlg_rollout_kernel`."""
+        b = wp.tid()
+        qi = q_traj[b, 0]
+        vi = qd_traj[b, 0]
+        tp = t_pos[b]
+        tr = t_rot_t[b]
+        ty = t_yaw[b]
+        op = o_pos[b]
+        fail = int(-1)
+        for t in range(horizon):
+            x = features(qi, vi, ee_pose(model, qi), tp, tr, ty, op)
+            a = vecw()
+            for j in range(dX):
+                a[j] = (f32(x[j]) - x_mean[j]) / x_std[j]
+            a = dense(W0, b0, a, w0, w1, wp.static(L > 1))
+            if wp.static(L > 1):
+                a = dense(W1, b1, a, w1, w2, wp.static(L > 2))
+            if wp.static(L > 2):
+                a = dense(W2, b2, a, w2, w3, wp.static(L > 3))
+            if wp.static(L > 3):
+                a = dense(W3, b3, a, w3, w4, wp.static(L > 4))
+            if wp.static(L > 4):
+                a = dense(W4, b4, a, w4, w5, False)
+            u = vecn()
+            for i in range(wp.static(N)):
+                u[i] = phys.scalar(a[i])
+            if fail < 0:
+                ok = finite_x(x) and all_finite(u)
+                if ok:
+                    for _s in range(substeps):
+                        qi, vi = substep(model, qi, vi, u, h)
+                    ok = all_finite(qi) and all_finite(vi)
+                if not ok:
+                    fail = t
+            if fail >= 0:
+                qi = vecn()
+                vi = vecn()
+            x_traj[b, t] = x
+            u_traj[b, t] = u
+            q_traj[b, t + 1] = qi
+            qd_traj[b, t + 1] = vi
+        fail_step[b] = fail
+
+    return SimpleNamespace(base=base, widths=tuple(widths), mlp_rollout_kernel=mlp_rollout_kernel)

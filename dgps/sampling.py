@@ -261,6 +261,63 @@ def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, ho
     return _masked(t_major(x_tm[:T]), t_major(u_tm), t_major(q_tm), t_major(qd_tm), fail.long())
 
 
+def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+                 layers: list[tuple[torch.Tensor, torch.Tensor]], x_mean: torch.Tensor,
+                 x_std: torch.Tensor) -> Rollouts:
+    """`simulate` of u_t = net(x_t) for a ReLU network in float32, in one Warp launch for the
+    whole horizon (`rollout_kernels.build_mlp`): net(x) = L_k(relu(... relu(L_1((x - x_mean) /
+    x_std)))), layers = [(W [out, in], b [out]), ...] as in torch's Linear, the input rounded to
+    float32 and the output widened to the sim's dtype, as `GlobalPolicy.forward` then `.to()`.
+    The same rollouts as `simulate_features` with that network to float32 rounding (the kernel
+    sums each product in order, torch's matrix product in its own blocks)."""
+    import warp as wp
+
+    from dgps.guards import test_hook_step
+    from dgps.rollout_kernels import MAX_LAYERS, build_mlp
+    from physics.dynamics import _WP_SCALAR
+
+    q0 = sim._check("q0", q0, None)
+    B, n = q0.shape
+    qd0 = sim._check("qd0", qd0, B)
+    if not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
+    if not 1 <= len(layers) <= MAX_LAYERS:
+        raise ValueError(f"layers: expected 1 to {MAX_LAYERS} (W, b) pairs, got {len(layers)}")
+    widths = [layers[0][0].shape[1]] + [W.shape[0] for W, _ in layers]
+    for i, (W, b) in enumerate(layers):
+        if W.dim() != 2 or W.shape[1] != widths[i] or tuple(b.shape) != (W.shape[0],):
+            raise ValueError(f"layers[{i}]: expected W [out, {widths[i]}] and b [out], got "
+                             f"{list(W.shape)} and {list(b.shape)}")
+    kern = build_mlp(n, _WP_SCALAR[sim.dtype], bool(frames["planar"]), tuple(widths))
+    dX = kern.base.dX
+    if tuple(x_mean.shape) != (dX,) or tuple(x_std.shape) != (dX,):
+        raise ValueError(f"x_mean, x_std: expected [{dX}], got {list(x_mean.shape)} and {list(x_std.shape)}")
+    f32 = lambda t: t.detach().to(sim.device, torch.float32).contiguous()  # noqa: E731
+    args = [f32(x_mean), f32(x_std)]
+    dummy = torch.zeros(1, 1, dtype=torch.float32, device=sim.device)
+    for i in range(MAX_LAYERS):
+        W, b = layers[i] if i < len(layers) else (dummy, dummy[0])
+        args += [f32(W), f32(b)]
+    for t in range(horizon):  # the crash tests' per-step kill point (a no-op unless armed)
+        test_hook_step(t)
+    T, vec = horizon, sim.kernels.vecn
+    q = q0.new_empty(B, T + 1, n)
+    qd = q0.new_empty(B, T + 1, n)
+    q[:, 0], qd[:, 0] = q0, qd0
+    x = q0.new_empty(B, T, dX)
+    u = q0.new_empty(B, T, n)
+    fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
+    with sim.stream():
+        wp.launch(kern.mlp_rollout_kernel, dim=B,
+                  inputs=[sim.warp_model, sim.kernels.scalar(sim.h), sim.substeps, T,
+                          *(w for _, w in _frames_wp(sim, frames, B)), *(wp.from_torch(a) for a in args)],
+                  outputs=[wp.from_torch(q, dtype=vec), wp.from_torch(qd, dtype=vec),
+                           wp.from_torch(x, dtype=kern.base.vecx), wp.from_torch(u, dtype=vec),
+                           wp.from_torch(fail)],
+                  device=sim.warp_device)
+    return _masked(x, u, q, qd, fail.long())
+
+
 def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> ActionFn:
     """u_t = K_t x_t + k_t + chol(C_t) n_t. K [B, T, dU, dX], k [B, T, dU], chol [B, T, dU, dU], noise [B, T, dU]."""
     B, T, dU, dX = K.shape if K.dim() == 4 else (None,) * 4

@@ -121,13 +121,13 @@ def test_cost_expansion_over_usable_samples_only():
 # ------------------------------------------------------------------ the loop
 @pytest.fixture
 def blowup(monkeypatch):
-    """Inject non-finite torques into the loop's rollouts: local sample 4 (condition 1, sample 1)
-    at step 7 of iteration 1's sampling (a NaN in its controller's offset, inside the fused
-    kernel), and the global policy's rollout from condition 0 at step 5 of iteration 1's
-    evaluation (an inf action); the kernels flag both."""
+    """Inject failures into the loop's rollouts (the kernels flag both): local sample 4
+    (condition 1, sample 1) at step 7 of iteration 1's sampling (a NaN in its controller's
+    offset), and the global policy's rollout from condition 0 in iteration 1's evaluation (a
+    start velocity of 1e200, which overflows in the first step)."""
     import dgps.mdgps as mdgps
 
-    orig_local, orig_global = mdgps.simulate_linear_gaussian, mdgps.simulate_features
+    orig_local, orig_global = mdgps.simulate_linear_gaussian, mdgps.simulate_mlp
     calls = {0: 0, 1: 0}  # per kind of rollout: the iteration it belongs to
 
     def local(sim, frames, q0, qd0, K, offset):
@@ -138,21 +138,16 @@ def blowup(monkeypatch):
             offset[4, 7, 0] = float("nan")
         return orig_local(sim, frames, q0, qd0, K, offset)
 
-    def policy(sim, frames, q0, qd0, horizon, action):
+    def policy(sim, frames, q0, qd0, *args):
         it = calls[1]
         calls[1] += 1
-
-        def poisoned(t, x):
-            u = action(t, x)
-            if it == 1 and t == 5:
-                u = u.clone()
-                u[0, 0] = float("inf")
-            return u
-
-        return orig_global(sim, frames, q0, qd0, horizon, poisoned)
+        if it == 1:
+            qd0 = qd0.clone()
+            qd0[0] = 1e200
+        return orig_global(sim, frames, q0, qd0, *args)
 
     monkeypatch.setattr(mdgps, "simulate_linear_gaussian", local)
-    monkeypatch.setattr(mdgps, "simulate_features", policy)
+    monkeypatch.setattr(mdgps, "simulate_mlp", policy)
     return calls
 
 

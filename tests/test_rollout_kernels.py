@@ -10,7 +10,8 @@ import warp as wp
 
 from dgps.policy import GlobalPolicy
 from dgps.rollout_kernels import build
-from dgps.sampling import linear_gaussian_action, simulate, simulate_features, simulate_linear_gaussian
+from dgps.sampling import (linear_gaussian_action, simulate, simulate_features, simulate_linear_gaussian,
+                           simulate_mlp)
 from dgps.task import arm7_task, planar3_task, rotation_log
 from physics import ArmDynamics
 from robots import load_robot
@@ -64,6 +65,58 @@ def test_feature_rollout_of_a_network_equals_the_torch_loop(name):
     ref = simulate(sim, task.pose_state_fn(tgt, obs), q0, qd0, 25, act)
     got = simulate_features(sim, task.feature_frames(tgt, obs), q0, qd0, 25, act)
     _same(got, ref)
+
+
+@pytest.mark.parametrize("name,hidden", [("planar3", (40, 40)), ("arm7", (64, 64)), ("planar3", ()),
+                                         ("planar3", (7, 5, 9, 6))])
+def test_network_rollout_kernel_equals_the_torch_network_to_float32_rounding(name, hidden):
+    """simulate_mlp against simulate_features with the same network: the actions equal the torch
+    forward pass of the kernel's own states to float32 rounding, and the rollouts stay within it
+    over 200 steps (the closed loop does not amplify the rounding)."""
+    sim, task, tgt, obs, q0, qd0, _ = _setup(name, 5, seed=6)
+    torch.manual_seed(1)
+    net = GlobalPolicy(task.dX, sim.n, hidden=hidden)
+    with torch.no_grad():  # a standardization that matters
+        net.x_mean.uniform_(-0.5, 0.5)
+        net.x_std.uniform_(0.5, 3.0)
+    layers = net.relu_mlp_layers()
+    assert layers is not None and len(layers) == len(hidden) + 1
+    frames = task.feature_frames(tgt, obs)
+    got = simulate_mlp(sim, frames, q0, qd0, 200, layers, net.x_mean, net.x_std)
+    with torch.no_grad():
+        u_torch = net(got.x).to(F64)
+    scale = u_torch.abs().max()
+    torch.testing.assert_close(got.u, u_torch, rtol=0, atol=1e-6 * float(scale))
+    f = net.rollout_fn()
+    ref = simulate_features(sim, frames, q0, qd0, 200, lambda t, x: f(x).to(F64).detach())
+    _same(got, ref, rtol=1e-5, atol=1e-5)
+    assert ref.finite.all()
+
+
+def test_network_rollout_kernel_flags_failures_and_rejects_bad_layers():
+    sim, task, tgt, obs, q0, qd0, _ = _setup("planar3", 3, seed=7)
+    net = GlobalPolicy(task.dX, sim.n)
+    layers = net.relu_mlp_layers()
+    frames = task.feature_frames(tgt, obs)
+    qd_huge = qd0.clone()
+    qd_huge[2] = 1e200
+    ro = simulate_mlp(sim, frames, q0, qd_huge, 10, layers, net.x_mean, net.x_std)
+    assert ro.fail_step.tolist() == [-1, -1, 0] and torch.isfinite(ro.q).all() and not ro.q[2, 1:].any()
+    bad = [(layers[0][0].clone(), layers[0][1].clone())] + layers[1:]
+    bad[0][0][0, 0] = float("nan")  # a NaN weight reaches every action (ReLU keeps NaN, as torch's)
+    ro = simulate_mlp(sim, frames, q0, qd0, 10, bad, net.x_mean, net.x_std)
+    assert ro.fail_step.tolist() == [0, 0, 0]
+    with pytest.raises(ValueError, match=r"layers\[1\]: expected W \[out, 40\]"):
+        simulate_mlp(sim, frames, q0, qd0, 10, [layers[0], (layers[1][0][:, :30], layers[1][1])] + layers[2:],
+                     net.x_mean, net.x_std)
+    with pytest.raises(ValueError, match=r"x_mean, x_std: expected \[12\]"):
+        simulate_mlp(sim, frames, q0, qd0, 10, layers, net.x_mean[:5], net.x_std)
+    with pytest.raises(ValueError, match="layers: expected 1 to 5"):
+        simulate_mlp(sim, frames, q0, qd0, 10, layers * 2, net.x_mean, net.x_std)
+    # a float64 network or one with other layers is left to the torch path
+    assert GlobalPolicy(task.dX, sim.n, dtype=F64).relu_mlp_layers() is None
+    net.net[1] = torch.nn.Tanh()
+    assert net.relu_mlp_layers() is None
 
 
 def _warp_features(sim, task, frames, q, qd):
@@ -181,3 +234,12 @@ def test_rollout_kernels_on_cuda_equal_cpu(name):
     gpu = simulate_features(simg, taskg.feature_frames(tgtg, obsg), q0g, qd0g, T, lambda t, x: netg(x).detach())
     for k in ("x", "u", "q", "qd"):
         torch.testing.assert_close(getattr(gpu, k).cpu(), getattr(cpu, k), rtol=1e-9, atol=1e-9, msg=k)
+    net32 = GlobalPolicy(task.dX, sim.n)
+    cpu = simulate_mlp(sim, task.feature_frames(tgt, obs), q0, qd0, T, net32.relu_mlp_layers(), net32.x_mean,
+                       net32.x_std)
+    net32g = GlobalPolicy(task.dX, sim.n).cuda()
+    net32g.load_state_dict(net32.state_dict())
+    gpu = simulate_mlp(simg, taskg.feature_frames(tgtg, obsg), q0g, qd0g, T, net32g.relu_mlp_layers(),
+                       net32g.x_mean, net32g.x_std)
+    for k in ("x", "u", "q", "qd"):
+        torch.testing.assert_close(getattr(gpu, k).cpu(), getattr(cpu, k), rtol=1e-5, atol=1e-5, msg=k)
