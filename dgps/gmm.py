@@ -132,6 +132,25 @@ def _log_prob_coefficients(log_w: torch.Tensor, means: torch.Tensor, chol: torch
     return torch.cat([quad, b, const[..., None]], -1).mT
 
 
+# exp() of arguments below about -708 (results subnormal or zero) takes libm's slow path, 10-20x
+# slower than a normal one; in EM most log-responsibilities are far below it (80 % at P = 10k,
+# K = 20): they are cut at -700 (e^-700 = 1e-304, far below any sum they enter)
+_EXP_FLOOR = -700.0
+
+
+def _logsumexp(lp: torch.Tensor) -> torch.Tensor:
+    """logsumexp over the last dim with terms below e^-700 of the largest raised to it (the sum
+    of at most K of them moves the result by less than 1e-300 relative; a row of -inf stays -inf)."""
+    top = lp.amax(-1, keepdim=True)
+    return torch.logsumexp(torch.maximum(lp, top + _EXP_FLOOR), dim=-1)
+
+
+def _responsibilities(lp: torch.Tensor, lse: torch.Tensor) -> torch.Tensor:
+    """exp(lp - lse), exactly 0 where that is below e^-700 (instead of a subnormal or 0); NaN stays NaN."""
+    d = lp - lse[..., None]
+    return torch.where(d < _EXP_FLOOR, torch.zeros((), dtype=d.dtype), torch.exp(d.clamp_min(_EXP_FLOOR)))
+
+
 def _component_log_prob(z, log_w: torch.Tensor, means: torch.Tensor, chol: torch.Tensor,
                         prec: torch.Tensor | None = None) -> torch.Tensor:
     """z [B, Q, D] points (or their `_Features`), log_w [B, K], means [B, K, D], chol [B, K, D, D]
@@ -246,13 +265,13 @@ def fit_gmm(z: torch.Tensor, w: torch.Tensor | None = None, *, n_clusters: int =
         chol = safe_cholesky(cov)
         prec = torch.cholesky_inverse(chol)
         lp = _component_log_prob(feats, pi.log(), mu, chol, prec)
-        lse = torch.logsumexp(lp, dim=-1)
+        lse = _logsumexp(lp)
         prec_tr = prec.diagonal(dim1=-2, dim2=-1).sum((-1, -2))  # sum_k tr
         obj = ((w * lse).sum(-1) - 0.5 * psi * prec_tr) / wsum
         hist.append(obj)
         if it == iters or (it > 0 and bool(((obj - hist[-2]) < tol * obj.abs().clamp_min(1.0)).all())):
             break
-        resp = torch.exp(lp - lse[..., None])
+        resp = _responsibilities(lp, lse)
         pi, mu, cov = _m_step(feats, w[..., None] * resp, psi)
     gmm = GMM(pi, mu * scale[:, None] + off[:, None],
               cov * scale[:, None, :, None] * scale[:, None, None, :])

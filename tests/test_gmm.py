@@ -1,5 +1,7 @@
 """Batched EM (dgps.gmm): monotone objective, recovery of a known mixture, exact helpers."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -163,3 +165,28 @@ def test_m_step_moments_and_chunked_features_match_direct_sums():
     assert torch.allclose(mu, mu_ref, atol=1e-12) and torch.allclose(cov, cov_ref, atol=1e-11)
     for a, b in zip(_m_step(chunked, wr, psi), (pi, mu, cov)):
         assert torch.allclose(a, b, rtol=1e-12, atol=1e-13)
+
+
+def test_floored_logsumexp_and_responsibilities_equal_torch():
+    """The EM's exp floor (e^-700, to keep exp off libm's slow path for very negative arguments)
+    changes nothing a sum can see: logsumexp bitwise torch's, responsibilities bitwise torch's
+    exp where that is normal, 0 below the floor, NaN kept."""
+    from dgps.gmm import _logsumexp, _responsibilities
+
+    g = torch.Generator().manual_seed(0)
+    lp = torch.randn(3, 500, 20, generator=g, dtype=torch.float64) * 400.0  # most terms far below the max
+    lp[0, :, 3] = -math.inf  # an empty component (log weight -inf)
+    lp[1, 7] = -math.inf  # a row of -inf
+    lse = _logsumexp(lp)
+    ref = torch.logsumexp(lp, -1)
+    assert torch.equal(lse[torch.isfinite(ref)], ref[torch.isfinite(ref)]) and lse[1, 7] == -math.inf
+    lp[2, 9, 0] = math.nan
+    lse = _logsumexp(lp)
+    assert torch.isnan(lse[2, 9])
+    r = _responsibilities(lp, lse)
+    d = lp - lse[..., None]
+    exact = torch.exp(d)
+    normal = d >= -700.0
+    assert torch.equal(r[normal], exact[normal]) and not r[d < -700.0].any()
+    assert torch.isnan(r[2, 9]).all()
+    assert torch.allclose(r[torch.isfinite(lse)].sum(-1), torch.ones((), dtype=DT), rtol=1e-12, atol=0)
