@@ -240,26 +240,33 @@ def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
     vecx = base.vecx
     f32 = wp.float32
     vecw = wp.types.vector(length=max(widths), dtype=f32)
-    w0, w1, w2, w3, w4, w5 = (tuple(widths) + (0,) * 6)[:6]
     name = "x".join(str(w) for w in widths)
     mod = wp.get_module(f"dgps_mlp_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}_{name}")
     substep, ee_pose, all_finite, features, finite_x = (phys.substep, phys.ee_pose, phys.all_finite,
                                                         base.features, base.finite_x)
 
-    @wp.func
-    def dense(W: wp.array2d(dtype=f32), b: wp.array(dtype=f32), h: vecw, n_in: int, n_out: int,
-              relu: bool) -> vecw:
-        """W h + b (then ReLU, which keeps a NaN as torch.relu does), summed over j in order."""
-        out = vecw()
-        for i in range(n_out):
-            acc = f32(0.0)
-            for j in range(n_in):
-                acc = acc + W[i, j] * h[j]
-            acc = acc + b[i]
-            if relu and acc < f32(0.0):
+    def make_dense(n_in: int, n_out: int, relu: bool):
+        """W h + b (then ReLU, which keeps a NaN as torch.relu does), summed over j in order;
+        both loops unrolled (static sizes): constant indices, no loop overhead."""
+
+        @wp.func
+        def dense(W: wp.array2d(dtype=f32), b: wp.array(dtype=f32), h: vecw) -> vecw:
+            out = vecw()
+            for i in range(wp.static(n_out)):
                 acc = f32(0.0)
-            out[i] = acc
-        return out
+                for j in range(wp.static(n_in)):
+                    acc = acc + W[i, j] * h[j]
+                acc = acc + b[i]
+                if wp.static(relu):
+                    if acc < f32(0.0):
+                        acc = f32(0.0)
+                out[i] = acc
+            return out
+
+        return dense
+
+    layer = [make_dense(widths[i], widths[i + 1], i < L - 1) for i in range(L)]
+    d0, d1, d2, d3, d4 = layer + [layer[0]] * (MAX_LAYERS - L)  # unused ones never called
 
     @wp.kernel(module=mod, enable_backward=False)
     def mlp_rollout_kernel(
@@ -297,17 +304,17 @@ def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
         for t in range(horizon):
             x = features(qi, vi, ee_pose(model, qi), tp, tr, ty, op)
             a = vecw()
-            for j in range(dX):
+            for j in range(wp.static(dX)):
                 a[j] = (f32(x[j]) - x_mean[j]) / x_std[j]
-            a = dense(W0, b0, a, w0, w1, wp.static(L > 1))
+            a = d0(W0, b0, a)
             if wp.static(L > 1):
-                a = dense(W1, b1, a, w1, w2, wp.static(L > 2))
+                a = d1(W1, b1, a)
             if wp.static(L > 2):
-                a = dense(W2, b2, a, w2, w3, wp.static(L > 3))
+                a = d2(W2, b2, a)
             if wp.static(L > 3):
-                a = dense(W3, b3, a, w3, w4, wp.static(L > 4))
+                a = d3(W3, b3, a)
             if wp.static(L > 4):
-                a = dense(W4, b4, a, w4, w5, False)
+                a = d4(W4, b4, a)
             u = vecn()
             for i in range(wp.static(N)):
                 u[i] = phys.scalar(a[i])
