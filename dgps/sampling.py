@@ -1,6 +1,10 @@
 """Batched rollouts of controllers through the simulator (Algorithm 1, step 3, and evaluation).
 
-All M*N trajectories advance together: one simulator call per control step for the whole batch.
+All M*N trajectories advance together. The loop's paths run the reaching task's features and the
+controller inside Warp (dgps/rollout_kernels.py): `simulate_linear_gaussian` (local controllers)
+and `simulate_mlp` (the global policy's ReLU network) in one launch for the whole horizon,
+`simulate_features` with any torch controller per step. `simulate` (any features, any
+controller, the simulator's closed loop) and `rollout` (step by step) are their references.
 A trajectory whose state becomes non-finite is frozen (its later states are held at zero so the
 rest of the batch is unaffected), flagged in `finite`, and excluded downstream.
 """
