@@ -117,6 +117,27 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
             ok = ok and wp.isfinite(x[i])
         return ok
 
+    @wp.func
+    def advance(model: Model, q: vecn, qd: vecn, x: vecx, u: vecn, fail: int, t: int, h: scalar,
+                substeps: int):
+        """Control step t of a whole-horizon rollout: (q', qd', fail'). The first step whose x, u
+        or new state is non-finite becomes `fail`; from then on the state is held at zero."""
+        qi = q
+        vi = qd
+        f = fail
+        if f < 0:
+            ok = finite_x(x) and all_finite(u)
+            if ok:
+                for _s in range(substeps):
+                    qi, vi = substep(model, qi, vi, u, h)
+                ok = all_finite(qi) and all_finite(vi)
+            if not ok:
+                f = t
+        if f >= 0:
+            qi = vecn()
+            vi = vecn()
+        return qi, vi, f
+
     @wp.kernel(module=mod, enable_backward=False)
     def features_kernel(
         model: Model,
@@ -163,17 +184,7 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
         for t in range(horizon):
             x = features(qi, vi, ee_pose(model, qi), tp, tr, ty, op)
             u = K[b, t] * x + offset[b, t]
-            if fail < 0:
-                ok = finite_x(x) and all_finite(u)
-                if ok:
-                    for _s in range(substeps):
-                        qi, vi = substep(model, qi, vi, u, h)
-                    ok = all_finite(qi) and all_finite(vi)
-                if not ok:
-                    fail = t
-            if fail >= 0:
-                qi = vecn()
-                vi = vecn()
+            qi, vi, fail = advance(model, qi, vi, x, u, fail, t, h, substeps)
             x_traj[b, t] = x
             u_traj[b, t] = u
             q_traj[b, t + 1] = qi
@@ -217,7 +228,7 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
         x_traj[t + 1, b] = features(qi, vi, ee_pose(model, qi), t_pos[b], t_rot_t[b], t_yaw[b], o_pos[b])
 
     return SimpleNamespace(phys=phys, dX=dX, vecx=vecx, matux=matux, rotation_log=rotation_log,
-                           features=features, finite_x=finite_x,
+                           features=features, finite_x=finite_x, advance=advance,
                            features_kernel=features_kernel, tvlg_rollout_kernel=tvlg_rollout_kernel,
                            features_step_kernel=features_step_kernel)
 
@@ -242,8 +253,7 @@ def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
     vecw = wp.types.vector(length=max(widths), dtype=f32)
     name = "x".join(str(w) for w in widths)
     mod = wp.get_module(f"dgps_mlp_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}_{name}")
-    substep, ee_pose, all_finite, features, finite_x = (phys.substep, phys.ee_pose, phys.all_finite,
-                                                        base.features, base.finite_x)
+    ee_pose, features, advance = phys.ee_pose, base.features, base.advance
 
     def make_dense(n_in: int, n_out: int, relu: bool):
         """W h + b (then ReLU, which keeps a NaN as torch.relu does), summed over j in order;
@@ -318,17 +328,7 @@ def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
             u = vecn()
             for i in range(wp.static(N)):
                 u[i] = phys.scalar(a[i])
-            if fail < 0:
-                ok = finite_x(x) and all_finite(u)
-                if ok:
-                    for _s in range(substeps):
-                        qi, vi = substep(model, qi, vi, u, h)
-                    ok = all_finite(qi) and all_finite(vi)
-                if not ok:
-                    fail = t
-            if fail >= 0:
-                qi = vecn()
-                vi = vecn()
+            qi, vi, fail = advance(model, qi, vi, x, u, fail, t, h, substeps)
             x_traj[b, t] = x
             u_traj[b, t] = u
             q_traj[b, t + 1] = qi

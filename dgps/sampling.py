@@ -168,6 +168,17 @@ def _frames_wp(sim, frames: dict, B: int):
     return out
 
 
+def _whole_horizon_buffers(q0, qd0, T: int, dX: int):
+    """Outputs of a whole-horizon rollout kernel: q, qd [B, T+1, n] (row 0 = q0, qd0), x [B, T, dX],
+    u [B, T, n], fail [B] int32 (-1)."""
+    B, n = q0.shape
+    q = q0.new_empty(B, T + 1, n)
+    qd = q0.new_empty(B, T + 1, n)
+    q[:, 0], qd[:, 0] = q0, qd0
+    fail = torch.full((B,), -1, dtype=torch.int32, device=q0.device)
+    return q, qd, q0.new_empty(B, T, dX), q0.new_empty(B, T, n), fail
+
+
 def _kernels(sim, frames: dict):
     from dgps.rollout_kernels import build
     from physics.dynamics import _WP_SCALAR
@@ -202,12 +213,7 @@ def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Ten
         test_hook_step(t)
     K = K.to(sim.device, sim.dtype).contiguous()
     offset = offset.to(sim.device, sim.dtype).contiguous()
-    q = q0.new_empty(B, T + 1, n)
-    qd = q0.new_empty(B, T + 1, n)
-    q[:, 0], qd[:, 0] = q0, qd0
-    x = q0.new_empty(B, T, dX)
-    u = q0.new_empty(B, T, n)
-    fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
+    q, qd, x, u, fail = _whole_horizon_buffers(q0, qd0, T, dX)
     fr = _frames_wp(sim, frames, B)
     vec = sim.kernels.vecn
     with sim.stream():
@@ -305,12 +311,7 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
     for t in range(horizon):  # the crash tests' per-step kill point (a no-op unless armed)
         test_hook_step(t)
     T, vec = horizon, sim.kernels.vecn
-    q = q0.new_empty(B, T + 1, n)
-    qd = q0.new_empty(B, T + 1, n)
-    q[:, 0], qd[:, 0] = q0, qd0
-    x = q0.new_empty(B, T, dX)
-    u = q0.new_empty(B, T, n)
-    fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
+    q, qd, x, u, fail = _whole_horizon_buffers(q0, qd0, T, dX)
     with sim.stream():
         wp.launch(kern.mlp_rollout_kernel, dim=B,
                   inputs=[sim.warp_model, sim.kernels.scalar(sim.h), sim.substeps, T,
