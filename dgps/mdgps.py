@@ -32,7 +32,8 @@ from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
 from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
-from dgps.sampling import Rollouts, simulate_features, simulate_linear_gaussian, simulate_mlp
+from dgps.sampling import (Rollouts, linear_gaussian_offset, simulate_features, simulate_linear_gaussian,
+                           simulate_mlp)
 from dgps.step_size import adapted_dualist_bounds, update_step_mult
 
 log = logging.getLogger(__name__)
@@ -134,7 +135,7 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     noise = exploration_noise(cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU,
                               cfg.task.noise_smooth_sigma).to(comp.device)
     rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
-    offset = rep(local.k) + (rep(local.chol) @ noise.reshape(M * N, T, dU, 1)).squeeze(-1)  # [M*N, T, dU]
+    offset = linear_gaussian_offset(rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
     q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
     # the whole horizon in one Warp launch: controller and features inside (dgps.rollout_kernels)
     ro = simulate_linear_gaussian(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, rep(local.K), offset)

@@ -168,6 +168,16 @@ def _frames_wp(sim, frames: dict, B: int):
     return out
 
 
+def _checked_start(sim, q0: torch.Tensor, qd0: torch.Tensor, horizon=None):
+    """q0, qd0 [B, n] validated by the simulator (dtype, device, shape, finite); horizon, if
+    given, an int >= 1. Returns (q0, qd0, B, n)."""
+    q0 = sim._check("q0", q0, None)
+    qd0 = sim._check("qd0", qd0, q0.shape[0])
+    if horizon is not None and not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
+    return q0, qd0, q0.shape[0], q0.shape[1]
+
+
 def _whole_horizon_buffers(q0, qd0, T: int, dX: int):
     """Outputs of a whole-horizon rollout kernel: q, qd [B, T+1, n] (row 0 = q0, qd0), x [B, T, dX],
     u [B, T, n], fail [B] int32 (-1)."""
@@ -199,9 +209,7 @@ def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Ten
 
     from dgps.guards import test_hook_step
 
-    q0 = sim._check("q0", q0, None)
-    B, n = q0.shape
-    qd0 = sim._check("qd0", qd0, B)
+    q0, qd0, B, n = _checked_start(sim, q0, qd0)
     kern = _kernels(sim, frames)
     dX = kern.dX
     if K.dim() != 4 or tuple(K.shape[::2]) != (B, n) or K.shape[3] != dX \
@@ -235,11 +243,7 @@ def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, ho
 
     from dgps.guards import test_hook_step
 
-    q0 = sim._check("q0", q0, None)
-    B, n = q0.shape
-    qd0 = sim._check("qd0", qd0, B)
-    if not (isinstance(horizon, int) and horizon >= 1):
-        raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
+    q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
     kern = _kernels(sim, frames)
     T, vec = horizon, sim.kernels.vecn
     q_tm = q0.new_empty(T + 1, B, n)
@@ -250,7 +254,7 @@ def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, ho
     fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
     fr = [w for _, w in _frames_wp(sim, frames, B)]
     with sim.stream():
-        wp.launch(kern.features_kernel, dim=B, inputs=[sim.warp_model, sim._wp(q0), sim._wp(qd0), *fr],
+        wp.launch(kern.features_kernel, dim=B, inputs=[sim.warp_model, wp.from_torch(q0, dtype=vec), wp.from_torch(qd0, dtype=vec), *fr],
                   outputs=[wp.from_torch(x_tm[0], dtype=kern.vecx)], device=sim.warp_device)
         cmd = wp.launch(kern.features_step_kernel, dim=B,
                         inputs=[sim.warp_model, 0, sim.kernels.scalar(sim.h), sim.substeps,
@@ -286,11 +290,7 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
     from dgps.rollout_kernels import MAX_LAYERS, build_mlp
     from physics.dynamics import _WP_SCALAR
 
-    q0 = sim._check("q0", q0, None)
-    B, n = q0.shape
-    qd0 = sim._check("qd0", qd0, B)
-    if not (isinstance(horizon, int) and horizon >= 1):
-        raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
+    q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
     if not 1 <= len(layers) <= MAX_LAYERS:
         raise ValueError(f"layers: expected 1 to {MAX_LAYERS} (W, b) pairs, got {len(layers)}")
     widths = [layers[0][0].shape[1]] + [W.shape[0] for W, _ in layers]
@@ -323,6 +323,11 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
     return _masked(x, u, q, qd, fail.long())
 
 
+def linear_gaussian_offset(k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """The open-loop part of a noisy linear-Gaussian action, k_t + chol(C_t) n_t: [B, T, dU]."""
+    return k + (chol @ noise.unsqueeze(-1)).squeeze(-1)
+
+
 def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor, noise: torch.Tensor) -> ActionFn:
     """u_t = K_t x_t + k_t + chol(C_t) n_t. K [B, T, dU, dX], k [B, T, dU], chol [B, T, dU, dU], noise [B, T, dU]."""
     B, T, dU, dX = K.shape if K.dim() == 4 else (None,) * 4
@@ -330,7 +335,8 @@ def linear_gaussian_action(K: torch.Tensor, k: torch.Tensor, chol: torch.Tensor,
             or tuple(noise.shape) != (B, T, dU):
         raise ValueError(f"K, k, chol, noise: expected [B, T, dU, dX], [B, T, dU], [B, T, dU, dU], [B, T, dU]; "
                          f"got {list(K.shape)}, {list(k.shape)}, {list(chol.shape)}, {list(noise.shape)}")
-    offset = k + (chol @ noise.unsqueeze(-1)).squeeze(-1)  # all time steps at once, [B, T, dU]
+    offset = linear_gaussian_offset(k, chol, noise)  # all time steps at once
+
 
     def act(t: int, x: torch.Tensor) -> torch.Tensor:
         return (K[:, t] @ x.unsqueeze(-1)).squeeze(-1) + offset[:, t]

@@ -455,16 +455,11 @@ class ReachingTask:
         """What the Warp features (dgps.rollout_kernels) need of target poses [B, 4, 4] and
         obstacles [B, 3]: {"planar", "target_pos" [B, 3], "target_rot_t" [B, 3, 3] (R'),
         "target_yaw" [B] (planar), "obstacle_pos" [B, 3]}; the same terms as `pose_state_fn`."""
-        B = target.shape[0]
-        z = target.new_zeros(B)
-        out = {"planar": self.planar, "target_pos": target[:, :3, 3].contiguous(),
-               "obstacle_pos": obstacle.contiguous()}
-        if self.planar:
-            _, yaw, _ = self._target_terms(target, obstacle)
-            out.update(target_rot_t=target[:, :3, :3].mT.contiguous(), target_yaw=yaw.contiguous())
-        else:
-            out.update(target_rot_t=self._target_terms(target, obstacle)[1].contiguous(), target_yaw=z)
-        return out
+        yaw = (self._target_terms(target, obstacle)[1] if self.planar
+               else target.new_zeros(target.shape[0]))  # the planar features' only use of R
+        return {"planar": self.planar, "target_pos": target[:, :3, 3].contiguous(),
+                "target_rot_t": target[:, :3, :3].mT.contiguous(), "target_yaw": yaw.contiguous(),
+                "obstacle_pos": obstacle.contiguous()}
 
     def pose_state_fn(self, target: torch.Tensor, obstacle: torch.Tensor):
         """`state_from_pose` with these target poses [B, 4, 4] and obstacles [B, 3] fixed:
