@@ -112,7 +112,7 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
 
     @wp.func
     def finite_x(x: vecx) -> bool:
-        ok = bool(True)  # dX may exceed the unroll limit: a dynamic loop
+        ok = bool(True)
         for i in range(wp.static(dX)):
             ok = ok and wp.isfinite(x[i])
         return ok
