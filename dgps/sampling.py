@@ -171,8 +171,8 @@ def _frames_wp(sim, frames: dict, B: int):
 def _checked_start(sim, q0: torch.Tensor, qd0: torch.Tensor, horizon=None):
     """q0, qd0 [B, n] validated by the simulator (dtype, device, shape, finite); horizon, if
     given, an int >= 1. Returns (q0, qd0, B, n)."""
-    q0 = sim._check("q0", q0, None)
-    qd0 = sim._check("qd0", qd0, q0.shape[0])
+    q0 = sim.check_state("q0", q0)
+    qd0 = sim.check_state("qd0", qd0, q0.shape[0])
     if horizon is not None and not (isinstance(horizon, int) and horizon >= 1):
         raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
     return q0, qd0, q0.shape[0], q0.shape[1]
@@ -191,9 +191,8 @@ def _whole_horizon_buffers(q0, qd0, T: int, dX: int):
 
 def _kernels(sim, frames: dict):
     from dgps.rollout_kernels import build
-    from physics.dynamics import _WP_SCALAR
 
-    return build(sim.n, _WP_SCALAR[sim.dtype], bool(frames["planar"]))
+    return build(sim.n, sim.warp_scalar, bool(frames["planar"]))
 
 
 def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, K: torch.Tensor,
@@ -288,7 +287,6 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
 
     from dgps.guards import test_hook_step
     from dgps.rollout_kernels import MAX_LAYERS, build_mlp
-    from physics.dynamics import _WP_SCALAR
 
     q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
     if not 1 <= len(layers) <= MAX_LAYERS:
@@ -298,7 +296,7 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
         if W.dim() != 2 or W.shape[1] != widths[i] or tuple(b.shape) != (W.shape[0],):
             raise ValueError(f"layers[{i}]: expected W [out, {widths[i]}] and b [out], got "
                              f"{list(W.shape)} and {list(b.shape)}")
-    kern = build_mlp(n, _WP_SCALAR[sim.dtype], bool(frames["planar"]), tuple(widths))
+    kern = build_mlp(n, sim.warp_scalar, bool(frames["planar"]), tuple(widths))
     dX = kern.base.dX
     if tuple(x_mean.shape) != (dX,) or tuple(x_std.shape) != (dX,):
         raise ValueError(f"x_mean, x_std: expected [{dX}], got {list(x_mean.shape)} and {list(x_std.shape)}")

@@ -181,6 +181,16 @@ class ArmDynamics:
     def warp_device(self):
         return self._wp_device
 
+    @property
+    def warp_scalar(self):
+        """The kernels' scalar type (wp.float32 or wp.float64, from `dtype`)."""
+        return _WP_SCALAR[self.dtype]
+
+    def check_state(self, name: str, x, batch: int | None = None) -> torch.Tensor:
+        """Validate a [B, n] state tensor as the simulator's own entry points do (torch tensor,
+        dtype, device, shape, finite), naming `name` in the error; returns it contiguous."""
+        return self._check(name, x, batch)
+
     def stream(self):
         """Context to launch on: torch's current CUDA stream of `device` (a no-op on the CPU)."""
         return self._stream()

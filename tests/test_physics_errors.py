@@ -57,6 +57,22 @@ def test_bad_rollout_and_constructor_args(dyn):
         ArmDynamics(load_robot("planar3"), dt=0.03, substeps=3, dtype=torch.float16)
 
 
+
+def test_check_state_and_warp_scalar(dyn):
+    """The public validator that rollout code outside the package uses (dgps.sampling)."""
+    import warp as wp
+
+    q = torch.zeros(2, 3, dtype=F64)
+    assert dyn.check_state("q0", q) is not None
+    assert torch.equal(dyn.check_state("q0", q, 2), q)
+    with pytest.raises(ValueError, match=r"qd0 must have shape \[3, 3\]"):
+        dyn.check_state("qd0", q, 3)
+    with pytest.raises(ValueError, match=r"q0 has non-finite entries in batch elements \[1\]"):
+        dyn.check_state("q0", torch.tensor([[0.0] * 3, [0.0, float("inf"), 0.0]], dtype=F64))
+    assert dyn.warp_scalar is wp.float64
+    assert ArmDynamics(load_robot("planar3"), dt=0.03, substeps=3,
+                       dtype=torch.float32).warp_scalar is wp.float32
+
 def test_nonfinite_output_flagged_per_element(caplog):
     """An element whose state overflows float32 is flagged (and logged); the others are untouched."""
     dyn = ArmDynamics(load_robot("planar3"), dt=0.03, substeps=30, dtype=torch.float32)
