@@ -102,3 +102,25 @@ def test_fused_sweep_cuda_equals_cpu():
     assert torch.equal(st_c["ok"], st_g["ok"].cpu())
     for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
         assert torch.allclose(st_c[n], st_g[n].cpu(), rtol=1e-9, atol=1e-9), n
+
+
+def test_last_step_dynamics_are_never_read():
+    """F, f, cov at t = T-1 have no successor state: the fused kernel runs its last backward
+    product and forward propagation unconditionally (no per-step selects), so FusedSweep zeroes
+    that step; garbage there (here NaN, as unvalidated data might hold) changes nothing."""
+    from dgps.lqg.types import LinearGaussianDynamics
+
+    dyn, cost, prior, good, bad = random_problem(M=2, T=25, dX=5, dU=2, seed=7)
+    F, f, W = dyn.F.clone(), dyn.f.clone(), dyn.cov.clone()
+    F[:, -1], f[:, -1], W[:, -1] = float("nan"), float("nan"), float("nan")
+    junk = LinearGaussianDynamics(F, f, W, dyn.x0_mean, dyn.x0_cov, validate=False)
+    eta, omega, nu = _candidates(2, 12, 7)
+    ref, bp_ref = evaluate_multipliers(dyn, cost, prior, good, bad, eta=eta, omega=omega, nu=nu,
+                                       backend="torch")
+    got, bp_got = evaluate_multipliers(junk, cost, prior, good, bad, eta=eta, omega=omega, nu=nu,
+                                       backend="warp")
+    assert int(ref["ok"].sum()) > 0 and torch.equal(ref["ok"], got["ok"])
+    for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
+        assert torch.allclose(ref[n], got[n], rtol=1e-9, atol=1e-9), n
+    ok = bp_ref.ok
+    assert torch.allclose(bp_ref.K[ok], bp_got.K[ok], rtol=1e-9, atol=1e-10)

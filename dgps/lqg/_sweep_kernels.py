@@ -28,8 +28,10 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
     NT = 1 + n_refs  # quadratic terms: the cost, then -log q for each reference policy
     mod = wp.get_module(f"dgps_lqg_sweep_x{dX}_u{dU}_r{n_refs}")
     # loops run as C loops (no unrolling): the bodies are small matrix ops and the compiler
-    # vectorizes them; unrolling 16 x 16 x 13 loops only inflates compile time
-    wp.set_module_options({"enable_backward": False, "max_unroll": 1}, module=mod)
+    # vectorizes them; unrolling 16 x 16 x 13 loops only inflates compile time. -O3 (Warp's CPU
+    # default is -O2) is 1.18x on a sweep, bitwise the same (no fast-math: FP order is kept).
+    wp.set_module_options({"enable_backward": False, "max_unroll": 1, "optimization_level": 3},
+                          module=mod)
 
     mat_an = wp.types.matrix(shape=(a, n), dtype=scalar)
     mat_nn = wp.types.matrix(shape=(n, n), dtype=scalar)
@@ -135,9 +137,10 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
             Q = mat_nn()
             for j in range(NT):
                 Q = Q + weights[p, j] * St[m, t, j]
-            if t < T - 1:
-                Ft = Fb[m, t]
-                Q = Q + wp.mul(wp.transpose(Ft), wp.mul(V, Ft))
+            # unconditional (no select of a 16 x 16 matrix per step): at t = T - 1, V = 0 and
+            # Fb[m, T - 1] = 0 (FusedSweep), so this adds exact zeros
+            Ft = Fb[m, t]
+            Q = Q + wp.mul(wp.transpose(Ft), wp.mul(V, Ft))
             Quu = mat_uu()
             Qua = mat_ua()
             for i in range(dU):
@@ -149,16 +152,15 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
             if okf == 0:
                 return
             sol = chol_solve(Lch, Qua)
+            # V = sym(Q_aa - Q_ua' Q_uu^-1 Q_ua) as whole-matrix ops (vectorized), the products
+            # subtracted in k order: the same roundings as an element loop
+            Vf = mat_aa()
             for i in range(a):
-                for j in range(i + 1):
-                    v = Q[i, j]
-                    w = Q[j, i]
-                    for k in range(dU):
-                        v -= Qua[k, i] * sol[k, j]
-                        w -= Qua[k, j] * sol[k, i]
-                    v = scalar(0.5) * (v + w)
-                    V[i, j] = v
-                    V[j, i] = v
+                for j in range(a):
+                    Vf[i, j] = Q[i, j]
+            for k in range(dU):
+                Vf = Vf - wp.outer(Qua[k], sol[k])
+            V = scalar(0.5) * (Vf + wp.transpose(Vf))
             G_out[p, t] = sol
             R_out[p, t] = Lch
         # forward pass with KLs and the Laplace expected cost
@@ -196,9 +198,9 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                         trc += P[i, j] * cov[i, j]
                 kl_out[p, r] = kl_out[p, r] + scalar(0.5) * (
                     trc - scalar(float(dU)) + ldq[m, r, t] - logdet + wp.dot(mv, wp.mul(P, mv)) + trf)
-            if t < T - 1:
-                mu, Sn = propagate(F[m, t], f[m, t], W[m, t], K, kv, cov, mu, S)
-                S = scalar(0.5) * (Sn + wp.transpose(Sn))
+            # also at t = T - 1 (the result is unused): no per-step select of mu and S
+            mu, Sn = propagate(F[m, t], f[m, t], W[m, t], K, kv, cov, mu, S)
+            S = scalar(0.5) * (Sn + wp.transpose(Sn))
         cost_out[p] = cost
         fin = int(1)
         if not wp.isfinite(cost):
