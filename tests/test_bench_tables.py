@@ -30,3 +30,32 @@ def test_parse_table_without_a_table_raises_with_the_output():
     with pytest.raises(RuntimeError, match="no table") as e:
         _parse_table("Traceback (most recent call last): boom")
     assert "boom" in str(e.value)
+
+
+def test_warp_line_profile_maps_generated_lines_to_python_statements():
+    from bench.warp_line_profile import _python_line
+
+    src = ["// /repo/physics/_kernels.py:58",
+           "static void f() {",
+           "    // M = M + m * J <L 107>",
+           "    var_1 = wp::mul(var_0, var_2);",
+           "}",
+           "// /repo/dgps/lqg/_sweep_kernels.py:120",
+           "void k() {",
+           "    // Q = Q + w * S <L 139>",
+           "    var_3 = wp::add(var_4, var_5);"]
+    assert _python_line(src, 4) == ("_kernels.py:107", "M = M + m * J")
+    assert _python_line(src, 9) == ("_sweep_kernels.py:139", "Q = Q + w * S")
+    assert _python_line(src, 2) == (None, "(no Python line)")
+
+
+def test_sweep_ab_loads_a_renamed_copy_and_rejects_other_files(tmp_path):
+    from bench.sweep_ab import SOURCE, _load_variant
+
+    build = _load_variant(SOURCE, "vtest", str(tmp_path))
+    k = build(4, 2, 1)
+    assert k.module.name.startswith("vtest_dgps_lqg_sweep_x4_u2_r1")
+    other = tmp_path / "other.py"
+    other.write_text("x = 1\n")
+    with pytest.raises(ValueError, match="a copy of dgps/lqg/_sweep_kernels.py"):
+        _load_variant(str(other), "vbad", str(tmp_path))
