@@ -49,6 +49,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("variants", nargs="*")
     ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--omega", type=float, default=0.05, help="omega of every candidate")
+    ap.add_argument("--nu", type=float, default=0.5, help="nu of every candidate (the loop's "
+                    "warm pair has nu = 0, the eta-only search omega = nu = 0)")
     a = ap.parse_args(argv)
     variants = a.variants or ["current:{'optimization_level': 2}", "current"]
 
@@ -63,9 +66,10 @@ def main(argv=None) -> int:
     fused.set_cpu_threads(1)
     prob, eps, chi, xi = make_problem(4, "cpu")
     eta = torch.logspace(-1, 1.5, 16, dtype=torch.float64).expand(4, 16).contiguous()
-    omega, nu = torch.full_like(eta, 0.05), torch.full_like(eta, 0.5)
+    omega, nu = torch.full_like(eta, a.omega), torch.full_like(eta, a.nu)
     print(f"# bench.sweep_ab  torch {torch.__version__}  warp {wp.__version__}  device cpu  one "
-          f"thread; 64 candidates per launch (planted problem of bench.lqg), {a.reps} rounds")
+          f"thread; 64 candidates per launch (planted problem of bench.lqg, omega {a.omega}, nu "
+          f"{a.nu}), {a.reps} rounds")
     problems, outputs = [], []
     real_build = _sweep_kernels.build
     with tempfile.TemporaryDirectory() as tmp:

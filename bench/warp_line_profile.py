@@ -74,7 +74,8 @@ def _workload_tvlg_rollout(reps: int):
     K = 0.1 * torch.randn(B, T, sim.n, task.dX, generator=g, dtype=torch.float64)
     k = torch.randn(B, T, sim.n, generator=g, dtype=torch.float64)
     chol = 0.3 * torch.eye(sim.n, dtype=torch.float64).expand(B, T, sim.n, sim.n)
-    offset = linear_gaussian_offset(k, chol, torch.randn(B, T, sim.n, generator=g, dtype=torch.float64))
+    noise = torch.randn(B, T, sim.n, generator=g, dtype=torch.float64)
+    offset = linear_gaussian_offset(k, chol, noise)
     frames = task.feature_frames(tgt, obs)
     kern = build(sim.n, sim.warp_scalar, True).tvlg_rollout_kernel
     _with_line_tables(wp, kern.module)
@@ -113,11 +114,14 @@ def _child(name: str, reps: int, info_path: str) -> int:
                 if objs and LINE_FLAGS.split()[0] in _meta_text(d):
                     obj = (cpp, objs[0])
     if obj is None:  # the meta file may not record flags: fall back to the newest build
-        cands = sorted(glob.glob(os.path.join(module_cache_dir(), "*", "*.cpp")), key=os.path.getmtime)
+        cands = sorted(glob.glob(os.path.join(module_cache_dir(), "*", "*.cpp")),
+                       key=os.path.getmtime)
         cands = [c for c in cands if f"{key}_cpu_forward" in open(c).read()]
         obj = (cands[-1], glob.glob(os.path.join(os.path.dirname(cands[-1]), "*.o"))[0])
     with open(info_path, "w") as f:
-        f.write(f"{ctypes.cast(h.forward, ctypes.c_void_p).value}\n{key}_cpu_forward\n{obj[0]}\n{obj[1]}\n")
+        addr = ctypes.cast(h.forward, ctypes.c_void_p).value
+        kfile = os.path.basename(kern.func.__code__.co_filename)
+        f.write(f"{addr}\n{key}_cpu_forward\n{obj[0]}\n{obj[1]}\n{kfile}\n")
     for _ in range(reps):
         run()
     return 0
@@ -134,21 +138,28 @@ def _meta_text(d: str) -> str:
     return open(metas[0]).read() if metas else ""
 
 
-def _python_line(src: list[str], n: int) -> tuple[str | None, str]:
+def _python_line(src: list[str], n: int, kernel_file: str = "?") -> tuple[str | None, str]:
     """("file.py:line", text) of the Python statement that generated C++ line n (1-based): the
-    nearest `<L line>` comment above it, in the function whose `// path.py:first_line` header
-    precedes it."""
+    nearest `<L line>` comment above it. The file is that of the enclosing function: Warp writes
+    a `// path.py:first_line` header above each wp.func, none above the kernel itself (whose
+    file is `kernel_file`)."""
     for k in range(n - 1, max(-1, n - 400), -1):
         m = re.search(r"//(.*)<L (\d+)>", src[k])
         if m:
-            where = next((os.path.basename(h.group(1)) for j in range(k, -1, -1)
-                          if (h := re.match(r"^// (\S+\.py):\d+$", src[j]))), "?")
-            return f"{where}:{m.group(2)}", m.group(1).strip()
+            return f"{_enclosing_file(src, k, kernel_file)}:{m.group(2)}", m.group(1).strip()
     return None, "(no Python line)"
 
 
+def _enclosing_file(src: list[str], k: int, kernel_file: str) -> str:
+    for j in range(k, -1, -1):
+        if re.match(r"^(static |void |WP_API )", src[j]):  # the enclosing function's first line
+            h = re.match(r"^// (\S+\.py):\d+$", src[j - 1]) if j else None
+            return os.path.basename(h.group(1)) if h else kernel_file
+    return kernel_file
+
+
 def report(perf_data: str, info_path: str, top: int) -> None:
-    base_s, sym, cpp, obj = open(info_path).read().split("\n")[:4]
+    base_s, sym, cpp, obj, kfile = open(info_path).read().split("\n")[:5]
     base = int(base_s)
     nm = subprocess.run(["nm", "-S", obj], capture_output=True, text=True, check=True).stdout
     row = next(line.split() for line in nm.splitlines() if line.split()[-1] == sym)
@@ -186,10 +197,11 @@ def report(perf_data: str, info_path: str, top: int) -> None:
     for a in addrs:
         own = [f for f in frames.get(a, []) if base_name in f]
         num = own[0].rsplit(":", 1)[1].split()[0] if own else ""
-        key = _python_line(src, int(num)) if num.isdigit() else (None, "(no line info)")
+        key = _python_line(src, int(num), kfile) if num.isdigit() else (None, "(no line info)")
         per_line[key] += counts[a]
     print(f"# {sym}: {inside} samples in the kernel, {copies} in libc memcpy/memset "
-          f"(callers not resolved: the kernel's out-of-line matrix copies and torch's), {total} in the process")
+          f"(callers not resolved: the kernel's out-of-line matrix copies and torch's), "
+          f"{total} in the process")
     print(f"{'share':>6s}  {'where':24s}  Python statement")
     for (where, text), c in per_line.most_common(top):
         print(f"{c / inside:6.1%}  {where or '?':24s}  {text[:90]}")

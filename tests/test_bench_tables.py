@@ -41,11 +41,16 @@ def test_warp_line_profile_maps_generated_lines_to_python_statements():
            "    var_1 = wp::mul(var_0, var_2);",
            "}",
            "// /repo/dgps/lqg/_sweep_kernels.py:120",
-           "void k() {",
+           "static int g() {",
            "    // Q = Q + w * S <L 139>",
-           "    var_3 = wp::add(var_4, var_5);"]
-    assert _python_line(src, 4) == ("_kernels.py:107", "M = M + m * J")
-    assert _python_line(src, 9) == ("_sweep_kernels.py:139", "Q = Q + w * S")
+           "    var_3 = wp::add(var_4, var_5);",
+           "}",
+           "static void kernel_forward() {",  # the kernel: no file header
+           "    // V = V - P <L 160>",
+           "    var_6 = wp::sub(var_7, var_8);"]
+    assert _python_line(src, 4, "k.py") == ("_kernels.py:107", "M = M + m * J")
+    assert _python_line(src, 9, "k.py") == ("_sweep_kernels.py:139", "Q = Q + w * S")
+    assert _python_line(src, 13, "k.py") == ("k.py:160", "V = V - P")
     assert _python_line(src, 2) == (None, "(no Python line)")
 
 

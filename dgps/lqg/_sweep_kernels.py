@@ -136,7 +136,11 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
             t = T - 1 - tt
             Q = mat_nn()
             for j in range(NT):
-                Q = Q + weights[p, j] * St[m, t, j]
+                wj = weights[p, j]
+                # 0 * St_j adds exact zeros: skip its 2 KB load (omega or nu = 0, as in
+                # the eta-only search and the authors' regime nu = 0)
+                if wj != scalar(0.0):
+                    Q = Q + wj * St[m, t, j]
             # unconditional (no select of a 16 x 16 matrix per step): at t = T - 1, V = 0 and
             # Fb[m, T - 1] = 0 (FusedSweep), so this adds exact zeros
             Ft = Fb[m, t]
