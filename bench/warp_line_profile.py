@@ -34,7 +34,7 @@ import tempfile
 LINE_FLAGS = "-debug-info-kind=line-tables-only -dwarf-version=4"
 
 
-def _workload_lqg_sweep(reps: int):
+def _workload_lqg_sweep():
     import torch
     import warp as wp
 
@@ -54,7 +54,7 @@ def _workload_lqg_sweep(reps: int):
     return kern, run
 
 
-def _workload_tvlg_rollout(reps: int):
+def _workload_tvlg_rollout():
     import torch
     import warp as wp
 
@@ -95,47 +95,22 @@ def _child(name: str, reps: int, info_path: str) -> int:
     """Inside `perf record`: warm up, write the kernel's load address and files, run reps."""
     import ctypes
 
-    kern, run = WORKLOADS[name](reps)
+    kern, run = WORKLOADS[name]()
     run()  # compile (cached per flags) and load
-    module = kern.module
-    hooks = None
-    for ex in module.execs.values():
-        for key, h in ex.kernel_hooks.items():
-            if key == kern.get_mangled_name() or (hooks is None and kern.func.__name__ in key):
-                hooks = (key, h)
-    if hooks is None:
+    found = [(ex, key, h) for ex in kern.module.execs.values() if ex.device.is_cpu
+             for key, h in ex.kernel_hooks.items() if kern.func.__name__ in key]
+    if not found:
         raise RuntimeError(f"{name}: kernel {kern.key} not loaded on the CPU")
-    key, h = hooks
-    obj = None
-    for d in glob.glob(os.path.join(module_cache_dir(), "*")):
-        for cpp in glob.glob(os.path.join(d, "*.cpp")):
-            if f"{key}_cpu_forward" in open(cpp).read():
-                objs = glob.glob(os.path.join(d, "*.o"))
-                if objs and LINE_FLAGS.split()[0] in _meta_text(d):
-                    obj = (cpp, objs[0])
-    if obj is None:  # the meta file may not record flags: fall back to the newest build
-        cands = sorted(glob.glob(os.path.join(module_cache_dir(), "*", "*.cpp")),
-                       key=os.path.getmtime)
-        cands = [c for c in cands if f"{key}_cpu_forward" in open(c).read()]
-        obj = (cands[-1], glob.glob(os.path.join(os.path.dirname(cands[-1]), "*.o"))[0])
+    ex, key, h = found[0]
+    obj = ex.binary_path  # the object file this process loaded; Warp writes the .cpp beside it
+    cpp = glob.glob(os.path.join(os.path.dirname(obj), "*.cpp"))[0]
     with open(info_path, "w") as f:
         addr = ctypes.cast(h.forward, ctypes.c_void_p).value
         kfile = os.path.basename(kern.func.__code__.co_filename)
-        f.write(f"{addr}\n{key}_cpu_forward\n{obj[0]}\n{obj[1]}\n{kfile}\n")
+        f.write(f"{addr}\n{key}_cpu_forward\n{cpp}\n{obj}\n{kfile}\n")
     for _ in range(reps):
         run()
     return 0
-
-
-def module_cache_dir() -> str:
-    import warp as wp
-
-    return os.path.join(wp.config.kernel_cache_dir, "")
-
-
-def _meta_text(d: str) -> str:
-    metas = glob.glob(os.path.join(d, "*.meta"))
-    return open(metas[0]).read() if metas else ""
 
 
 def _python_line(src: list[str], n: int, kernel_file: str = "?") -> tuple[str | None, str]:

@@ -253,7 +253,8 @@ def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, ho
     fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
     fr = [w for _, w in _frames_wp(sim, frames, B)]
     with sim.stream():
-        wp.launch(kern.features_kernel, dim=B, inputs=[sim.warp_model, wp.from_torch(q0, dtype=vec), wp.from_torch(qd0, dtype=vec), *fr],
+        wp.launch(kern.features_kernel, dim=B,
+                  inputs=[sim.warp_model, wp.from_torch(q0, dtype=vec), wp.from_torch(qd0, dtype=vec), *fr],
                   outputs=[wp.from_torch(x_tm[0], dtype=kern.vecx)], device=sim.warp_device)
         cmd = wp.launch(kern.features_step_kernel, dim=B,
                         inputs=[sim.warp_model, 0, sim.kernels.scalar(sim.h), sim.substeps,

@@ -70,11 +70,11 @@ class FusedSweep:
         dX, dU, M, T = self.dX, self.dU, self.M, self.T
         n = dX + dU + 1
         c = lambda t: t.detach().to(torch.float64).contiguous()  # noqa: E731
-        Fb = augmented_dynamics(dyn).detach().to(torch.float64).clone()
+        Fb = c(augmented_dynamics(dyn))  # a new tensor (torch.cat): zeroed in place
         Fb[:, -1] = 0.0  # step T-1 has no successor; the kernel's backward pass reads it as zeros
         # keep the torch tensors alive: the Warp arrays alias their memory
         self._keep = {
-            "Fb": Fb.contiguous(),
+            "Fb": Fb,
             "St": c(stacked.reshape(M, T, 1 + self.n_refs, n, n)),
             "F": c(dyn.F), "f": c(dyn.f), "W": c(dyn.cov), "x0": c(dyn.x0_mean),
             "S0": c(dyn.x0_cov), "L": c(cost.L), "l": c(cost.l), "c": c(cost.c),
