@@ -13,6 +13,8 @@ from types import SimpleNamespace
 
 import warp as wp
 
+from dgps.lqg import _native
+
 
 @functools.lru_cache(maxsize=None)
 def step_funcs(dX: int, dU: int) -> SimpleNamespace:
@@ -20,8 +22,8 @@ def step_funcs(dX: int, dU: int) -> SimpleNamespace:
     with the fused sweep kernel (`_sweep_kernels`):
     step_cost(L, l, c, mu, S, K, k, C): the Laplace expected cost of step t,
         0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z), z = [mu; K mu + k], Sigma_z = [[S, SK'], [KS, KSK' + C]];
-    propagate(F, f, W, K, k, C, mu, S) -> (mu', S'): mu' = (Fx + Fu K) mu + Fu k + f,
-        S' = A S A' + Fu C Fu' + W with A = Fx + Fu K (not symmetrized).
+    propagate(mu', S', F, f, W, K, k, C, mu, S), by reference, writes mu' = (Fx + Fu K) mu + Fu k + f
+        and S' = A S A' + Fu C Fu' + W with A = Fx + Fu K (not symmetrized).
     """
     scalar = wp.float64
     dZ = dX + dU
@@ -60,20 +62,8 @@ def step_funcs(dX: int, dU: int) -> SimpleNamespace:
                 tr += L[dX + i, dX + j] * Suu[i, j]
         return scalar(0.5) * wp.dot(z, wp.mul(L, z)) + wp.dot(l, z) + c + scalar(0.5) * tr
 
-    @wp.func
-    def propagate(Fxz: mat_xz, f: vec_x, W: mat_xx, K: mat_ux, kv: vec_u, C: mat_uu, mu: vec_x,
-                  S: mat_xx):
-        A = mat_xx()
-        Fu = mat_xu()
-        for i in range(dX):
-            for j in range(dX):
-                A[i, j] = Fxz[i, j]
-            for j in range(dU):
-                Fu[i, j] = Fxz[i, dX + j]
-        A = A + wp.mul(Fu, K)
-        mu_n = wp.mul(A, mu) + wp.mul(Fu, kv) + f
-        S_n = wp.mul(wp.mul(A, S), wp.transpose(A)) + wp.mul(wp.mul(Fu, C), wp.transpose(Fu)) + W
-        return mu_n, S_n
+    # in place, by reference (no copies of the 12 x 12 intermediates): see _native
+    propagate = _native.propagate(vec_x, vec_u, mat_xx, mat_xz, mat_ux, mat_uu)
 
     t.step_cost, t.propagate = step_cost, propagate
     return t
@@ -112,7 +102,11 @@ def build(dX: int, dU: int) -> SimpleNamespace:
         for t in range(T):
             total += step_cost(L[m, t], l[m, t], c[m, t], mu, S, K[m, t], kv[m, t], C[m, t])
             if t < T - 1:
-                mu, S = propagate(F[m, t], f[m, t], W[m, t], K[m, t], kv[m, t], C[m, t], mu, S)
+                mu_n = vec_x()
+                S_n = mat_xx()
+                propagate(mu_n, S_n, F[m, t], f[m, t], W[m, t], K[m, t], kv[m, t], C[m, t], mu, S)
+                mu = mu_n
+                S = S_n
         cost_out[m] = total
 
     return SimpleNamespace(expected_cost=expected_cost, mat_ux=mat_ux, mat_uu=mat_uu, mat_xx=mat_xx,

@@ -16,7 +16,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from dgps.lqg import _cost_kernels
+from dgps.lqg import _cost_kernels, _native
 
 
 @functools.lru_cache(maxsize=None)
@@ -42,6 +42,8 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
     mat_uu, mat_ux, mat_xx, mat_xz, mat_zz = fw.mat_uu, fw.mat_ux, fw.mat_xx, fw.mat_xz, fw.mat_zz
     vec_x, vec_u, vec_z = fw.vec_x, fw.vec_u, fw.vec_z
     step_cost, propagate = fw.step_cost, fw.propagate
+    # in-place products (no per-op matrix copies; bitwise the Warp-language forms): see _native
+    axpy, add_ftvf = _native.axpy(mat_nn), _native.add_ftvf(mat_nn, mat_aa, mat_an)
 
     @wp.func
     def cholesky(A: mat_uu):
@@ -140,11 +142,10 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                 # 0 * St_j adds exact zeros: skip its 2 KB load (omega or nu = 0, as in
                 # the eta-only search and the authors' regime nu = 0)
                 if wj != scalar(0.0):
-                    Q = Q + wj * St[m, t, j]
-            # unconditional (no select of a 16 x 16 matrix per step): at t = T - 1, V = 0 and
+                    axpy(Q, wj, St[m, t, j])  # Q = Q + wj * St[m, t, j]
+            # Q = Q + Fb' V Fb, unconditional (no per-step branch): at t = T - 1, V = 0 and
             # Fb[m, T - 1] = 0 (FusedSweep), so this adds exact zeros
-            Ft = Fb[m, t]
-            Q = Q + wp.mul(wp.transpose(Ft), wp.mul(V, Ft))
+            add_ftvf(Q, V, Fb[m, t])
             Quu = mat_uu()
             Qua = mat_ua()
             for i in range(dU):
@@ -203,7 +204,10 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                 kl_out[p, r] = kl_out[p, r] + scalar(0.5) * (
                     trc - scalar(float(dU)) + ldq[m, r, t] - logdet + wp.dot(mv, wp.mul(P, mv)) + trf)
             # also at t = T - 1 (the result is unused): no per-step select of mu and S
-            mu, Sn = propagate(F[m, t], f[m, t], W[m, t], K, kv, cov, mu, S)
+            mu_n = vec_x()
+            Sn = mat_xx()
+            propagate(mu_n, Sn, F[m, t], f[m, t], W[m, t], K, kv, cov, mu, S)
+            mu = mu_n
             S = scalar(0.5) * (Sn + wp.transpose(Sn))
         cost_out[p] = cost
         fin = int(1)

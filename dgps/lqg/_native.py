@@ -1,0 +1,129 @@
+"""In-place dense products of the LQG kernels as Warp native functions (C++ snippets).
+
+Warp-language matrix expressions give every intermediate its own matrix value: `Q = Q + w * S`
+loads S, writes w * S, writes the sum and copies it back, 2 KB each at 16 x 16. In the fused
+sweep these copies, not the arithmetic, took most of the time (bench/NOTES.md, ninth session).
+The functions here take their matrices by reference (`wp.ref`, also straight from an array
+element) and write the result in place, with the loops over a row's elements innermost so that
+the compiler vectorizes them.
+
+Each result is bitwise what the Warp-language expression named in the docstring gives: every
+product element is Warp's `mul` order, an fma chain over k starting from zero; a matrix-vector
+product is Warp's, columns multiplied and added in order without fma; sums are added in the
+expression's order. tests/test_lqg_native.py checks this against the Warp-language forms.
+float64 only; the sizes are fixed per generated function.
+"""
+import functools
+
+import warp as wp
+
+__all__ = ["axpy", "add_ftvf", "propagate"]
+
+
+@functools.lru_cache(maxsize=None)
+def axpy(mat_t):
+    """axpy(Q: ref mat, w, S: ref mat): Q = Q + w * S."""
+    rows, cols = mat_t._shape_
+
+    @wp.func_native(f"""
+    double* __restrict__ q = &Q.data[0][0];
+    const double* __restrict__ s = &S.data[0][0];
+    for (int i = 0; i < {rows * cols}; ++i) q[i] = q[i] + w * s[i];
+    """)
+    def axpy_(Q: wp.ref[mat_t], w: wp.float64, S: wp.ref[mat_t]): ...
+
+    return axpy_
+
+
+@functools.lru_cache(maxsize=None)
+def add_ftvf(mat_nn, mat_aa, mat_an):
+    """add_ftvf(Q: ref [n, n], V: ref [a, a], F: ref [a, n]): Q = Q + F' (V F)."""
+    a, n = mat_an._shape_
+
+    @wp.func_native(f"""
+    const double* __restrict__ f = &F.data[0][0];
+    const double* __restrict__ v = &V.data[0][0];
+    double* __restrict__ q = &Q.data[0][0];
+    double vf[{a} * {n}];
+    for (int i = 0; i < {a}; ++i) {{
+        double acc[{n}] = {{0.0}};
+        for (int k = 0; k < {a}; ++k) {{
+            const double c = v[i * {a} + k];
+            for (int j = 0; j < {n}; ++j) acc[j] = fma(c, f[k * {n} + j], acc[j]);
+        }}
+        for (int j = 0; j < {n}; ++j) vf[i * {n} + j] = acc[j];
+    }}
+    for (int i = 0; i < {n}; ++i) {{
+        double acc[{n}] = {{0.0}};
+        for (int k = 0; k < {a}; ++k) {{
+            const double c = f[k * {n} + i];
+            for (int j = 0; j < {n}; ++j) acc[j] = fma(c, vf[k * {n} + j], acc[j]);
+        }}
+        for (int j = 0; j < {n}; ++j) q[i * {n} + j] = q[i * {n} + j] + acc[j];
+    }}
+    """)
+    def add_ftvf_(Q: wp.ref[mat_nn], V: wp.ref[mat_aa], F: wp.ref[mat_an]): ...
+
+    return add_ftvf_
+
+
+@functools.lru_cache(maxsize=None)
+def propagate(vec_x, vec_u, mat_xx, mat_xz, mat_ux, mat_uu):
+    """propagate(mu_n, S_n, Fxz, f, W, K, kv, C, mu, S), all by reference, writes
+    mu_n = (A mu + Fu kv) + f and S_n = (A S A' + Fu C Fu') + W, with A = Fx + Fu K
+    (Fxz = [Fx, Fu]; S_n not symmetrized): `_cost_kernels.step_funcs`' forward step."""
+    X, U = mat_ux._shape_[1], mat_ux._shape_[0]
+    Z = X + U
+
+    @wp.func_native(f"""
+    const double* __restrict__ F = &Fxz.data[0][0];
+    const double* __restrict__ Kp = &K.data[0][0];
+    const double* __restrict__ Sp = &S.data[0][0];
+    const double* __restrict__ Cp = &C.data[0][0];
+    double A[{X * X}], At[{X * X}], AS[{X * X}], FuC[{X * U}];
+    for (int i = 0; i < {X}; ++i) {{
+        double acc[{X}] = {{0.0}};
+        for (int k = 0; k < {U}; ++k) {{
+            const double c = F[i * {Z} + {X} + k];
+            for (int j = 0; j < {X}; ++j) acc[j] = fma(c, Kp[k * {X} + j], acc[j]);
+        }}
+        for (int j = 0; j < {X}; ++j) A[i * {X} + j] = F[i * {Z} + j] + acc[j];
+    }}
+    for (int i = 0; i < {X}; ++i) {{
+        double s = A[i * {X}] * mu.c[0], s2 = F[i * {Z} + {X}] * kv.c[0];
+        for (int k = 1; k < {X}; ++k) s = s + A[i * {X} + k] * mu.c[k];
+        for (int k = 1; k < {U}; ++k) s2 = s2 + F[i * {Z} + {X} + k] * kv.c[k];
+        mu_n.c[i] = (s + s2) + f.c[i];
+        for (int j = 0; j < {X}; ++j) At[j * {X} + i] = A[i * {X} + j];
+        for (int j = 0; j < {U}; ++j) {{
+            double t = 0.0;
+            for (int k = 0; k < {U}; ++k) t = fma(F[i * {Z} + {X} + k], Cp[k * {U} + j], t);
+            FuC[i * {U} + j] = t;
+        }}
+    }}
+    for (int i = 0; i < {X}; ++i) {{
+        double acc[{X}] = {{0.0}};
+        for (int k = 0; k < {X}; ++k) {{
+            const double c = A[i * {X} + k];
+            for (int j = 0; j < {X}; ++j) acc[j] = fma(c, Sp[k * {X} + j], acc[j]);
+        }}
+        for (int j = 0; j < {X}; ++j) AS[i * {X} + j] = acc[j];
+    }}
+    for (int i = 0; i < {X}; ++i) {{
+        double p1[{X}] = {{0.0}}, p2[{X}] = {{0.0}};
+        for (int k = 0; k < {X}; ++k) {{
+            const double c = AS[i * {X} + k];
+            for (int j = 0; j < {X}; ++j) p1[j] = fma(c, At[k * {X} + j], p1[j]);
+        }}
+        for (int k = 0; k < {U}; ++k) {{
+            const double c = FuC[i * {U} + k];
+            for (int j = 0; j < {X}; ++j) p2[j] = fma(c, F[j * {Z} + {X} + k], p2[j]);
+        }}
+        for (int j = 0; j < {X}; ++j) S_n.data[i][j] = (p1[j] + p2[j]) + W.data[i][j];
+    }}
+    """)
+    def propagate_(mu_n: wp.ref[vec_x], S_n: wp.ref[mat_xx], Fxz: wp.ref[mat_xz],
+                   f: wp.ref[vec_x], W: wp.ref[mat_xx], K: wp.ref[mat_ux], kv: wp.ref[vec_u],
+                   C: wp.ref[mat_uu], mu: wp.ref[vec_x], S: wp.ref[mat_xx]): ...
+
+    return propagate_
