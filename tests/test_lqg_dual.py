@@ -318,3 +318,37 @@ def test_prior_bound_out_of_reach_stops_the_search(infeasible, fallback):
         assert one.fallback == [r.fallback[m]] and one.status == [r.status[m]]
         for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
             torch.testing.assert_close(getattr(one, n)[0], getattr(r, n)[m], rtol=1e-9, atol=1e-12)
+
+
+def test_zoom_searches_each_converged_pair_once(monkeypatch):
+    """The eta-only pair (0, 0) is round 1's corner and corners recur between rounds: each
+    (condition, omega, nu) gets one converged eta-search, and the cache changes no result."""
+    import dgps.lqg.dual as dual
+    from bench.lqg import make_problem
+
+    prob, eps, chi, xi = make_problem(4, "cpu")
+    searched = []
+    real = dual._eta_search
+
+    def spy(p, omega, nu, lo, hi, opt, first_uniform=True, active=None):
+        r = real(p, omega, nu, lo, hi, opt, first_uniform, active)
+        live = torch.ones_like(omega, dtype=torch.bool) if active is None else active
+        for i, j in torch.nonzero(live & r["converged"]).tolist():
+            searched.append((int(p._root_idx[i]), float(omega[i, j]), float(nu[i, j])))
+        return r
+
+    monkeypatch.setattr(dual, "_eta_search", spy)
+    res = dualist_update(*prob, eps, chi, xi)
+    assert len(searched) == len(set(searched))
+    assert sum(1 for s in searched if s[1:] == (0.0, 0.0)) == 4  # step 1 only
+    assert any(s[1:] != (0.0, 0.0) for s in searched)  # the zoom ran
+
+    searched.clear()
+    monkeypatch.setattr(dual._PairCache, "lookup", lambda self, w, n: (
+        torch.zeros_like(w, dtype=torch.bool), torch.zeros_like(w, dtype=torch.long)))
+    plain = dualist_update(*prob, eps, chi, xi)
+    assert len(searched) > len(set(searched))  # without the cache pairs are searched again
+    assert plain.n_candidates > res.n_candidates
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+        torch.testing.assert_close(getattr(res, n), getattr(plain, n), rtol=0.1, atol=1e-9)
+    assert bool(res.feasible.all()) and bool(plain.feasible.all())

@@ -37,7 +37,7 @@ def step_funcs(dX: int, dU: int) -> SimpleNamespace:
     t.vec_x = wp.types.vector(length=dX, dtype=scalar)
     t.vec_u = wp.types.vector(length=dU, dtype=scalar)
     t.vec_z = wp.types.vector(length=dZ, dtype=scalar)
-    mat_ux, mat_uu, mat_xx, mat_xu = t.mat_ux, t.mat_uu, t.mat_xx, t.mat_xu
+    mat_ux, mat_uu, mat_xx = t.mat_ux, t.mat_uu, t.mat_xx
     mat_xz, mat_zz, vec_x, vec_u, vec_z = t.mat_xz, t.mat_zz, t.vec_x, t.vec_u, t.vec_z
 
     @wp.func

@@ -413,8 +413,51 @@ def _grid(center, half, cap, n):
     return lo[:, None] + (hi - lo)[:, None] * frac
 
 
-def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
-    """Step 2 of the module docstring on a subset of m conditions; returns [m] tensors."""
+_PAIR_KEYS = ("log_eta", "kl_prior", "kl_good", "kl_bad", "cost", "dual", "ok", "converged",
+              "out_of_reach")
+
+
+class _PairCache:
+    """Converged eta-searches of (omega, nu) pairs per condition, so that a pair the zoom meets
+    again (the eta-only pair (0, 0) as round 1's corner, a corner shared by two rounds' grids)
+    is not searched twice. Lookups and the results are per condition: a condition's result
+    still does not depend on the others of the batch."""
+
+    def __init__(self, m: int, like: torch.Tensor):
+        self.w = like.new_zeros(m, 0)
+        self.n = like.new_zeros(m, 0)
+        self.vals = {k: like.new_zeros(m, 0, dtype=torch.bool if k in ("ok", "converged",
+                                                                       "out_of_reach") else None)
+                     for k in _PAIR_KEYS}
+
+    def add(self, omega, nu, r: dict, keep: torch.Tensor) -> None:
+        """Append pairs [m, P] whose search converged and keep [m, P] allows."""
+        keep = keep & r["ok"] & r["converged"]
+        self.w = torch.cat([self.w, omega], 1)
+        self.n = torch.cat([self.n, nu], 1)
+        for k in _PAIR_KEYS:
+            v = r[k] if k != "ok" else keep
+            self.vals[k] = torch.cat([self.vals[k], v], 1)
+
+    def lookup(self, omega, nu):
+        """(hit [m, P] bool, index [m, P] into the cache) of pairs [m, P] already searched."""
+        match = ((omega[:, :, None] == self.w[:, None, :]) & (nu[:, :, None] == self.n[:, None, :])
+                 & self.vals["ok"][:, None, :])
+        if match.shape[-1] == 0:
+            return match.any(-1), torch.zeros_like(omega, dtype=torch.long)
+        return match.any(-1), match.to(torch.int8).argmax(-1)
+
+    def fill(self, r: dict, hit, idx) -> dict:
+        """The search results r [m, P] with the cached ones where hit."""
+        if self.w.shape[1] == 0:
+            return r
+        return {k: torch.where(hit, self.vals[k].gather(1, idx), v) if k in self.vals else v
+                for k, v in r.items()}
+
+
+def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None) -> dict:
+    """Step 2 of the module docstring on a subset of m conditions; returns [m] tensors.
+    known: step 1's eta-only search of these conditions (dict of [m] tensors), the pair (0, 0)."""
     m = prob.eps.shape[0]
     dt, dev = prob.eps.dtype, prob.eps.device
     tol = opt["kl_tol"]
@@ -440,6 +483,10 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
     ref_w = torch.zeros_like(cw)  # (omega, nu) at which center_eta was found
     ref_n = torch.zeros_like(cn)
     span = opt["pair_eta_decades"] * math.log(10.0)
+    cache = _PairCache(m, prob.eps)
+    if known is not None:
+        z = torch.zeros(m, 1, dtype=dt, device=dev)
+        cache.add(z, z, {k: known[k][:, None] for k in _PAIR_KEYS}, torch.ones_like(z, dtype=torch.bool))
     for _ in range(opt["max_rounds"]):
         W = _grid(cw, hw, cap_w, nw)  # [m, nw]
         N = _grid(cn, hn, cap_n, nn)
@@ -451,7 +498,10 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt) -> dict:
         lo = (guess.log() - span).clamp(min=math.log(opt["min_eta"]))
         hi = (guess.log() + span).clamp(max=math.log(opt["max_eta"]))
         o = dict(opt, n_eta=opt["n_eta_pair"])
-        r = _eta_search(prob, omega, nu, lo, hi, o, active=~done[:, None].expand_as(omega))
+        hit, idx = cache.lookup(omega, nu)
+        live = ~done[:, None].expand_as(omega)
+        r = cache.fill(_eta_search(prob, omega, nu, lo, hi, o, active=live & ~hit), hit, idx)
+        cache.add(omega, nu, r, live & ~hit)
         feas = _feasible(r, prob, tol)
         h = torch.where(feas, r["dual"], torch.full_like(r["dual"], -math.inf))
         j = h.argmax(-1, keepdim=True)
@@ -757,7 +807,7 @@ def _cold_search(prob: _Problem, eta_init, opt: dict):
                         "at max_eta); fallback %s", m, fallback[m])
         if need.numel():
             sub = prob.select(need)
-            res = _zoom(sub, r1["log_eta"][need], opt)
+            res = _zoom(sub, r1["log_eta"][need], opt, {k: r1[k][need] for k in _PAIR_KEYS})
             fnd = res["found"]
             idx_ok = need[fnd]
             log_eta[idx_ok] = res["log_eta"][fnd]
