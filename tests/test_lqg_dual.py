@@ -352,3 +352,30 @@ def test_zoom_searches_each_converged_pair_once(monkeypatch):
     for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
         torch.testing.assert_close(getattr(res, n), getattr(plain, n), rtol=0.1, atol=1e-9)
     assert bool(res.feasible.all()) and bool(plain.feasible.all())
+
+
+def test_eta_search_extrapolates_from_the_upper_end_when_the_lower_fails():
+    """At nu = 2 the first bracket's lower candidates fail (Q_uu not PD): the next candidates
+    come from the upper end's KL (slopes -2 ... -3 in log-log), which brackets the root in one
+    sweep; bisecting the failed range needed a sweep more (4 in all on this problem)."""
+    import math
+
+    import dgps.lqg.dual as dual
+    from bench.lqg import make_problem
+
+    prob, eps, chi, xi = make_problem(4, "cpu")
+    p = dual._Problem(*prob, eps, chi, xi, backend="auto")
+    omega = torch.zeros(4, 1, dtype=torch.float64)
+    nu = torch.full_like(omega, 2.0)
+    lo = torch.full_like(omega, math.log(0.235))
+    hi = torch.full_like(omega, math.log(23.5))
+    opt = dict(n_eta=3, kl_tol=0.1, min_eta=1e-8, max_eta=1e16, max_eta_sweeps=12,
+               max_candidates=0)
+    r = dual._eta_search(p, omega, nu, lo, hi, opt)
+    assert bool(r["converged"].all())
+    assert bool(((r["kl_prior"][:, 0] - eps).abs() <= 0.1 * eps).all())
+    first = p._evaluate(torch.tensor([[0.235, 2.35]], dtype=torch.float64).expand(4, 2),
+                        torch.zeros(4, 2, dtype=torch.float64),
+                        torch.full((4, 2), 2.0, dtype=torch.float64), torch.arange(4), False)[0]
+    assert not bool(first["ok"].any())  # the case tested: only the upper end has a KL
+    assert p.counter[0] <= 3

@@ -19,7 +19,9 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
 1. eta-search (the MDGPS update). KL_prior is non-increasing in eta (concavity of g in eta). Each
    sweep evaluates E candidates per (condition, (omega, nu) pair) in a log-eta bracket: the first
    sweep a log-spaced grid (full range [min_eta, max_eta], or +-3 decades around the warm start),
-   later sweeps E points around the regula-falsi root of log KL vs log eta inside the bracket.
+   later sweeps E points around the regula-falsi root of log KL vs log eta inside the bracket,
+   or, when the bracket's lower end failed (no KL there), E points extrapolated from its upper
+   end at log-log slopes -2 ... -3.
    A pair is converged when some candidate has |KL_prior - eps| <= kl_tol * eps, or when
    eta = min_eta already gives KL_prior <= eps (slack: eta stays at its lower bound). A candidate
    with a non-PD Q_uu or D <= 0 counts as KL = inf (eta too small).
@@ -28,7 +30,8 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    box corners; `grid` x 1 / 1 x `grid` when only one of good/bad is given) spanning the current
    box, each pair with its own eta-search (step 1 with `n_eta_pair` candidates, first bracket
    +-`pair_eta_decades` around a predicted eta: the best eta so far shifted to keep
-   D = eta + omega - nu unchanged). The profile dual h(omega, nu) = max_eta g is
+   D = eta + omega - nu unchanged; a pair already searched to convergence, such as step 1's
+   (0, 0), is taken from a per-condition cache). The profile dual h(omega, nu) = max_eta g is
    concave; the box is re-centred on the usable pair of largest h and its half-width halved
    (round 1 spans [0, max_omega] x [0, max_nu]). Among all evaluated pairs whose three
    constraints hold to kl_tol (relative), the one with the largest h is kept (frozen once the
@@ -290,6 +293,16 @@ def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = Tr
         spread = torch.where(finite, torch.full_like(a, 0.08), torch.full_like(a, 0.4))
         off = (frac - 0.5) * 2 * spread  # [-spread, spread]
         x = a + w * (r + off).clamp(0.02, 0.98)
+        # only the upper end has a KL (the lower one failed: Q_uu not PD, as for a pair with
+        # nu > 0 below its eta): extrapolate from it. KL falls like eta^-2 for large eta and
+        # faster towards the failure, so the root lies at slope -2 ... -3 in log-log; the
+        # candidates span that range (inside the bracket) instead of bisecting it
+        one_sided = ~torch.isfinite(lo_kl).unsqueeze(-1) & have_hi.unsqueeze(-1) & (
+            hi_kl > 0).unsqueeze(-1) & (lk_hi < le)
+        slope = 2.0 + frac  # 2 ... 3
+        x_ext = b - (le - lk_hi) / slope
+        x_ext = torch.minimum(torch.maximum(x_ext, a + 0.02 * w), b - 0.02 * w)
+        x = torch.where(one_sided, x_ext, x)
         x = torch.where(unif.unsqueeze(-1), x_unif, x)
         ev = _evaluate_pairs(prob, x, omega, nu, ~conv & ~reach, opt["max_candidates"])
         kl = torch.where(ev["ok"], ev["kl_prior"], torch.full_like(x, math.inf))
