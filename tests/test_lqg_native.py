@@ -122,3 +122,60 @@ def test_propagate_is_the_warp_expression(dX, dU):
     torch.testing.assert_close(got_S, A @ S @ A.mT + Fu @ C @ Fu.mT + W, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(got_mu, (A @ mu[..., None])[..., 0] + (Fu @ kv[..., None])[..., 0]
                                + f, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dX,dU", [(12, 3), (4, 2), (3, 1)])
+def test_step_cost_is_the_warp_expression(dX, dU):
+    f64 = wp.float64
+    dZ = dX + dU
+    vec_x, vec_u, vec_z = (wp.types.vector(length=d, dtype=f64) for d in (dX, dU, dZ))
+    mat_xx, mat_ux, mat_uu, mat_zz = (wp.types.matrix(shape=s, dtype=f64) for s in (
+        (dX, dX), (dU, dX), (dU, dU), (dZ, dZ)))
+    step_cost = _native.step_cost(vec_x, vec_u, vec_z, mat_xx, mat_ux, mat_uu, mat_zz)
+    mod = wp.get_module(f"test_native_step_cost_{dX}_{dU}")
+    wp.set_module_options({"enable_backward": False}, module=mod)
+
+    @wp.kernel(module=mod)
+    def k(L: wp.array(dtype=mat_zz), l: wp.array(dtype=vec_z), c: wp.array(dtype=f64),
+          mu: wp.array(dtype=vec_x), S: wp.array(dtype=mat_xx), K: wp.array(dtype=mat_ux),
+          kv: wp.array(dtype=vec_u), C: wp.array(dtype=mat_uu), ref: wp.array(dtype=f64),
+          got: wp.array(dtype=f64)):
+        i = wp.tid()
+        Li = L[i]
+        Si = S[i]
+        Ki = K[i]
+        mu_u = wp.mul(Ki, mu[i]) + kv[i]
+        KS = wp.mul(Ki, Si)
+        Suu = wp.mul(KS, wp.transpose(Ki)) + C[i]
+        z = vec_z()
+        for r in range(dX):
+            z[r] = mu[i][r]
+        for r in range(dU):
+            z[dX + r] = mu_u[r]
+        tr = f64(0.0)
+        for r in range(dX):
+            for s in range(dX):
+                tr += Li[r, s] * Si[r, s]
+        for r in range(dU):
+            for s in range(dX):
+                tr += f64(2.0) * Li[dX + r, s] * KS[r, s]
+            for s in range(dU):
+                tr += Li[dX + r, dX + s] * Suu[r, s]
+        ref[i] = f64(0.5) * wp.dot(z, wp.mul(Li, z)) + wp.dot(l[i], z) + c[i] + f64(0.5) * tr
+        got[i] = step_cost(L[i], l[i], c[i], mu[i], S[i], K[i], kv[i], C[i])
+
+    m = 16
+    L, l, c, mu, S, K, kv, C = _mats((m, dZ, dZ), (m, dZ), (m,), (m, dX), (m, dX, dX),
+                                     (m, dU, dX), (m, dU), (m, dU, dU), seed=3)
+    L, S = (L + L.mT) / 2, S @ S.mT  # the formula's trace assumes symmetric L and S
+    ref, got = torch.zeros(m, dtype=torch.float64), torch.zeros(m, dtype=torch.float64)
+    _launch(k, list(zip([L, l, c, mu, S, K, kv, C, ref, got],
+                        [mat_zz, vec_z, None, vec_x, mat_xx, mat_ux, vec_u, mat_uu, None, None])), m)
+    assert torch.equal(got, ref)
+    # and it is the formula (against torch, to rounding)
+    z = torch.cat([mu, (K @ mu[..., None])[..., 0] + kv], -1)
+    KS = K @ S
+    Sz = torch.cat([torch.cat([S, KS.mT], -1), torch.cat([KS, KS @ K.mT + C], -1)], -2)
+    want = (0.5 * (z[:, None, :] @ L @ z[..., None])[:, 0, 0] + (l * z).sum(-1) + c
+            + 0.5 * (L * Sz).sum((-2, -1)))
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)

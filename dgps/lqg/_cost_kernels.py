@@ -20,7 +20,7 @@ from dgps.lqg import _native
 def step_funcs(dX: int, dU: int) -> SimpleNamespace:
     """The matrix types of (dX, dU) and the two per-step Warp functions of a forward pass, shared
     with the fused sweep kernel (`_sweep_kernels`):
-    step_cost(L, l, c, mu, S, K, k, C): the Laplace expected cost of step t,
+    step_cost(L, l, c, mu, S, K, k, C) (by reference): the Laplace expected cost of step t,
         0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z), z = [mu; K mu + k], Sigma_z = [[S, SK'], [KS, KSK' + C]];
     propagate(mu', S', F, f, W, K, k, C, mu, S), by reference, writes mu' = (Fx + Fu K) mu + Fu k + f
         and S' = A S A' + Fu C Fu' + W with A = Fx + Fu K (not symmetrized).
@@ -40,29 +40,9 @@ def step_funcs(dX: int, dU: int) -> SimpleNamespace:
     mat_ux, mat_uu, mat_xx = t.mat_ux, t.mat_uu, t.mat_xx
     mat_xz, mat_zz, vec_x, vec_u, vec_z = t.mat_xz, t.mat_zz, t.vec_x, t.vec_u, t.vec_z
 
-    @wp.func
-    def step_cost(L: mat_zz, l: vec_z, c: scalar, mu: vec_x, S: mat_xx, K: mat_ux, kv: vec_u,
-                  C: mat_uu) -> scalar:
-        mu_u = wp.mul(K, mu) + kv
-        KS = wp.mul(K, S)
-        Suu = wp.mul(KS, wp.transpose(K)) + C
-        z = vec_z()
-        for i in range(dX):
-            z[i] = mu[i]
-        for i in range(dU):
-            z[dX + i] = mu_u[i]
-        tr = scalar(0.0)
-        for i in range(dX):
-            for j in range(dX):
-                tr += L[i, j] * S[i, j]
-        for i in range(dU):
-            for j in range(dX):
-                tr += scalar(2.0) * L[dX + i, j] * KS[i, j]
-            for j in range(dU):
-                tr += L[dX + i, dX + j] * Suu[i, j]
-        return scalar(0.5) * wp.dot(z, wp.mul(L, z)) + wp.dot(l, z) + c + scalar(0.5) * tr
-
-    # in place, by reference (no copies of the 12 x 12 intermediates): see _native
+    # both in place, by reference (no copies of the 15 x 15 and 12 x 12 inputs and
+    # intermediates): see _native
+    step_cost = _native.step_cost(vec_x, vec_u, vec_z, mat_xx, mat_ux, mat_uu, mat_zz)
     propagate = _native.propagate(vec_x, vec_u, mat_xx, mat_xz, mat_ux, mat_uu)
 
     t.step_cost, t.propagate = step_cost, propagate

@@ -17,7 +17,7 @@ import functools
 
 import warp as wp
 
-__all__ = ["axpy", "add_ftvf", "propagate"]
+__all__ = ["axpy", "add_ftvf", "propagate", "step_cost"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -127,3 +127,57 @@ def propagate(vec_x, vec_u, mat_xx, mat_xz, mat_ux, mat_uu):
                    C: wp.ref[mat_uu], mu: wp.ref[vec_x], S: wp.ref[mat_xx]): ...
 
     return propagate_
+
+
+@functools.lru_cache(maxsize=None)
+def step_cost(vec_x, vec_u, vec_z, mat_xx, mat_ux, mat_uu, mat_zz):
+    """step_cost(L, l, c, mu, S, K, kv, C) -> float64, all but c by reference: the Laplace
+    expected cost of one step, 0.5 z'Lz + l'z + c + 0.5 tr(L Sigma_z) with z = [mu; K mu + kv],
+    Sigma_z = [[S, SK'], [KS, KSK' + C]]: `_cost_kernels.step_funcs`' step cost, its trace and
+    dot products summed in the same sequential order."""
+    X, U = mat_ux._shape_[1], mat_ux._shape_[0]
+    Z = X + U
+
+    @wp.func_native(f"""
+    const double* __restrict__ Lp = &L.data[0][0];
+    const double* __restrict__ Sp = &S.data[0][0];
+    const double* __restrict__ Kp = &K.data[0][0];
+    double z[{Z}], KS[{U * X}], Suu[{U * U}], Lz[{Z}];
+    for (int i = 0; i < {X}; ++i) z[i] = mu.c[i];
+    for (int i = 0; i < {U}; ++i) {{
+        double s = Kp[i * {X}] * mu.c[0];
+        for (int k = 1; k < {X}; ++k) s = s + Kp[i * {X} + k] * mu.c[k];
+        z[{X} + i] = s + kv.c[i];
+        double acc[{X}] = {{0.0}};
+        for (int k = 0; k < {X}; ++k) {{
+            const double a = Kp[i * {X} + k];
+            for (int j = 0; j < {X}; ++j) acc[j] = fma(a, Sp[k * {X} + j], acc[j]);
+        }}
+        for (int j = 0; j < {X}; ++j) KS[i * {X} + j] = acc[j];
+    }}
+    for (int i = 0; i < {U}; ++i)
+        for (int j = 0; j < {U}; ++j) {{
+            double t = 0.0;
+            for (int k = 0; k < {X}; ++k) t = fma(KS[i * {X} + k], Kp[j * {X} + k], t);
+            Suu[i * {U} + j] = t + C.data[i][j];
+        }}
+    double tr = 0.0;
+    for (int i = 0; i < {X}; ++i)
+        for (int j = 0; j < {X}; ++j) tr = tr + Lp[i * {Z} + j] * Sp[i * {X} + j];
+    for (int i = 0; i < {U}; ++i) {{
+        for (int j = 0; j < {X}; ++j) tr = tr + (2.0 * Lp[({X} + i) * {Z} + j]) * KS[i * {X} + j];
+        for (int j = 0; j < {U}; ++j) tr = tr + Lp[({X} + i) * {Z} + {X} + j] * Suu[i * {U} + j];
+    }}
+    for (int i = 0; i < {Z}; ++i) Lz[i] = Lp[i * {Z}] * z[0];
+    for (int k = 1; k < {Z}; ++k)
+        for (int i = 0; i < {Z}; ++i) Lz[i] = Lz[i] + Lp[i * {Z} + k] * z[k];
+    double zLz = 0.0, lz = 0.0;
+    for (int i = 0; i < {Z}; ++i) zLz = zLz + z[i] * Lz[i];
+    for (int i = 0; i < {Z}; ++i) lz = lz + l.c[i] * z[i];
+    return ((0.5 * zLz + lz) + c) + 0.5 * tr;
+    """)
+    def step_cost_(L: wp.ref[mat_zz], l: wp.ref[vec_z], c: wp.float64, mu: wp.ref[vec_x],
+                   S: wp.ref[mat_xx], K: wp.ref[mat_ux], kv: wp.ref[vec_u],
+                   C: wp.ref[mat_uu]) -> wp.float64: ...
+
+    return step_cost_
