@@ -124,3 +124,29 @@ def test_last_step_dynamics_are_never_read():
         assert torch.allclose(ref[n], got[n], rtol=1e-9, atol=1e-9), n
     ok = bp_ref.ok
     assert torch.allclose(bp_ref.K[ok], bp_got.K[ok], rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("dX,dU,n_refs", [(12, 3, 3), (4, 2, 1), (3, 1, 2)])
+def test_stacked_terms_built_on_the_device_equal_stack_terms(dX, dU, n_refs):
+    """FusedSweep builds the augmented cost and -log q terms in one launch; they equal
+    backward.stack_terms of the torch quadratics to rounding (and the sweep's results then
+    equal those of the torch-stacked terms to rounding)."""
+    from dgps.lqg.backward import stack_terms
+    from dgps.lqg.fused import FusedSweep
+    from dgps.lqg.kl import policy_log_density_quadratic
+
+    dyn, cost, prior, good, bad = random_problem(M=3, T=7, dX=dX, dU=dU, seed=4)
+    refs = [prior, good, bad][:n_refs]
+    want = stack_terms(cost, [policy_log_density_quadratic(q) for q in refs], dX)
+    built = FusedSweep(dyn, cost, refs)
+    got = built._keep["St"].reshape(want.shape)
+    torch.testing.assert_close(got, want, rtol=1e-13, atol=1e-13)
+    assert not torch.equal(got, torch.zeros_like(got))
+    given = FusedSweep(dyn, cost, refs, want)
+    cand = torch.tensor([0, 1, 2, 1])
+    w = torch.rand(4, 1 + n_refs, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    valid = torch.ones(4, dtype=torch.bool)
+    a, b = built.run(cand, w, valid), given.run(cand, w, valid)
+    assert bool(a[2].all())
+    for x, y in zip(a[:3], b[:3]):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-12)

@@ -218,6 +218,56 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                 fin = 0
         ok_out[p] = fin
 
-    return SimpleNamespace(sweep=sweep, mat_an=mat_an, mat_nn=mat_nn, mat_ua=mat_ua, mat_uu=mat_uu,
+    @wp.func
+    def zb(i: int) -> int:
+        """Index in z_bar = [x; 1; u] of entry i of z = [x; u]."""
+        return i + wp.where(i < dX, 0, 1)
+
+    @wp.kernel(module=mod)
+    def stack(
+        Lc: wp.array2d(dtype=mat_zz),  # [M, T] task cost
+        lc: wp.array2d(dtype=vec_z),
+        Kq: wp.array3d(dtype=mat_ux),  # [M, R, T] reference policies
+        kq: wp.array3d(dtype=vec_u),
+        Pq: wp.array3d(dtype=mat_uu),  # precisions
+        St: wp.array4d(dtype=scalar),  # [M, T, NT, n * n] out: the augmented quadratic terms
+    ):
+        """stack_terms(cost, [policy_log_density_quadratic(q) for q in refs]) in one launch, each
+        0.5 z'Lz + l'z written as the augmented matrix of z_bar element by element (no matrix
+        copies): -log q(u|x) has L = sym([[K'PK, -K'P], [-PK, P]]), l = [K'Pk; -Pk]."""
+        m, t = wp.tid()
+        L = Lc[m, t]
+        l = lc[m, t]
+        for i in range(dZ):
+            for k in range(dZ):
+                St[m, t, 0, zb(i) * n + zb(k)] = L[i, k]
+            St[m, t, 0, zb(i) * n + dX] = l[i]
+            St[m, t, 0, dX * n + zb(i)] = l[i]
+        St[m, t, 0, dX * n + dX] = scalar(0.0)
+        half = scalar(0.5)
+        for r in range(R):
+            j = 1 + r
+            K = Kq[m, r, t]
+            P = Pq[m, r, t]
+            PK = wp.mul(P, K)
+            KPK = wp.mul(wp.transpose(K), PK)
+            Pk = wp.mul(P, kq[m, r, t])
+            KPk = wp.mul(wp.transpose(K), Pk)
+            for i in range(dX):
+                for k in range(dX):
+                    St[m, t, j, i * n + k] = half * (KPK[i, k] + KPK[k, i])
+                for k in range(dU):
+                    St[m, t, j, i * n + dX + 1 + k] = -PK[k, i]
+                    St[m, t, j, (dX + 1 + k) * n + i] = -PK[k, i]
+                St[m, t, j, i * n + dX] = KPk[i]
+                St[m, t, j, dX * n + i] = KPk[i]
+            for i in range(dU):
+                for k in range(dU):
+                    St[m, t, j, (dX + 1 + i) * n + dX + 1 + k] = half * (P[i, k] + P[k, i])
+                St[m, t, j, (dX + 1 + i) * n + dX] = -Pk[i]
+                St[m, t, j, dX * n + dX + 1 + i] = -Pk[i]
+            St[m, t, j, dX * n + dX] = scalar(0.0)
+
+    return SimpleNamespace(sweep=sweep, stack=stack, mat_an=mat_an, mat_nn=mat_nn, mat_ua=mat_ua, mat_uu=mat_uu,
                            mat_ux=mat_ux, mat_xx=mat_xx, mat_xz=mat_xz, mat_zz=mat_zz, vec_x=vec_x,
                            vec_u=vec_u, vec_z=vec_z, module=mod)

@@ -117,7 +117,8 @@ class _Problem:
         self.dyn, self.cost, self.prior, self.good, self.bad = dyn, cost, prior, good, bad
         self.eps, self.chi, self.xi = eps, chi, xi
         refs = self._refs()
-        self.stacked = self._stack(refs)
+        # the fused sweep builds its terms on the device; only the torch sweep needs them here
+        self.stacked = self._stack(refs) if backend != "warp" else None
         self.counter = [0]  # sweeps, shared with the subsets made by `select`
         self.candidates = [0]  # candidate evaluations (LQG passes), shared likewise
         self.backend = backend
@@ -127,7 +128,7 @@ class _Problem:
                           "bad": (2 if good is not None else 1) if bad is not None else None}
         if backend == "warp":
             from dgps.lqg.fused import FusedSweep
-            self._fused = FusedSweep(dyn, cost, refs, self.stacked)
+            self._fused = FusedSweep(dyn, cost, refs)
 
     def select(self, idx: torch.Tensor, drop_bad: bool = False) -> "_Problem":
         s = lambda o: None if o is None else o.select(idx)  # noqa: E731

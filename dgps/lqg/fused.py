@@ -52,11 +52,13 @@ class FusedSweep:
     """Fixed data of one update on the device, as Warp arrays (see the module docstring).
 
     dyn [M]; cost [M]; refs: reference policies [M] each (prior first); stacked
-    [M, T, 1 + len(refs), (dZ+1)^2] from `stack_terms(cost, [-log q for q in refs])`.
+    [M, T, 1 + len(refs), (dZ+1)^2] from `stack_terms(cost, [-log q for q in refs])`, or None:
+    the same terms built on the device by one kernel launch (to rounding; the torch ops on
+    [M, T] batches of 3 x 12 matrices took 45 ms at the paper's size, the kernel ~1 ms).
     """
 
     def __init__(self, dyn: LinearGaussianDynamics, cost: QuadraticCost,
-                 refs: list[LinearGaussianPolicy], stacked: torch.Tensor):
+                 refs: list[LinearGaussianPolicy], stacked: torch.Tensor | None = None):
         import warp as wp
 
         from dgps.lqg import _sweep_kernels
@@ -72,10 +74,13 @@ class FusedSweep:
         c = lambda t: t.detach().to(torch.float64).contiguous()  # noqa: E731
         Fb = c(augmented_dynamics(dyn))  # a new tensor (torch.cat): zeroed in place
         Fb[:, -1] = 0.0  # step T-1 has no successor; the kernel's backward pass reads it as zeros
+        f64 = torch.float64
+        St = (torch.empty(M, T, 1 + self.n_refs, n, n, dtype=f64, device=self.device)
+              if stacked is None else c(stacked.reshape(M, T, 1 + self.n_refs, n, n)))
         # keep the torch tensors alive: the Warp arrays alias their memory
         self._keep = {
             "Fb": Fb,
-            "St": c(stacked.reshape(M, T, 1 + self.n_refs, n, n)),
+            "St": St,
             "F": c(dyn.F), "f": c(dyn.f), "W": c(dyn.cov), "x0": c(dyn.x0_mean),
             "S0": c(dyn.x0_cov), "L": c(cost.L), "l": c(cost.l), "c": c(cost.c),
             "Kq": c(torch.stack([q.K for q in refs], 1)),
@@ -89,6 +94,16 @@ class FusedSweep:
                       ft("W", k.mat_xx), ft("x0", k.vec_x), ft("S0", k.mat_xx), ft("L", k.mat_zz),
                       ft("l", k.vec_z), ft("c"), ft("Kq", k.mat_ux), ft("kq", k.vec_u),
                       ft("Pq", k.mat_uu), ft("ldq")]
+        if stacked is None:  # one launch over (m, t); on the CPU split over m like a sweep
+            a = self._args
+            args = [a[7], a[8], a[10], a[11], a[12], wp.from_torch(St.reshape(M, T, -1, n * n))]
+            dev = self._wp_device
+            if self.device.type == "cuda":
+                with wp.ScopedStream(wp.stream_from_torch(self.device)):
+                    wp.launch(k.stack, dim=(M, T), inputs=args, device=dev)
+            else:
+                _on_cpu_threads(M, lambda lo, hi: wp.launch(
+                    k.stack, dim=(hi - lo, T), inputs=[x[lo:hi] for x in args], device=dev))
 
     def run(self, cand_m: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor,
             want_policy: bool = False):
@@ -134,19 +149,23 @@ class FusedSweep:
         """Launch over P candidates, split in contiguous chunks over `cpu_threads()` threads."""
         import warp as wp
 
-        n = min(cpu_threads(), P)
-        if n <= 1:
-            wp.launch(self.k.sweep, dim=P, inputs=inputs + outputs, device=self._wp_device)
-            return
-        bounds = [P * i // n for i in range(n + 1)]
-
-        def part(i):
-            lo, hi = bounds[i], bounds[i + 1]
+        def part(lo, hi):
             args = [x[lo:hi] for x in inputs[:3]] + inputs[3:] + [x[lo:hi] for x in outputs]
             wp.launch(self.k.sweep, dim=hi - lo, inputs=args, device=self._wp_device)
 
-        pool = _POOL.get(n)
-        if pool is None:
-            pool = _POOL[n] = ThreadPoolExecutor(n, thread_name_prefix="dgps-lqg")
-        for f in [pool.submit(part, i) for i in range(n)]:
-            f.result()
+        _on_cpu_threads(P, part)
+
+
+def _on_cpu_threads(P: int, part) -> None:
+    """part(lo, hi) over [0, P) in `cpu_threads()` contiguous chunks, one Python thread each (a
+    Warp CPU launch runs on one core and releases the GIL)."""
+    n = min(cpu_threads(), P)
+    if n <= 1:
+        part(0, P)
+        return
+    bounds = [P * i // n for i in range(n + 1)]
+    pool = _POOL.get(n)
+    if pool is None:
+        pool = _POOL[n] = ThreadPoolExecutor(n, thread_name_prefix="dgps-lqg")
+    for f in [pool.submit(part, bounds[i], bounds[i + 1]) for i in range(n)]:
+        f.result()
