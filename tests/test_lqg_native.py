@@ -1,5 +1,7 @@
 """The in-place native products of dgps.lqg._native are bitwise the Warp-language expressions
 they replace (random float64 inputs, several sizes), and they write only their outputs."""
+import os
+
 import pytest
 import torch
 import warp as wp
@@ -169,8 +171,8 @@ def test_step_cost_is_the_warp_expression(dX, dU):
                                      (m, dU, dX), (m, dU), (m, dU, dU), seed=3)
     L, S = (L + L.mT) / 2, S @ S.mT  # the formula's trace assumes symmetric L and S
     ref, got = torch.zeros(m, dtype=torch.float64), torch.zeros(m, dtype=torch.float64)
-    _launch(k, list(zip([L, l, c, mu, S, K, kv, C, ref, got],
-                        [mat_zz, vec_z, None, vec_x, mat_xx, mat_ux, vec_u, mat_uu, None, None])), m)
+    types = [mat_zz, vec_z, None, vec_x, mat_xx, mat_ux, vec_u, mat_uu, None, None]
+    _launch(k, list(zip([L, l, c, mu, S, K, kv, C, ref, got], types)), m)
     assert torch.equal(got, ref)
     # and it is the formula (against torch, to rounding)
     z = torch.cat([mu, (K @ mu[..., None])[..., 0] + kv], -1)
@@ -179,3 +181,22 @@ def test_step_cost_is_the_warp_expression(dX, dU):
     want = (0.5 * (z[:, None, :] @ L @ z[..., None])[:, 0, 0] + (l * z).sum(-1) + c
             + 0.5 * (L * Sz).sum((-2, -1)))
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+
+
+def test_lqg_kernel_modules_compile_for_cuda_without_a_gpu(tmp_path):
+    """The native snippets and the stacking kernel must also be valid CUDA: NVRTC (shipped
+    with warp-lang) compiles the sweep and expected-cost modules to sm_90 PTX here, so the
+    CUDA path is at least compiled on a machine without a GPU (the CUDA tests run it)."""
+    from warp._src.context import runtime
+
+    from dgps.lqg import _cost_kernels, _sweep_kernels
+
+    wp.init()
+    if 90 not in (runtime.nvrtc_supported_archs or ()):
+        pytest.skip("this warp-lang build has no NVRTC for sm_90")
+    mods = [_sweep_kernels.build(12, 3, 3).module, _cost_kernels.build(12, 3).module]
+    for i, mod in enumerate(mods):
+        out = tmp_path / str(i)
+        wp.compile_aot_module(mod, arch=90, module_dir=str(out), use_ptx=True)
+        ptx = [f for f in os.listdir(out) if f.endswith(".sm90.ptx")]
+        assert len(ptx) == 1 and (out / ptx[0]).stat().st_size > 0

@@ -89,5 +89,6 @@ def build(dX: int, dU: int) -> SimpleNamespace:
                 S = S_n
         cost_out[m] = total
 
-    return SimpleNamespace(expected_cost=expected_cost, mat_ux=mat_ux, mat_uu=mat_uu, mat_xx=mat_xx,
-                           mat_xz=mat_xz, mat_zz=mat_zz, vec_x=vec_x, vec_u=vec_u, vec_z=vec_z)
+    return SimpleNamespace(expected_cost=expected_cost, module=mod, mat_ux=mat_ux, mat_uu=mat_uu,
+                           mat_xx=mat_xx, mat_xz=mat_xz, mat_zz=mat_zz, vec_x=vec_x,
+                           vec_u=vec_u, vec_z=vec_z)

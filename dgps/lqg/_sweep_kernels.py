@@ -268,6 +268,6 @@ def build(dX: int, dU: int, n_refs: int) -> SimpleNamespace:
                 St[m, t, j, dX * n + dX + 1 + i] = -Pk[i]
             St[m, t, j, dX * n + dX] = scalar(0.0)
 
-    return SimpleNamespace(sweep=sweep, stack=stack, mat_an=mat_an, mat_nn=mat_nn, mat_ua=mat_ua, mat_uu=mat_uu,
-                           mat_ux=mat_ux, mat_xx=mat_xx, mat_xz=mat_xz, mat_zz=mat_zz, vec_x=vec_x,
-                           vec_u=vec_u, vec_z=vec_z, module=mod)
+    return SimpleNamespace(sweep=sweep, stack=stack, mat_an=mat_an, mat_nn=mat_nn, mat_ua=mat_ua,
+                           mat_uu=mat_uu, mat_ux=mat_ux, mat_xx=mat_xx, mat_xz=mat_xz,
+                           mat_zz=mat_zz, vec_x=vec_x, vec_u=vec_u, vec_z=vec_z, module=mod)

@@ -500,7 +500,8 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
     cache = _PairCache(m, prob.eps)
     if known is not None:
         z = torch.zeros(m, 1, dtype=dt, device=dev)
-        cache.add(z, z, {k: known[k][:, None] for k in _PAIR_KEYS}, torch.ones_like(z, dtype=torch.bool))
+        cache.add(z, z, {k: known[k][:, None] for k in _PAIR_KEYS},
+                  torch.ones_like(z, dtype=torch.bool))
     for _ in range(opt["max_rounds"]):
         W = _grid(cw, hw, cap_w, nw)  # [m, nw]
         N = _grid(cn, hn, cap_n, nn)
