@@ -187,12 +187,12 @@ def test_lqg_kernel_modules_compile_for_cuda_without_a_gpu(tmp_path):
     """The native snippets and the stacking kernel must also be valid CUDA: NVRTC (shipped
     with warp-lang) compiles the sweep and expected-cost modules to sm_90 PTX here, so the
     CUDA path is at least compiled on a machine without a GPU (the CUDA tests run it)."""
-    from warp._src.context import runtime
+    from warp._src import context
 
     from dgps.lqg import _cost_kernels, _sweep_kernels
 
     wp.init()
-    if 90 not in (runtime.nvrtc_supported_archs or ()):
+    if 90 not in (context.runtime.nvrtc_supported_archs or ()):
         pytest.skip("this warp-lang build has no NVRTC for sm_90")
     mods = [_sweep_kernels.build(12, 3, 3).module, _cost_kernels.build(12, 3).module]
     for i, mod in enumerate(mods):
