@@ -6,7 +6,9 @@ batched ops per step; at the paper's size (T = 500, dX = 12, dU = 3) that per-st
 arithmetic, bounds a sweep of a few dozen candidates. Here one thread does the whole recursion of
 its candidate in registers / local memory, so a sweep costs its arithmetic only (about 12k
 multiply-adds per step). The math is exactly that of the torch path (see those modules' docstrings);
-the tests check both against each other to 1e-9.
+the tests check both against each other to 1e-9. The largest products run as in-place native
+functions (`_native`, bitwise the Warp-language forms). A second kernel, `stack`, builds the
+stacked quadratic terms (the task cost and -log q of each reference) that the sweep reads.
 
 Generated per (dX, dU, number of reference policies); float64 only (the solver's dtype).
 Do not add `from __future__ import annotations` here: Warp reads the annotation objects.
