@@ -20,6 +20,17 @@ import warp as wp
 __all__ = ["axpy", "add_ftvf", "propagate", "step_cost"]
 
 
+def _row_product(acc: str, K: int, J: int, a: str, b: str) -> str:
+    """C++ for one output row of a product in Warp's `mul` order: acc[j] = sum_k a * b as an fma
+    chain over k from zero, the loop over j innermost (vectorized). a is a C++ expression in k,
+    b in k and j."""
+    return (f"double {acc}[{J}] = {{0.0}};\n"
+            f"for (int k = 0; k < {K}; ++k) {{\n"
+            f"    const double a_ik = {a};\n"
+            f"    for (int j = 0; j < {J}; ++j) {acc}[j] = fma(a_ik, {b}, {acc}[j]);\n"
+            f"}}\n")
+
+
 @functools.lru_cache(maxsize=None)
 def axpy(mat_t):
     """axpy(Q: ref mat, w, S: ref mat): Q = Q + w * S."""
@@ -46,19 +57,11 @@ def add_ftvf(mat_nn, mat_aa, mat_an):
     double* __restrict__ q = &Q.data[0][0];
     double vf[{a} * {n}];
     for (int i = 0; i < {a}; ++i) {{
-        double acc[{n}] = {{0.0}};
-        for (int k = 0; k < {a}; ++k) {{
-            const double c = v[i * {a} + k];
-            for (int j = 0; j < {n}; ++j) acc[j] = fma(c, f[k * {n} + j], acc[j]);
-        }}
+        {_row_product("acc", a, n, f"v[i * {a} + k]", f"f[k * {n} + j]")}
         for (int j = 0; j < {n}; ++j) vf[i * {n} + j] = acc[j];
     }}
     for (int i = 0; i < {n}; ++i) {{
-        double acc[{n}] = {{0.0}};
-        for (int k = 0; k < {a}; ++k) {{
-            const double c = f[k * {n} + i];
-            for (int j = 0; j < {n}; ++j) acc[j] = fma(c, vf[k * {n} + j], acc[j]);
-        }}
+        {_row_product("acc", a, n, f"f[k * {n} + i]", f"vf[k * {n} + j]")}
         for (int j = 0; j < {n}; ++j) q[i * {n} + j] = q[i * {n} + j] + acc[j];
     }}
     """)
@@ -82,11 +85,7 @@ def propagate(vec_x, vec_u, mat_xx, mat_xz, mat_ux, mat_uu):
     const double* __restrict__ Cp = &C.data[0][0];
     double A[{X * X}], At[{X * X}], AS[{X * X}], FuC[{X * U}];
     for (int i = 0; i < {X}; ++i) {{
-        double acc[{X}] = {{0.0}};
-        for (int k = 0; k < {U}; ++k) {{
-            const double c = F[i * {Z} + {X} + k];
-            for (int j = 0; j < {X}; ++j) acc[j] = fma(c, Kp[k * {X} + j], acc[j]);
-        }}
+        {_row_product("acc", U, X, f"F[i * {Z} + {X} + k]", f"Kp[k * {X} + j]")}
         for (int j = 0; j < {X}; ++j) A[i * {X} + j] = F[i * {Z} + j] + acc[j];
     }}
     for (int i = 0; i < {X}; ++i) {{
@@ -102,23 +101,12 @@ def propagate(vec_x, vec_u, mat_xx, mat_xz, mat_ux, mat_uu):
         }}
     }}
     for (int i = 0; i < {X}; ++i) {{
-        double acc[{X}] = {{0.0}};
-        for (int k = 0; k < {X}; ++k) {{
-            const double c = A[i * {X} + k];
-            for (int j = 0; j < {X}; ++j) acc[j] = fma(c, Sp[k * {X} + j], acc[j]);
-        }}
+        {_row_product("acc", X, X, f"A[i * {X} + k]", f"Sp[k * {X} + j]")}
         for (int j = 0; j < {X}; ++j) AS[i * {X} + j] = acc[j];
     }}
     for (int i = 0; i < {X}; ++i) {{
-        double p1[{X}] = {{0.0}}, p2[{X}] = {{0.0}};
-        for (int k = 0; k < {X}; ++k) {{
-            const double c = AS[i * {X} + k];
-            for (int j = 0; j < {X}; ++j) p1[j] = fma(c, At[k * {X} + j], p1[j]);
-        }}
-        for (int k = 0; k < {U}; ++k) {{
-            const double c = FuC[i * {U} + k];
-            for (int j = 0; j < {X}; ++j) p2[j] = fma(c, F[j * {Z} + {X} + k], p2[j]);
-        }}
+        {_row_product("p1", X, X, f"AS[i * {X} + k]", f"At[k * {X} + j]")}
+        {_row_product("p2", U, X, f"FuC[i * {U} + k]", f"F[j * {Z} + {X} + k]")}
         for (int j = 0; j < {X}; ++j) S_n.data[i][j] = (p1[j] + p2[j]) + W.data[i][j];
     }}
     """)
@@ -148,11 +136,7 @@ def step_cost(vec_x, vec_u, vec_z, mat_xx, mat_ux, mat_uu, mat_zz):
         double s = Kp[i * {X}] * mu.c[0];
         for (int k = 1; k < {X}; ++k) s = s + Kp[i * {X} + k] * mu.c[k];
         z[{X} + i] = s + kv.c[i];
-        double acc[{X}] = {{0.0}};
-        for (int k = 0; k < {X}; ++k) {{
-            const double a = Kp[i * {X} + k];
-            for (int j = 0; j < {X}; ++j) acc[j] = fma(a, Sp[k * {X} + j], acc[j]);
-        }}
+        {_row_product("acc", X, X, f"Kp[i * {X} + k]", f"Sp[k * {X} + j]")}
         for (int j = 0; j < {X}; ++j) KS[i * {X} + j] = acc[j];
     }}
     for (int i = 0; i < {U}; ++i)

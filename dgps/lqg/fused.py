@@ -53,8 +53,9 @@ class FusedSweep:
 
     dyn [M]; cost [M]; refs: reference policies [M] each (prior first); stacked
     [M, T, 1 + len(refs), (dZ+1)^2] from `stack_terms(cost, [-log q for q in refs])`, or None:
-    the same terms built on the device by one kernel launch (to rounding; the torch ops on
-    [M, T] batches of 3 x 12 matrices took 45 ms at the paper's size, the kernel ~1 ms).
+    the same terms built on the device by one kernel launch (to rounding; at the paper's size
+    the torch ops on [M, T] batches of small matrices took 45 ms, the launch 7 ms on 2 CPU
+    threads).
     """
 
     def __init__(self, dyn: LinearGaussianDynamics, cost: QuadraticCost,
@@ -95,8 +96,8 @@ class FusedSweep:
                       ft("l", k.vec_z), ft("c"), ft("Kq", k.mat_ux), ft("kq", k.vec_u),
                       ft("Pq", k.mat_uu), ft("ldq")]
         if stacked is None:  # one launch over (m, t); on the CPU split over m like a sweep
-            a = self._args
-            args = [a[7], a[8], a[10], a[11], a[12], wp.from_torch(St.reshape(M, T, -1, n * n))]
+            args = [ft("L", k.mat_zz), ft("l", k.vec_z), ft("Kq", k.mat_ux), ft("kq", k.vec_u),
+                    ft("Pq", k.mat_uu), wp.from_torch(St.reshape(M, T, -1, n * n))]
             dev = self._wp_device
             if self.device.type == "cuda":
                 with wp.ScopedStream(wp.stream_from_torch(self.device)):
