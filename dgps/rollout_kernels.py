@@ -22,17 +22,31 @@ import warp as wp
 from physics import _kernels as physics_kernels
 
 
+def _yaw_tag(yaw_line) -> str:
+    """Module-name suffix of the planar yaw features: '' (wrapped) or a hash of the yaw line."""
+    if yaw_line is None:
+        return ""
+    import hashlib
+
+    return "_yawu" + hashlib.sha1(repr(tuple(float(v) for v in yaw_line)).encode()).hexdigest()[:8]
+
+
 @functools.lru_cache(maxsize=None)
-def build(n: int, scalar, planar: bool) -> SimpleNamespace:
+def build(n: int, scalar, planar: bool, yaw_line: tuple | None = None) -> SimpleNamespace:
     """Kernels for an n-joint chain in `scalar` with planar (p = 3) or spatial (p = 6) pose
-    features: dX = 2n + 2p, dU = n."""
+    features: dX = 2n + 2p, dU = n. yaw_line (planar): (yaw0, a_1..a_n) for the unwrapped EE
+    yaw yaw0 + a.q (`ReachingTask.yaw_line`), None for the wrapped atan2 yaw."""
     phys = physics_kernels.build(n, scalar)
     N = n
     P = 3 if planar else 6
     G = 2 * N  # offset of the target features g in x
     O = 2 * N + P  # offset of the obstacle features o
     dX = 2 * N + 2 * P
-    mod = wp.get_module(f"dgps_rollout_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}")
+    mod = wp.get_module(f"dgps_rollout_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}"
+                        f"{_yaw_tag(yaw_line)}")
+    unwrapped = planar and yaw_line is not None
+    YAW0 = scalar(yaw_line[0]) if unwrapped else scalar(0.0)
+    YAW_A = vecn_of(phys, yaw_line[1:]) if unwrapped else None
     vec3, mat33, mat44, vecn = phys.vec3, phys.mat33, phys.mat44, phys.vecn
     vecx = wp.types.vector(length=dX, dtype=scalar)
     matux = wp.types.matrix(shape=(N, dX), dtype=scalar)
@@ -91,7 +105,15 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
         for i in range(wp.static(N)):
             x[i] = q[i]
             x[N + i] = qd[i]
-        if wp.static(planar):
+        if wp.static(unwrapped):  # the continuous yaw, as ReachingTask._pose_features
+            yaw = YAW0 + wp.dot(YAW_A, q)
+            x[G + 0] = T[0, 3] - t_pos[0]
+            x[G + 1] = T[1, 3] - t_pos[1]
+            x[G + 2] = yaw - t_yaw
+            x[O + 0] = T[0, 3] - o_pos[0]
+            x[O + 1] = T[1, 3] - o_pos[1]
+            x[O + 2] = yaw
+        elif wp.static(planar):
             yaw = wp.atan2(T[1, 0], T[0, 0])
             x[G + 0] = T[0, 3] - t_pos[0]
             x[G + 1] = T[1, 3] - t_pos[1]
@@ -236,11 +258,16 @@ def build(n: int, scalar, planar: bool) -> SimpleNamespace:
 MAX_LAYERS = 5  # linear layers of the network kernel (four hidden layers)
 
 
+def vecn_of(phys, values) -> object:
+    """A constant Warp vector of the chain's length (for wp.static inside kernels)."""
+    return phys.vecn(*(phys.scalar(float(v)) for v in values))
+
+
 @functools.lru_cache(maxsize=None)
-def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
+def build_mlp(n: int, scalar, planar: bool, widths: tuple, yaw_line: tuple | None = None) -> SimpleNamespace:
     """The closed loop of a ReLU network (`dgps.policy.GlobalPolicy`: standardized input, float32
     weights) in one launch: widths = (dX, hidden..., n), at most MAX_LAYERS linear layers."""
-    base = build(n, scalar, planar)
+    base = build(n, scalar, planar, yaw_line)
     L = len(widths) - 1
     if not 1 <= L <= MAX_LAYERS or widths[0] != base.dX or widths[-1] != n:
         raise ValueError(f"widths: expected (dX = {base.dX}, hidden..., n = {n}) with 1 to {MAX_LAYERS} "
@@ -252,7 +279,8 @@ def build_mlp(n: int, scalar, planar: bool, widths: tuple) -> SimpleNamespace:
     f32 = wp.float32
     vecw = wp.types.vector(length=max(widths), dtype=f32)
     name = "x".join(str(w) for w in widths)
-    mod = wp.get_module(f"dgps_mlp_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}_{name}")
+    mod = wp.get_module(f"dgps_mlp_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}_{name}"
+                        f"{_yaw_tag(yaw_line)}")
     ee_pose, features, advance = phys.ee_pose, base.features, base.advance
 
     def make_dense(n_in: int, n_out: int, relu: bool):

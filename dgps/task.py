@@ -110,6 +110,26 @@ def so3_left_jacobian_inv(phi: torch.Tensor) -> torch.Tensor:
     return eye - 0.5 * K + coef[..., None, None] * (K @ K)
 
 
+def _planar_yaw_line(robot: Any) -> tuple:
+    """(yaw0, a_1, ..., a_n) with EE yaw = yaw0 + sum_i a_i q_i (mod 2 pi) for a planar chain
+    (every joint axis vertical, a_i = +-1 its direction), read off the kinematics at q = 0 and
+    checked at random configurations: a robot whose yaw is not of this form is refused."""
+    n = robot.n_joints
+    q0 = torch.zeros(1, n, dtype=_F64)
+    T0 = robot.fk(q0)[0]
+    yaw0 = float(torch.atan2(T0[1, 0], T0[0, 0]))
+    wz = robot.ee_jacobian(q0)[0, 5].to(_F64)
+    a = torch.round(wz)
+    gen = torch.Generator().manual_seed(0)
+    q = (torch.rand(16, n, generator=gen, dtype=_F64) * 2 - 1) * math.pi
+    T = robot.fk(q)
+    err = wrap_angle(torch.atan2(T[:, 1, 0], T[:, 0, 0]) - yaw0 - q @ a)
+    if not bool((wz - a).abs().max() < 1e-9) or not bool(err.abs().max() < 1e-9):
+        raise ValueError(f"task.yaw = 'unwrapped': the robot's EE yaw is not yaw0 + sum(+-q_i) (joint axes "
+                         f"not all vertical); use task.yaw=wrapped")
+    return (yaw0, *(float(v) for v in a))
+
+
 # ---------------------------------------------------------------------------- configs
 @dataclass
 class ConditionConfig:
@@ -137,6 +157,7 @@ class TaskConfig:
     train: list = field(default_factory=lambda: [ConditionConfig(list(_PLANAR_Q0), t, o) for t, o in _PLANAR_TRAIN])
     test: list = field(default_factory=lambda: [ConditionConfig(list(_PLANAR_Q0), t, o) for t, o in _PLANAR_TEST])
     cost: CostConfig = field(default_factory=planar3_cost_config)
+    yaw: str = "unwrapped"
 
 
 def planar3_task_config() -> TaskConfig:
@@ -256,6 +277,10 @@ class ReachingTask:
     # `ee_pose` for float64 inputs on its device; pytorch-kinematics otherwise (see `with_fk`)
     fk: Any = field(default=None, repr=False)
     fk_device: Any = field(default=None, repr=False)
+    # planar yaw features: "unwrapped" (the continuous EE yaw yaw0 + a.q of a planar chain, see
+    # `yaw_line`) or "wrapped" (atan2, cut at +-pi; the samples of the paper's conditions straddle
+    # the cut, which breaks the fitted dynamics: RESULTS.md, "differences")
+    yaw: str = "unwrapped"
     cost: ReachingCost = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -267,6 +292,10 @@ class ReachingTask:
         for c in self.conditions:
             if tuple(c.q0.shape) != (n,):
                 raise ValueError(f"Condition.q0: expected shape [{n}], got {list(c.q0.shape)}")
+        if self.yaw not in ("unwrapped", "wrapped"):
+            raise ValueError(f"task.yaw: expected 'unwrapped' or 'wrapped', got {self.yaw!r}")
+        object.__setattr__(self, "_yaw_line", _planar_yaw_line(self.robot) if self.planar and
+                           self.yaw == "unwrapped" else None)
         object.__setattr__(self, "cost", ReachingCost(self.cost_config, self.layout,
                                                       self.obstacle_radius, self.obstacle_height))
 
@@ -307,7 +336,7 @@ class ReachingTask:
         test = tuple(_condition_from_config(c, f"test[{i}]", n, planar, plane_z)
                      for i, c in enumerate(_get(cfg, "test", []) or []))
         return cls(robot, train, test, radius, height, cost_cfg, planar,
-                   name=str(_get(cfg, "name", rname) or rname))
+                   name=str(_get(cfg, "name", rname) or rname), yaw=str(_get(cfg, "yaw", "unwrapped")))
 
     # ---------------------------------------------------------------- sizes
     @property
@@ -396,9 +425,15 @@ class ReachingTask:
         import dataclasses
         return dataclasses.replace(self, fk=fn, fk_device=torch.device(device))
 
-    def _features(self, T, target, obstacle):
-        """Pose features [g, o] [..., 2p] from EE poses T [..., 4, 4]."""
-        return self._pose_features(T, *self._target_terms(target, obstacle))
+    @property
+    def yaw_line(self) -> tuple | None:
+        """(yaw0, a_1, ..., a_n): the unwrapped planar EE yaw is yaw0 + sum_i a_i q_i (None when
+        the yaw features are wrapped, or the task is spatial)."""
+        return self._yaw_line
+
+    def _features(self, q, T, target, obstacle):
+        """Pose features [g, o] [..., 2p] from joints q [..., n] and their EE poses T [..., 4, 4]."""
+        return self._pose_features(q, T, *self._target_terms(target, obstacle))
 
     def _target_terms(self, target, obstacle):
         """What the features need of the target poses [..., 4, 4] and obstacles [..., 3]:
@@ -407,12 +442,18 @@ class ReachingTask:
             return target[..., :2, 3], torch.atan2(target[..., 1, 0], target[..., 0, 0]), obstacle[..., :2]
         return target[..., :3, 3], target[..., :3, :3].mT, obstacle
 
-    def _pose_features(self, T, t_pos, t_rot, o_pos):
+    def _pose_features(self, q, T, t_pos, t_rot, o_pos):
         if self.planar:
             p = T[..., :2, 3]
-            yaw = torch.atan2(T[..., 1, 0], T[..., 0, 0])
-            g = torch.cat([p - t_pos, wrap_angle(yaw - t_rot)[..., None]], -1)
-            o = torch.cat([p - o_pos, wrap_angle(yaw)[..., None]], -1)
+            if self._yaw_line is None:
+                yaw = torch.atan2(T[..., 1, 0], T[..., 0, 0])
+                g = torch.cat([p - t_pos, wrap_angle(yaw - t_rot)[..., None]], -1)
+                o = torch.cat([p - o_pos, wrap_angle(yaw)[..., None]], -1)
+            else:  # continuous in q: no cut inside the samples' spread
+                yaw0, *a = self._yaw_line
+                yaw = yaw0 + (q * torch.tensor(a, dtype=q.dtype, device=q.device)).sum(-1)
+                g = torch.cat([p - t_pos, (yaw - t_rot)[..., None]], -1)
+                o = torch.cat([p - o_pos, yaw[..., None]], -1)
         else:
             p, R = T[..., :3, 3], T[..., :3, :3]
             g = torch.cat([p - t_pos, rotation_log(t_rot @ R)], -1)
@@ -442,14 +483,14 @@ class ReachingTask:
         and obstacle positions [..., 3] (broadcast over the batch)."""
         self._check_joint_state(q, qd)
         target, obstacle = self._targets(q.shape[:-1], condition, target, obstacle, q.dtype, q.device)
-        return torch.cat([q, qd, self._features(self.ee_pose(q), target, obstacle)], -1)
+        return torch.cat([q, qd, self._features(q, self.ee_pose(q), target, obstacle)], -1)
 
     def state_from_pose(self, q: torch.Tensor, qd: torch.Tensor, pose: torch.Tensor, *,
                         target: torch.Tensor, obstacle: torch.Tensor) -> torch.Tensor:
         """`state` when the EE poses pose [..., 4, 4] of q are already known (the simulator's
         closed loop computes them with the step); target [..., 4, 4] and obstacle [..., 3] as
         returned by `condition_frames`. No validation: the per-step path of rollouts."""
-        return torch.cat([q, qd, self._features(pose, target, obstacle)], -1)
+        return torch.cat([q, qd, self._features(q, pose, target, obstacle)], -1)
 
     def feature_frames(self, target: torch.Tensor, obstacle: torch.Tensor) -> dict:
         """What the Warp features (dgps.rollout_kernels) need of target poses [B, 4, 4] and
@@ -457,7 +498,7 @@ class ReachingTask:
         "target_yaw" [B] (planar), "obstacle_pos" [B, 3]}; the same terms as `pose_state_fn`."""
         yaw = (self._target_terms(target, obstacle)[1] if self.planar
                else target.new_zeros(target.shape[0]))  # the planar features' only use of R
-        return {"planar": self.planar, "target_pos": target[:, :3, 3].contiguous(),
+        return {"planar": self.planar, "yaw_line": self._yaw_line, "target_pos": target[:, :3, 3].contiguous(),
                 "target_rot_t": target[:, :3, :3].mT.contiguous(), "target_yaw": yaw.contiguous(),
                 "obstacle_pos": obstacle.contiguous()}
 
@@ -466,7 +507,7 @@ class ReachingTask:
         fn(q, qd, pose) -> x [B, dX], the targets' own terms (yaw, R') computed once, not at
         every step of a rollout (same numbers)."""
         terms = self._target_terms(target, obstacle)
-        return lambda q, qd, pose: torch.cat([q, qd, self._pose_features(pose, *terms)], -1)
+        return lambda q, qd, pose: torch.cat([q, qd, self._pose_features(q, pose, *terms)], -1)
 
     def state_jacobian(self, q: torch.Tensor, qd: torch.Tensor, condition=None, *, target=None,
                        obstacle=None) -> torch.Tensor:
@@ -487,7 +528,7 @@ class ReachingTask:
             rows = torch.cat([v[..., :2, :], w[..., 2:3, :]], -2)
             pose_rows = torch.cat([rows, rows], -2)
         else:  # d log(R_rel) = Jl^-1(phi) w_rel with w_rel = R_t' w (g) or w (o)
-            f = self._features(self.ee_pose(q), target, obstacle)
+            f = self._features(q, self.ee_pose(q), target, obstacle)
             w_g = target[..., :3, :3].mT @ w
             pose_rows = torch.cat([v, so3_left_jacobian_inv(f[..., 3:6]) @ w_g,
                                    v, so3_left_jacobian_inv(f[..., 9:12]) @ w], -2)

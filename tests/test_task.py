@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from dgps.task import (ConditionConfig, ReachingTask, TaskConfig, arm7_task, planar3_task, rotation_log,
+from dgps.task import (ConditionConfig, ReachingTask, TaskConfig, arm7_task, planar3_task, planar3_task_config,
+                       rotation_log,
                        rpy_matrix, so3_left_jacobian_inv, wrap_angle)
 
 F64 = torch.float64
@@ -154,12 +155,32 @@ def test_planar_state_matches_closed_form_fk(planar):
     torch.testing.assert_close(x[:, 3:6], qd, rtol=0, atol=0)
     torch.testing.assert_close(x[:, 6:8], ee - c.target_pose[:2, 3], rtol=0, atol=1e-12)
     torch.testing.assert_close(x[:, 9:11], ee - c.obstacle_position[:2], rtol=0, atol=1e-12)
-    # yaw components: equal to the closed form modulo 2 pi and inside (-pi, pi]
+    # yaw components (default "unwrapped"): the closed form's continuous yaw sum(q), no cut
+    torch.testing.assert_close(x[:, 8], q.sum(-1) - tyaw, rtol=0, atol=1e-12)
+    torch.testing.assert_close(x[:, 11], q.sum(-1), rtol=0, atol=1e-12)
+    assert (x[:, 8] < -math.pi).any()  # the sample spread crosses the cut a wrapped yaw would have
+    # "wrapped": equal to the closed form modulo 2 pi and inside (-pi, pi]
+    cfg = planar3_task_config()
+    cfg.yaw = "wrapped"
+    xw = ReachingTask.from_config(cfg).state(q, qd, 2)
+    torch.testing.assert_close(xw[:, :8], x[:, :8], rtol=0, atol=0)
     for col, ref in ((8, yaw - tyaw), (11, yaw)):
-        diff = x[:, col] - ref
+        diff = xw[:, col] - ref
         torch.testing.assert_close(torch.remainder(diff + math.pi, 2 * math.pi) - math.pi,
                                    torch.zeros(50, dtype=F64), rtol=0, atol=1e-12)
-        assert (x[:, col] > -math.pi).all() and (x[:, col] <= math.pi).all()
+        assert (xw[:, col] > -math.pi).all() and (xw[:, col] <= math.pi).all()
+
+
+def test_unwrapped_yaw_refuses_a_non_planar_chain():
+    """task.yaw = 'unwrapped' needs yaw = yaw0 + sum(+-q_i); a robot whose axes are not all
+    vertical is refused with a message naming the option."""
+    from robots import load_robot
+
+    from dgps.task import _planar_yaw_line
+
+    with pytest.raises(ValueError, match="task.yaw"):
+        _planar_yaw_line(load_robot("arm7"))
+    assert _planar_yaw_line(load_robot("planar3")) == (0.0, 1.0, 1.0, 1.0)
 
 
 def test_yaw_wrap():
@@ -169,14 +190,19 @@ def test_yaw_wrap():
                                                 7.0 - 2 * math.pi], dtype=F64), rtol=0, atol=1e-12)
 
 
-def test_planar_yaw_error_wraps_across_pi(planar):
-    # EE yaw -170 deg vs target yaw +170 deg: the error is +20 deg, not -340
+def test_planar_yaw_error_wraps_across_pi_only_when_wrapped(planar):
+    # EE yaw -170 deg vs target yaw +170 deg: wrapped, the error is +20 deg; unwrapped (the
+    # default) it is the continuous -340 deg that the joints must actually turn on this branch
     tgt = torch.eye(4, dtype=F64)
     tgt[:3, :3] = rpy_matrix(torch.tensor([0.0, 0.0, math.radians(170.0)], dtype=F64))
     q = torch.tensor([[math.radians(-170.0), 0.0, 0.0]], dtype=F64)
-    x = planar.state(q, torch.zeros_like(q), target=tgt, obstacle=torch.zeros(3, dtype=F64))
-    assert abs(x[0, 8].item() - math.radians(20.0)) < 1e-12
-    assert abs(x[0, 11].item() - math.radians(-170.0)) < 1e-12
+    cfg = planar3_task_config()
+    cfg.yaw = "wrapped"
+    wrapped = ReachingTask.from_config(cfg)
+    for task, err in ((wrapped, 20.0), (planar, -340.0)):
+        x = task.state(q, torch.zeros_like(q), target=tgt, obstacle=torch.zeros(3, dtype=F64))
+        assert abs(x[0, 8].item() - math.radians(err)) < 1e-12
+        assert abs(x[0, 11].item() - math.radians(-170.0)) < 1e-12
 
 
 def test_arm7_state_layout(arm):
