@@ -43,6 +43,9 @@ algo:
   pbar_method: regression
   dual_fallback: cap   # infeasible bounds: best dual within the caps (cap) or drop xi, then chi (relax)
   warm_multipliers: true   # dual solve tries last iteration's (omega, nu) first, kept only if KKT-certified
+  kl_reference: pbar       # trust-region centre: pbar (MDGPS) or previous (the last local controller: trajopt)
+  train_policy: true       # step 9; algo=trajopt has no global policy
+  clip_targets: true       # supervised targets clipped to the torque limits (the simulator applies no more)
 
 dynamics:
   n_clusters: 20

@@ -78,6 +78,10 @@ class TaskConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     init: InitConfig = field(default_factory=InitConfig)
     noise_smooth_sigma: float = 2.0
+    yaw: str = "unwrapped"  # planar yaw features: "unwrapped" (continuous in q) or "wrapped" (cut at +-pi)
+    # the action a sample records (dynamics fit, cost, good/bad fits): the torque the simulator
+    # "applied" (clipped to the limits) or the one the controller "commanded"
+    sample_action: str = "applied"
 
 
 @dataclass
@@ -101,6 +105,11 @@ class AlgoConfig:
     pbar_method: str = "regression"  # or "jacobian"
     dual_fallback: str = "cap"  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
     warm_multipliers: bool = True  # try last iteration's (omega, nu) first; kept only when KKT-certified
+    # the trust region's centre: "pbar" (the linearized global policy, MDGPS) or "previous" (the
+    # previous local controller: trajectory optimization, algo=trajopt)
+    kl_reference: str = "pbar"
+    train_policy: bool = True  # step 9 (false: no global policy, algo=trajopt)
+    clip_targets: bool = True  # supervised targets clipped to the torque limits the simulator applies
 
 
 @dataclass
@@ -260,7 +269,10 @@ def validate(c: Config) -> None:
     _nonneg("task.init.kp", t.init.kp)
     _nonneg("task.init.kd", t.init.kd)
     _positive("task.init.variance", t.init.variance)
-    _choice("algo.name", a.name, ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst"))
+    _choice("algo.name", a.name, ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst", "trajopt"))
+    _choice("algo.kl_reference", a.kl_reference, ("pbar", "previous"))
+    _choice("task.yaw", t.yaw, ("unwrapped", "wrapped"))
+    _choice("task.sample_action", t.sample_action, ("applied", "commanded"))
     if not 0 <= a.drop_worst < c.samples:
         _fail("algo.drop_worst", a.drop_worst, f"must be in [0, samples-1] = [0, {c.samples - 1}]")
     _positive("algo.base_kl_step", a.base_kl_step)

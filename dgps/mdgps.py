@@ -141,6 +141,9 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     ro = simulate_linear_gaussian(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, rep(local.K), offset)
     x = ro.x.view(M, N, T, -1)
     u = ro.u.view(M, N, T, dU)
+    if cfg.task.sample_action == "applied":  # what the arm executed: the simulator clips to the limits
+        lim = comp.robot.torque_limit.to(u)
+        u = torch.maximum(torch.minimum(u, lim), -lim)
     cost = comp.task.cost.evaluate_trajectory(x, u)
     valid = ro.finite.view(M, N) & torch.isfinite(cost).all(-1)
     cost = torch.where(valid[..., None], cost, torch.zeros_like(cost))
@@ -161,12 +164,17 @@ def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     else:
         net = pol.rollout_fn()  # the forward pass without nn.Module's per-call layers
         ro = simulate_features(comp.sim, frames, q0, qd0, T, lambda t, x: net(x).to(torch.float64))
+    return ro, final_distance(comp, ro, ids)
+
+
+def final_distance(comp: Components, ro: Rollouts, ids: torch.Tensor) -> torch.Tensor:
+    """End-effector position distance to the target [B] after the last step of rollouts `ro`
+    of conditions ids [B] (NaN for a rollout that went non-finite)."""
     x_final = comp.task.state(ro.q[:, -1], ro.qd[:, -1], ids.to(comp.device))
     g = x_final[:, comp.task.layout.g_slice]
     npos = 2 if comp.task.planar else 3
     dist = g[:, :npos].norm(dim=-1)
-    dist = torch.where(ro.finite, dist, torch.full_like(dist, float("nan")))
-    return ro, dist
+    return torch.where(ro.finite, dist, torch.full_like(dist, float("nan")))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,7 +257,8 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
     from dgps.policy import closed_form_covariance, supervised_step, supervised_targets
 
     pc = comp.cfg.task.policy
-    x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst)
+    limit = comp.robot.torque_limit if comp.cfg.algo.clip_targets else None
+    x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst, action_limit=limit)
     losses = supervised_step(comp.policy, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size,
                              lr=pc.lr, generator=generator, optimizer=optimizer, worker=worker)
     comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True).to(comp.policy.action_cov))
@@ -270,11 +279,12 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         timer.background.update(st.ahead["seconds"])
     else:
         samples, ro, dyn, cost = collect(comp, st.local, k, timer)
-    if k == 0:  # catch pi_theta up to the initial controllers before linearizing it
+    if k == 0 and a.train_policy:  # catch pi_theta up to the initial controllers before linearizing it
         with timer("supervised"):
             supervised_update(comp, samples, st.local, optimizer, generator)
-    with timer("pbar_fit"):  # step 5
-        pbar = linearize_policy(comp.policy, samples, method=a.pbar_method)
+    with timer("pbar_fit"):  # step 5 (trajectory optimization: the trust region around p_i itself)
+        pbar = (linearize_policy(comp.policy, samples, method=a.pbar_method) if a.kl_reference == "pbar"
+                else st.local)
     with timer("good_bad"):  # step 6
         good = bad = good_idx = bad_idx = None
         if a.use_good or a.use_bad:
@@ -326,12 +336,14 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         bg_timer = timer.for_iteration(k + 1)
         pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
         # the Adam loop's small ops would share this process's GIL with the thread's
-        worker = supervised_worker(cfg.threads) if cfg.supervised_worker else None
+        worker = supervised_worker(cfg.threads) if cfg.supervised_worker and a.train_policy else None
+    sl_loss, gro, dist = float("nan"), None, None
     try:
-        with timer("supervised"):  # step 9
-            sl_loss = supervised_update(comp, samples, new_local, optimizer, generator, worker)
-        with timer("evaluation"):
-            gro, dist = sample_global(comp)
+        if a.train_policy:
+            with timer("supervised"):  # step 9
+                sl_loss = supervised_update(comp, samples, new_local, optimizer, generator, worker)
+            with timer("evaluation"):
+                gro, dist = sample_global(comp)
     finally:
         if pending is not None:
             with timer("background_wait"):
@@ -349,6 +361,8 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     d = task.cost.distance(samples.x)  # [M, N, T]
     safe = task.cost.safe_distance_cost(samples.x)  # [M, N]
     usable = samples.usable()
+    sample_dist = final_distance(comp, ro, comp.train_ids.repeat_interleave(cfg.samples)).view(M, -1)
+    sample_dist = torch.where(usable, sample_dist, torch.full_like(sample_dist, float("nan")))
     m = {
         "iteration": k,
         "safe_cost_total": float(safe[usable].sum()),
@@ -356,14 +370,18 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         "n_unsafe": int(((d < cfg.task.cost.d_safe).any(-1) & usable).sum()),
         "n_failed_samples": int((~usable).sum()),
         "mean_sample_cost": float(samples.total_cost()[usable].mean()),
-        "final_dist_train": float(dist[: M].nanmean()),
-        "supervised_loss": sl_loss,
+        "sample_dist_train": float(sample_dist.nanmean()),
         "n_passes": int(res.n_passes),
     }
-    if len(comp.test_ids):
-        m["final_dist_test"] = float(dist[M:].nanmean())
+    if dist is not None:
+        m["final_dist_train"] = float(dist[: M].nanmean())
+        m["supervised_loss"] = sl_loss
+        if len(comp.test_ids):
+            m["final_dist_test"] = float(dist[M:].nanmean())
     for i in range(M):
-        m[f"final_dist_c{i}"] = float(dist[i])
+        m[f"sample_dist_c{i}"] = float(sample_dist[i].nanmean())
+        if dist is not None:
+            m[f"final_dist_c{i}"] = float(dist[i])
         m[f"eps_c{i}"] = float(eps[i])
         m[f"step_mult_c{i}"] = float(step_mult[i])
         m[f"kl_prior_c{i}"] = float(res.kl_prior[i])
@@ -610,8 +628,12 @@ def _report_exclusions(comp: Components, out: dict, m: dict) -> None:
         why = (f"simulation non-finite at step {steps[b]}" if b in steps else "non-finite cost")
         log.warning("iteration %d: condition %d sample %d excluded from every fit: %s", k, b // N, b % N, why)
     gro = out["global_rollouts"]
-    m["n_failed_policy_rollouts"] = int((~gro.finite).sum())
-    for b, t, _ in gro.failures():
+    if gro is None:  # no global policy (algo=trajopt)
+        gro_failures = []
+    else:
+        m["n_failed_policy_rollouts"] = int((~gro.finite).sum())
+        gro_failures = gro.failures()
+    for b, t, _ in gro_failures:
         log.warning("iteration %d: global policy rollout from condition %d went non-finite at step %d", k, b, t)
     for i in range(comp.task.n_train):
         if not m.get(f"update_ok_c{i}", 1):
@@ -687,8 +709,10 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
                 rec.log_rollouts(m["iteration"], names[:M], _arm_points(comp, q), cfg.task.dt,
                                  good=None if out["good_idx"] is None else out["good_idx"].cpu().numpy(),
                                  bad=None if out["bad_idx"] is None else out["bad_idx"].cpu().numpy())
-                gq = out["global_rollouts"].q
-                rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt, label="policy")
+                if out["global_rollouts"] is not None:
+                    gq = out["global_rollouts"].q
+                    rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt,
+                                     label="policy")
             for name, sec in timer.seconds.items():
                 m[f"seconds_{name}"] = sec
             m["seconds_iteration"] = timer.total()
@@ -710,7 +734,8 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
                 test_hook("checkpointed", k)
                 torch.save(comp.policy.state_dict(), ck_dir / f"policy_iter{k:03d}.pt")
             bar.update(1)
-            bar.set_postfix(safe=f"{m['safe_cost_total']:.3g}", dist=_fmt(m["final_dist_train"]),
+            bar.set_postfix(safe=f"{m['safe_cost_total']:.3g}", dist=_fmt(m.get("final_dist_train")),
+                            samples=_fmt(m.get("sample_dist_train")),
                             cost=f"{m['mean_sample_cost']:.3g}", s=f"{m['seconds_iteration']:.1f}")
     finally:
         bar.close()

@@ -310,13 +310,16 @@ def closed_form_covariance(precision: torch.Tensor, diagonal: bool = False) -> t
     return 0.5 * (cov + cov.mT)
 
 
-def supervised_targets(samples: SampleBatch, local: LinearGaussianPolicy, drop_worst_k: int = 0
+def supervised_targets(samples: SampleBatch, local: LinearGaussianPolicy, drop_worst_k: int = 0,
+                       action_limit: torch.Tensor | None = None
                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Training set of eq. 13 from the samples and the local controllers p_i.
 
     samples [M, N, T, ...], local K [M, T, dU, dX], k [M, T, dU], cov [M, T, dU, dU].
     Uses every usable sample state; `drop_worst_k` drops the k highest-total-cost usable samples
-    of each condition (the "MDGPS no k/N worst" baseline).
+    of each condition (the "MDGPS no k/N worst" baseline). `action_limit` [dU]: targets clipped
+    to +-limit, the torque the simulator would apply (a mean beyond it is not a target the
+    network can be asked to reach: every command beyond acts the same).
     Returns x [S, dX], mu_target [S, dU] = K_t x + k_t, precision [S, dU, dU] = C_t^-1, float64,
     ordered by (m, n, t) over the kept samples.
     """
@@ -331,6 +334,9 @@ def supervised_targets(samples: SampleBatch, local: LinearGaussianPolicy, drop_w
     x = samples.x.to(torch.float64)
     K, k, prec = (t.to(dev, torch.float64) for t in (local.K, local.k, local.inv_cov))
     mu = torch.einsum("mtij,mntj->mnti", K, x) + k[:, None]
+    if action_limit is not None:
+        lim = torch.as_tensor(action_limit, dtype=torch.float64, device=dev)
+        mu = torch.maximum(torch.minimum(mu, lim), -lim)
     prec = prec[:, None].expand(M, N, T, samples.dU, samples.dU)
     sel = keep[:, :, None].expand(M, N, T)
     return x[sel], mu[sel], prec[sel]

@@ -6,6 +6,8 @@ substeps: 30
 obstacle_radius: 0.05
 obstacle_height: 0.4
 noise_smooth_sigma: 2.0
+yaw: unwrapped          # EE yaw features continuous in q (wrapped: atan2, cut at +-pi)
+sample_action: applied  # samples record the torque the simulator applied (clipped), not the command
 train:
   - {q0: [-90.0, 20.0, 2.0], target: [0.369, 0.651, 83.9], obstacle: [0.655, -0.058]}
   - {q0: [-90.0, 20.0, 2.0], target: [0.391, 0.655, 81.4], obstacle: [0.696, -0.062]}
