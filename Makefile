@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 export PYTHONHASHSEED := 0
 
-.PHONY: setup run test test-slow test-all bench demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics clean
+.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,12 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# Iterations to 0.10 / 0.05 m over seeds (bench/README.md); other arguments replace the defaults:
+# make bench-learning ARGS="--seeds 0-4 --baseline-rev HEAD~1 -- algo=dmdgps iterations=30"
+BENCH_LEARNING_ARGS ?= --seeds 0,1,2 -- algo=mdgps iterations=25
+bench-learning: $(STAMP)
+	$(PY) -m bench.learning $(or $(ARGS),$(BENCH_LEARNING_ARGS))
 
 # make figures SWEEP=runs/multirun/<date>/<time> [OUT=results]
 figures: $(STAMP)
