@@ -8,6 +8,8 @@ defaults:
   - task: planar3
   - algo: dmdgps
   - dynamics: fitted
+  # last, so that it overrides the groups above: `preset=paper` restores the paper's settings
+  - preset: default
 
 seed: 0
 iterations: 50
@@ -28,7 +30,7 @@ resume: null
 # Shared by every algorithm variant (the authors' values); algo/*.yaml set what differs.
 algo:
   drop_worst: 0
-  base_kl_step: 0.1     # eps per time step (times T and the step multiplier)
+  base_kl_step: 1.0     # eps per time step (times T and the step multiplier); the authors': 0.1 (preset=paper)
   chi: 0.4              # KL(p || good) <= chi * T
   xi: 60.0              # KL(p || bad)  >= xi * T
   max_omega: 0.1
@@ -40,7 +42,7 @@ algo:
   min_step_mult: 0.5
   max_step_mult: 3.0
   adapt_dualist_bounds: false
-  pbar_method: regression
+  pbar_method: jacobian   # pbar from the network's Jacobian at the samples; the paper's regression: preset=paper
   dual_fallback: cap   # infeasible bounds: best dual within the caps (cap) or drop xi, then chi (relax)
   warm_multipliers: true   # dual solve tries last iteration's (omega, nu) first, kept only if KKT-certified
   kl_reference: pbar       # trust-region centre: pbar (MDGPS) or previous (the last local controller: trajopt)

@@ -28,7 +28,7 @@ cost:
   gamma2: 1.0e-10
   d_safe: 0.15
   w7_final: 0.0
-  g_weights: null       # weights of the components of |g|^2 (null: all 1)
+  g_weights: [1.0, 1.0, 0.36]  # |g|^2 weights (x, y, yaw): the authors' public scenario's yaw weight 0.6, squared (paper: null, all 1)
   hinge_length: null    # hinge Gauss-Newton curvature length (null: d_safe)
   curvature: auto
   distance: analytic    # or fcl
@@ -40,4 +40,4 @@ policy:
 init:
   kp: 1.0
   kd: 0.3
-  variance: 1.0
+  variance: 0.5      # the authors' public scenario (paper: 1.0)

@@ -1,0 +1,15 @@
+# @package _global_
+# The paper's stated settings (and this project's earlier literal reading of them), every
+# departure of the defaults undone: `python -m dgps.train preset=paper`. RESULTS.md lists what
+# each departure changes and the evidence for it.
+task:
+  yaw: wrapped              # atan2 yaw, cut at +-pi (the default: continuous in q)
+  sample_action: commanded  # samples record the commanded torque (the default: the applied one)
+  cost:
+    g_weights: null         # |g|^2 with unit weights (the default for planar3: yaw weight 0.36)
+  init:
+    variance: 1.0           # the paper's initial controller variance
+algo:
+  pbar_method: regression   # pbar by regression on the samples (the default: the network's Jacobian)
+  clip_targets: false       # supervised targets as the local controller's mean, unclipped
+  base_kl_step: 0.1         # eps per step (the authors' value)

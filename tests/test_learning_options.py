@@ -1,0 +1,84 @@
+"""The learning fixes' options (RESULTS.md, "differences"): trajectory optimization only, the
+applied torques in the samples, clipped supervised targets, the paper preset, sample distances."""
+import csv
+
+import torch
+
+from dgps.lqg.kl import kl_divergence
+from dgps.mdgps import PhaseTimer, build, initial_state, iteration, run, sample_local
+from dgps.policy import make_optimizer, supervised_targets
+from tests.loop_helpers import small_config
+
+
+def _one_iteration(*overrides):
+    cfg = small_config(*overrides, "pipeline=false", "record=false", "figures=false")
+    comp = build(cfg)
+    st = initial_state(comp)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    before = {k: v.clone() for k, v in comp.policy.state_dict().items()}
+    new, out = iteration(comp, st, opt, torch.Generator().manual_seed(0), PhaseTimer())
+    return cfg, comp, st, new, out, before
+
+
+def test_trajopt_trust_region_is_centred_on_the_previous_controller_and_trains_no_policy():
+    cfg, comp, st, new, out, before = _one_iteration("algo=trajopt")
+    m = out["metrics"]
+    # the dual solve's KL is to the previous local controller: recompute it independently
+    kl = kl_divergence(new.local, st.local, new.prev["dyn"])
+    for i in range(comp.task.n_train):
+        assert abs(float(kl[i]) - m[f"kl_prior_c{i}"]) <= 1e-6 * max(1.0, abs(float(kl[i])))
+        assert m[f"kl_prior_c{i}"] <= 1.1 * m[f"eps_c{i}"]
+    assert new.prev["pbar"] is st.local  # the step rule's "pbar" is the previous controller
+    after = comp.policy.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # no supervised step
+    assert out["global_rollouts"] is None and "final_dist_train" not in m
+    assert 0 < m["sample_dist_train"] < 2.0
+
+
+def test_trajopt_run_writes_sample_distances_and_no_policy_columns(tmp_path):
+    rows = run(small_config("algo=trajopt", "record=false", "figures=false"), tmp_path)
+    assert len(rows) == 2
+    with open(tmp_path / "metrics.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert "final_dist_train" not in table[0] and "supervised_loss" not in table[0]
+    for r in table:
+        assert float(r["sample_dist_train"]) > 0 and float(r["sample_dist_c0"]) > 0
+
+
+def test_samples_record_the_applied_torque_by_default_and_the_command_on_request():
+    lim = None
+    us = {}
+    for mode in ("applied", "commanded"):
+        comp = build(small_config(f"task.sample_action={mode}", "task.init.variance=25.0"))
+        lim = comp.robot.torque_limit
+        samples, _ = sample_local(comp, initial_state(comp).local, 0)
+        us[mode] = samples.u
+    assert bool((us["commanded"].abs() > lim).any())  # variance 25: many commands beyond +-3 N m
+    assert bool((us["applied"].abs() <= lim).all())
+    torch.testing.assert_close(us["applied"], torch.maximum(torch.minimum(us["commanded"], lim), -lim))
+
+
+def test_supervised_targets_clipped_to_the_torque_limits():
+    comp = build(small_config("task.init.variance=25.0"))
+    st = initial_state(comp)
+    samples, _ = sample_local(comp, st.local, 0)
+    from dgps.lqg import LinearGaussianPolicy
+    big = LinearGaussianPolicy(st.local.K, 10 * st.local.k + 5.0, st.local.cov)
+    lim = comp.robot.torque_limit
+    x, mu, _ = supervised_targets(samples, big)
+    xc, muc, _ = supervised_targets(samples, big, action_limit=lim)
+    assert torch.equal(x, xc)
+    assert bool((mu.abs() > lim).any()) and bool((muc.abs() <= lim).all())
+    inside = (mu.abs() <= lim)
+    assert torch.equal(mu[inside], muc[inside])
+
+
+def test_paper_preset_restores_the_paper_values_for_both_tasks():
+    for task in ("planar3", "arm7"):
+        c = small_config(f"task={task}", "preset=paper")
+        assert (c.task.yaw, c.task.sample_action, c.task.cost.g_weights, c.task.init.variance) == \
+            ("wrapped", "commanded", None, 1.0)
+        assert (c.algo.pbar_method, c.algo.clip_targets, c.algo.base_kl_step) == ("regression", False, 0.1)
+        assert c.algo.chi == 0.4 and c.algo.xi == 60.0 and c.samples == 3  # untouched by the preset
+    d = small_config()
+    assert (d.task.yaw, d.task.sample_action, d.algo.clip_targets) == ("unwrapped", "applied", True)
