@@ -179,41 +179,49 @@ def _parse_table(out: str) -> dict[str, float]:
     return rows
 
 
-def side_by_side(args) -> int:
+
+def _alternate(args, runs: dict, results: dict, root, tmp, common: list) -> None:
+    """args.rounds rounds, each a fresh process per variant in `runs` ({name: (tree, overrides)})."""
     import os
-    import shutil
     import subprocess
+
+    for r in range(args.rounds):
+        for name, (cwd, ov) in runs.items():
+            env = dict(os.environ, PYTHONPATH=str(cwd),
+                       WARP_CACHE_PATH=str(tmp / "warp_baseline") if cwd != root
+                       else os.environ.get("WARP_CACHE_PATH", str(root / ".cache" / "warp")))
+            cmd = [sys.executable, "-m", "bench.iteration", *common] + (["--overrides", *ov] if ov else [])
+            p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+            if p.returncode != 0:
+                raise RuntimeError(f"{name}: {' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+            results[name].append(_parse_table(p.stdout))
+            print(f"round {r + 1}/{args.rounds}, {name}: {results[name][-1]['total']:.3f} s per iteration",
+                  flush=True)
+
+
+def side_by_side(args) -> int:
+    import shutil
     import tempfile
+    from contextlib import nullcontext
     from pathlib import Path
+
+    from bench.worktree import revision_tree
 
     root = Path(__file__).resolve().parents[1]
     common = ["--device", args.device, "--task", args.task, "--algo", args.algo, "--dynamics", args.dynamics,
               "--iterations", str(args.iterations), "--horizon", str(args.horizon)]
     tmp = Path(tempfile.mkdtemp(prefix="dgps-bench-"))
-    base_dir, label = root, "baseline (" + " ".join(args.baseline_overrides or []) + ")"
+    label = "baseline (" + " ".join(args.baseline_overrides or []) + ")"
     if args.baseline_rev is not None:
-        base_dir, label = tmp / "baseline", f"baseline {args.baseline_rev}"
-        subprocess.run(["git", "worktree", "add", "--detach", str(base_dir), args.baseline_rev], cwd=root,
-                       check=True, capture_output=True, text=True)
-    runs = {"baseline": (base_dir, [*args.overrides, *(args.baseline_overrides or [])]),
-            "this checkout": (root, args.overrides)}
-    results = {name: [] for name in runs}
+        label = f"baseline {args.baseline_rev}"
+    tree = revision_tree(root, args.baseline_rev, tmp) if args.baseline_rev is not None else nullcontext(root)
     try:
-        for r in range(args.rounds):
-            for name, (cwd, ov) in runs.items():
-                env = dict(os.environ, PYTHONPATH=str(cwd),
-                           WARP_CACHE_PATH=str(tmp / "warp_baseline") if cwd != root
-                           else os.environ.get("WARP_CACHE_PATH", str(root / ".cache" / "warp")))
-                cmd = [sys.executable, "-m", "bench.iteration", *common] + (["--overrides", *ov] if ov else [])
-                p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
-                if p.returncode != 0:
-                    raise RuntimeError(f"{name}: {' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
-                results[name].append(_parse_table(p.stdout))
-                print(f"round {r + 1}/{args.rounds}, {name}: {results[name][-1]['total']:.3f} s per iteration",
-                      flush=True)
+        with tree as base_dir:
+            runs = {"baseline": (base_dir, [*args.overrides, *(args.baseline_overrides or [])]),
+                    "this checkout": (root, args.overrides)}
+            results = {name: [] for name in runs}
+            _alternate(args, runs, results, root, tmp, common)
     finally:
-        if args.baseline_rev is not None:
-            subprocess.run(["git", "worktree", "remove", "--force", str(base_dir)], cwd=root, capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
     dev = _device_name(args.device)
     print(f"# bench.iteration side by side: task={args.task} algo={args.algo} T={args.horizon} device={args.device} "

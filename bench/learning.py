@@ -47,11 +47,14 @@ import tempfile
 import threading
 import time
 import warnings
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+
+from bench.worktree import WorktreeError, revision_tree
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.10, 0.05)  # metres
@@ -779,28 +782,24 @@ def main(argv=None) -> int:
 
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="dgps-bench-learning-"))
-    worktree = None
+    tree = revision_tree(ROOT, base_rev, tmp) if base_rev else nullcontext(None)
     try:
-        if base_rev:
-            worktree = tmp / "baseline"
-            p = subprocess.run(["git", "worktree", "add", "--detach", str(worktree), base_rev], cwd=ROOT,
-                               capture_output=True, text=True)
-            if p.returncode != 0:
-                print(f"bench.learning: git worktree add failed: {p.stderr.strip()}", file=sys.stderr)
-                return 2
-            variants[1].tree = worktree
-        requested = {}
-        for v in variants:
-            it = effective(v.overrides, v.tree, "iterations")
-            try:
-                requested[v.name] = int(it)
-            except (TypeError, ValueError):
-                requested[v.name] = None
-        jobs = interleave(variants, args.seed_list, out)
-        results = Runner(args.jobs, cache_base).run(jobs, requested, args.reuse)
+        with tree as worktree:
+            if worktree is not None:
+                variants[1].tree = worktree
+            requested = {}
+            for v in variants:
+                it = effective(v.overrides, v.tree, "iterations")
+                try:
+                    requested[v.name] = int(it)
+                except (TypeError, ValueError):
+                    requested[v.name] = None
+            jobs = interleave(variants, args.seed_list, out)
+            results = Runner(args.jobs, cache_base).run(jobs, requested, args.reuse)
+    except WorktreeError as e:
+        print(f"bench.learning: {e}", file=sys.stderr)
+        return 2
     finally:
-        if worktree is not None:
-            subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
     for job, r in zip(jobs, results):
         job.variant.runs.append(r)

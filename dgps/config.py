@@ -90,7 +90,7 @@ class AlgoConfig:
     use_good: bool = True
     use_bad: bool = True
     drop_worst: int = 0  # drop the k highest-cost samples per condition from the supervised step
-    base_kl_step: float = 0.1  # eps per time step (times T and step_mult)
+    base_kl_step: float = 1.0  # eps per time step (times T and step_mult); the authors': 0.1 (preset=paper)
     chi: float = 0.4  # KL bound to the good distribution, per time step (times T)
     xi: float = 60.0  # KL lower bound to the bad distribution, per time step (times T)
     max_omega: float = 0.1
@@ -102,7 +102,7 @@ class AlgoConfig:
     min_step_mult: float = 0.5
     max_step_mult: float = 3.0
     adapt_dualist_bounds: bool = False
-    pbar_method: str = "regression"  # or "jacobian"
+    pbar_method: str = "jacobian"  # or "regression" (preset=paper)
     dual_fallback: str = "cap"  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
     warm_multipliers: bool = True  # try last iteration's (omega, nu) first; kept only when KKT-certified
     # the trust region's centre: "pbar" (the linearized global policy, MDGPS) or "previous" (the

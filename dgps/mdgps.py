@@ -143,7 +143,7 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     u = ro.u.view(M, N, T, dU)
     if cfg.task.sample_action == "applied":  # what the arm executed: the simulator clips to the limits
         lim = comp.robot.torque_limit.to(u)
-        u = torch.maximum(torch.minimum(u, lim), -lim)
+        u = torch.clamp(u, -lim, lim)
     cost = comp.task.cost.evaluate_trajectory(x, u)
     valid = ro.finite.view(M, N) & torch.isfinite(cost).all(-1)
     cost = torch.where(valid[..., None], cost, torch.zeros_like(cost))

@@ -336,7 +336,7 @@ def supervised_targets(samples: SampleBatch, local: LinearGaussianPolicy, drop_w
     mu = torch.einsum("mtij,mntj->mnti", K, x) + k[:, None]
     if action_limit is not None:
         lim = torch.as_tensor(action_limit, dtype=torch.float64, device=dev)
-        mu = torch.maximum(torch.minimum(mu, lim), -lim)
+        mu = torch.clamp(mu, -lim, lim)
     prec = prec[:, None].expand(M, N, T, samples.dU, samples.dU)
     sel = keep[:, :, None].expand(M, N, T)
     return x[sel], mu[sel], prec[sel]

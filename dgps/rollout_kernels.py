@@ -7,7 +7,8 @@ launch for the whole horizon (`tvlg_rollout_kernel`), and a rollout of the netwo
 launch per step and the network's forward pass only (`features_step_kernel`).
 
 The features are those of `ReachingTask._pose_features` (dgps/task.py), written again for Warp:
-planar (p - p_target, wrap(yaw - yaw_target), p - p_obstacle, wrap(yaw)) or spatial
+planar (p - p_target, yaw - yaw_target, p - p_obstacle, yaw) with the continuous yaw yaw0 + a.q,
+or with wrap() of both yaw terms for the atan2 yaw (`ReachingTask.yaw`), or spatial
 (p - p_target, log(R_target' R), p - p_obstacle, log(R)); tests/test_rollout_kernels.py checks
 them against the torch functions, including rotations at and near pi.
 
@@ -259,7 +260,7 @@ MAX_LAYERS = 5  # linear layers of the network kernel (four hidden layers)
 
 
 def vecn_of(phys, values) -> object:
-    """A constant Warp vector of the chain's length (for wp.static inside kernels)."""
+    """A Warp vector of the chain's length, captured as a constant by the kernels' functions."""
     return phys.vecn(*(phys.scalar(float(v)) for v in values))
 
 

@@ -4,12 +4,13 @@ A condition i is (q0 [n], target pose [4, 4], obstacle pose [4, 4]); the obstacl
 cylinder (yaw 0) centred at the obstacle position. The state (DESIGN section 4, paper V-A/V-B) is
 
     planar3 (dX = 12): x = [q (3), qd (3), g (3), o (3)]
-        g = (ee_x - t_x, ee_y - t_y, wrap(ee_yaw - t_yaw)),  o = (ee_x - o_x, ee_y - o_y, wrap(ee_yaw))
+        g = (ee_x - t_x, ee_y - t_y, ee_yaw - t_yaw),  o = (ee_x - o_x, ee_y - o_y, ee_yaw)
     arm7 (dX = 26):    x = [q (7), qd (7), g (6), o (6)]
         g = (p_ee - p_t, log(R_t' R_ee)),                     o = (p_ee - p_o, log(R_ee))
 
-with positions in the base (world) frame, wrap to (-pi, pi], yaw = atan2(R_10, R_00) about the
-vertical axis, and log the rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix:
+with positions in the base (world) frame; ee_yaw the continuous yaw0 + sum_i a_i q_i of the planar
+chain (`task.yaw = "unwrapped"`, the default; t_yaw in (-pi, pi]) or, with `task.yaw = "wrapped"`,
+atan2(R_10, R_00) and both yaw terms wrapped to (-pi, pi]; and log the rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix:
 the rotation error expressed in the target frame. Everything comes from the robot's forward
 kinematics (`robot.fk(q) -> [B, 4, 4]`, pytorch-kinematics), torch float64, differentiable.
 
@@ -125,8 +126,8 @@ def _planar_yaw_line(robot: Any) -> tuple:
     T = robot.fk(q)
     err = wrap_angle(torch.atan2(T[:, 1, 0], T[:, 0, 0]) - yaw0 - q @ a)
     if not bool((wz - a).abs().max() < 1e-9) or not bool(err.abs().max() < 1e-9):
-        raise ValueError(f"task.yaw = 'unwrapped': the robot's EE yaw is not yaw0 + sum(+-q_i) (joint axes "
-                         f"not all vertical); use task.yaw=wrapped")
+        raise ValueError("task.yaw = 'unwrapped': the robot's EE yaw is not yaw0 + sum(+-q_i) (joint axes "
+                         "not all vertical); use task.yaw=wrapped")
     return (yaw0, *(float(v) for v in a))
 
 
@@ -451,7 +452,7 @@ class ReachingTask:
                 o = torch.cat([p - o_pos, wrap_angle(yaw)[..., None]], -1)
             else:  # continuous in q: no cut inside the samples' spread
                 yaw0, *a = self._yaw_line
-                yaw = yaw0 + (q * torch.tensor(a, dtype=q.dtype, device=q.device)).sum(-1)
+                yaw = yaw0 + q @ torch.tensor(a, dtype=q.dtype, device=q.device)
                 g = torch.cat([p - t_pos, (yaw - t_rot)[..., None]], -1)
                 o = torch.cat([p - o_pos, yaw[..., None]], -1)
         else:

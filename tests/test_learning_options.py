@@ -21,7 +21,7 @@ def _one_iteration(*overrides):
 
 
 def test_trajopt_trust_region_is_centred_on_the_previous_controller_and_trains_no_policy():
-    cfg, comp, st, new, out, before = _one_iteration("algo=trajopt")
+    _, comp, st, new, out, before = _one_iteration("algo=trajopt")
     m = out["metrics"]
     # the dual solve's KL is to the previous local controller: recompute it independently
     kl = kl_divergence(new.local, st.local, new.prev["dyn"])
@@ -46,7 +46,6 @@ def test_trajopt_run_writes_sample_distances_and_no_policy_columns(tmp_path):
 
 
 def test_samples_record_the_applied_torque_by_default_and_the_command_on_request():
-    lim = None
     us = {}
     for mode in ("applied", "commanded"):
         comp = build(small_config(f"task.sample_action={mode}", "task.init.variance=25.0"))
