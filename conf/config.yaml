@@ -47,6 +47,7 @@ algo:
   warm_multipliers: true   # dual solve tries last iteration's (omega, nu) first, kept only if KKT-certified
   kl_reference: pbar       # trust-region centre: pbar (MDGPS) or previous (the last local controller: trajopt)
   train_policy: true       # step 9; algo=trajopt has no global policy
+  sample_from: local       # step 3's samples: the local controllers (Algorithm 1) or the global policy (global: on-policy MDGPS)
   clip_targets: true       # supervised targets clipped to the torque limits (the simulator applies no more)
 
 dynamics:
@@ -56,6 +57,7 @@ dynamics:
   prior_strength: 1.0
   cov_floor: 1.0e-6
   analytic_task_rows: full   # analytic F task-space rows: full (d x'/d x) or delta (increments)
+  fit_state: joint   # fitted: regress [q, qd] and lift to the task state by the kinematics; the paper's whole-state fit: full (preset=paper)
 
 hydra:
   run:

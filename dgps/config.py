@@ -109,6 +109,7 @@ class AlgoConfig:
     # previous local controller: trajectory optimization, algo=trajopt)
     kl_reference: str = "pbar"
     train_policy: bool = True  # step 9 (false: no global policy, algo=trajopt)
+    sample_from: str = "local"  # step 3's samples: the local controllers (Algorithm 1) or the global policy (on-policy)
     clip_targets: bool = True  # supervised targets clipped to the torque limits the simulator applies
 
 
@@ -121,6 +122,9 @@ class DynamicsConfig:
     prior_strength: float = 1.0
     cov_floor: float = 1.0e-6
     analytic_task_rows: str = "full"  # analytic F's task-space rows: "full" (d x'/d x) or "delta" (increments)
+    # fitted: regress [q; qd] only and lift to the task state by the kinematics ("joint"), or
+    # regress the whole task state ("full", the paper's)
+    fit_state: str = "joint"
 
 
 @dataclass
@@ -271,6 +275,9 @@ def validate(c: Config) -> None:
     _positive("task.init.variance", t.init.variance)
     _choice("algo.name", a.name, ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst", "trajopt"))
     _choice("algo.kl_reference", a.kl_reference, ("pbar", "previous"))
+    _choice("algo.sample_from", a.sample_from, ("local", "global"))
+    if a.sample_from == "global" and not a.train_policy:
+        _fail("algo.sample_from", a.sample_from, "needs a global policy (algo.train_policy=true)")
     _choice("task.yaw", t.yaw, ("unwrapped", "wrapped"))
     _choice("task.sample_action", t.sample_action, ("applied", "commanded"))
     if not 0 <= a.drop_worst < c.samples:
@@ -294,6 +301,7 @@ def validate(c: Config) -> None:
     _choice("algo.pbar_method", a.pbar_method, ("regression", "jacobian"))
     _choice("dynamics.analytic_task_rows", d.analytic_task_rows, ("full", "delta"))
     _choice("dynamics.kind", d.kind, ("fitted", "analytic"))
+    _choice("dynamics.fit_state", d.fit_state, ("joint", "full"))
     _at_least("dynamics.n_clusters", d.n_clusters, 1)
     _at_least("dynamics.max_buffer_samples", d.max_buffer_samples, 1)
     _at_least("dynamics.em_iters", d.em_iters, 1)

@@ -3,7 +3,7 @@
     1: initialize p_i                                   (PD-style TVLG)
     2: for iteration k = 1..K:
     3:   run p_i to collect samples D_i                 (batched Warp rollouts, seeded noise)
-    4:   fit linear-Gaussian dynamics to D_i            (fitted: GMM+NIW; analytic: Warp autodiff)
+    4:   fit linear-Gaussian dynamics to D_i            (fitted: GMM+NIW on [q, qd], lifted; analytic: autodiff)
     5:   fit the linearized global policy pbar_i        (regression or autograd Jacobian)
     6:   update g_i and b_i from D_i                    (best / worst samples)
     7:   adjust eps                                      (MDGPS step-size rule)
@@ -103,6 +103,10 @@ def build(cfg: Config) -> Components:
         model = FittedDynamics(FittedDynamicsConfig(
             n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_samples,
             em_iters=d.em_iters, strength=d.prior_strength, reg=d.cov_floor, seed=cfg.seed))
+        if d.fit_state == "joint":  # the task rows from the kinematics (dgps.dynamics_lift)
+            from dgps.dynamics_lift import JointSpaceFittedDynamics
+            model = JointSpaceFittedDynamics(model, lambda q, qd, c: task.state_jacobian(q, qd, c), n,
+                                             train_ids, task_floor=d.cov_floor)
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
                                  cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)
@@ -139,15 +143,36 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
     # the whole horizon in one Warp launch: controller and features inside (dgps.rollout_kernels)
     ro = simulate_linear_gaussian(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, rep(local.K), offset)
+    return _sample_batch(comp, ro, M, N, T, dU), ro
+
+
+@torch.no_grad()
+def sample_policy(comp: Components, iteration: int) -> tuple[SampleBatch, Rollouts]:
+    """N noisy rollouts of the global policy from every training condition (`algo.sample_from=
+    global`, on-policy MDGPS): u_t = mu_theta(x_t) + chol(Sigma_theta) noise_t with the same seeded
+    exploration noise as `sample_local`; samples [M, N, T, ...] and the joint states."""
+    cfg = comp.cfg
+    M, N, T, dU = comp.task.n_train, cfg.samples, cfg.horizon, comp.task.dU
+    noise = exploration_noise(cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU,
+                              cfg.task.noise_smooth_sigma).to(comp.device, torch.float64)
+    noise = noise.reshape(M * N, T, dU) @ torch.linalg.cholesky(comp.policy.action_cov.to(noise)).mT
+    net = comp.policy.rollout_fn()
+    q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
+    ro = simulate_features(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, T,
+                           lambda t, x: net(x).to(torch.float64) + noise[:, t])
+    return _sample_batch(comp, ro, M, N, T, dU), ro
+
+
+def _sample_batch(comp: Components, ro: Rollouts, M: int, N: int, T: int, dU: int) -> SampleBatch:
     x = ro.x.view(M, N, T, -1)
     u = ro.u.view(M, N, T, dU)
-    if cfg.task.sample_action == "applied":  # what the arm executed: the simulator clips to the limits
+    if comp.cfg.task.sample_action == "applied":  # what the arm executed: the simulator clips to the limits
         lim = comp.robot.torque_limit.to(u)
         u = torch.clamp(u, -lim, lim)
     cost = comp.task.cost.evaluate_trajectory(x, u)
     valid = ro.finite.view(M, N) & torch.isfinite(cost).all(-1)
     cost = torch.where(valid[..., None], cost, torch.zeros_like(cost))
-    return SampleBatch(x, u, cost, valid), ro
+    return SampleBatch(x, u, cost, valid)
 
 
 @torch.no_grad()
@@ -406,8 +431,11 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
 
 def collect(comp: Components, local: LinearGaussianPolicy, k: int, timer: PhaseTimer):
     """Steps 3-4 of iteration k: (samples, rollouts, fitted dynamics, mean cost expansion)."""
-    with timer("sampling"):  # step 3
-        samples, ro = sample_local(comp, local, k)
+    with timer("sampling"):  # step 3 (on-policy: the global policy once it has been trained)
+        if comp.cfg.algo.sample_from == "global" and k > 0:
+            samples, ro = sample_policy(comp, k)
+        else:
+            samples, ro = sample_local(comp, local, k)
     with timer("dynamics_fit"):  # step 4
         dyn = comp.dynamics_model.update(samples)
     with timer("cost_expansion"):
@@ -420,7 +448,8 @@ _PIPELINE: concurrent.futures.ThreadPoolExecutor | None = None
 
 def _pipelined(cfg: Config, device: torch.device) -> bool:
     """Whether the loop overlaps iterations (`pipeline`; CPU only, see `iteration`)."""
-    return cfg.pipeline and device.type == "cpu"
+    # on-policy samples need the network of step 9, so nothing can run beside it
+    return cfg.pipeline and device.type == "cpu" and cfg.algo.sample_from == "local"
 
 
 def _pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:

@@ -78,6 +78,52 @@ def test_paper_preset_restores_the_paper_values_for_both_tasks():
         assert (c.task.yaw, c.task.sample_action, c.task.cost.g_weights, c.task.init.variance) == \
             ("wrapped", "commanded", None, 1.0)
         assert (c.algo.pbar_method, c.algo.clip_targets, c.algo.base_kl_step) == ("regression", False, 0.1)
+        assert c.dynamics.fit_state == "full"
         assert c.algo.chi == 0.4 and c.algo.xi == 60.0 and c.samples == 3  # untouched by the preset
     d = small_config()
     assert (d.task.yaw, d.task.sample_action, d.algo.clip_targets) == ("unwrapped", "applied", True)
+    assert (d.dynamics.fit_state, d.algo.sample_from) == ("joint", "local")
+
+
+def test_on_policy_samples_are_the_network_plus_its_scaled_exploration_noise():
+    from dgps.mdgps import sample_global, sample_policy
+    from dgps.noise import exploration_noise
+
+    comp = build(small_config("algo.sample_from=global", "task.sample_action=commanded"))
+    cov = torch.tensor([[0.5, 0.1, 0.0], [0.1, 0.3, 0.0], [0.0, 0.0, 0.2]], dtype=torch.float64)
+    comp.policy.action_cov.copy_(cov)
+    samples, ro = sample_policy(comp, 1)
+    M, N, T = comp.task.n_train, comp.cfg.samples, comp.cfg.horizon
+    assert samples.x.shape[:3] == (M, N, T)
+    with torch.no_grad():
+        mean = comp.policy(samples.x.reshape(-1, comp.task.dX)).to(torch.float64).view(M, N, T, -1)
+    noise = exploration_noise(comp.cfg.seed, 1, comp.train_ids.tolist(), N, T, comp.task.dU,
+                              comp.cfg.task.noise_smooth_sigma).to(torch.float64)
+    torch.testing.assert_close(samples.u - mean, noise @ torch.linalg.cholesky(cov).mT, rtol=1e-5, atol=1e-5)
+    # with no noise the samples are the evaluation rollouts of the same network
+    comp.policy.action_cov.copy_(torch.zeros_like(cov) + 1e-30 * torch.eye(3, dtype=torch.float64))
+    quiet, _ = sample_policy(comp, 1)
+    ev, _ = sample_global(comp)
+    torch.testing.assert_close(quiet.x[:, 0], ev.x[:M], rtol=1e-5, atol=1e-5)
+
+
+def test_on_policy_loop_samples_the_network_after_iteration_0_and_is_checked():
+    import pytest
+    from dgps.config import ConfigError
+
+    cfg = small_config("algo=mdgps", "algo.sample_from=global", "record=false", "figures=false")
+    comp = build(cfg)
+    st = initial_state(comp)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    gen = torch.Generator().manual_seed(0)
+    st1, out0 = iteration(comp, st, opt, gen, PhaseTimer())
+    local0, _ = sample_local(comp, st.local, 0)
+    assert torch.equal(out0["samples"].x, local0.x)  # iteration 0: the initial controllers
+    st2, out1 = iteration(comp, st1, opt, gen, PhaseTimer())
+    from_local, _ = sample_local(comp, st1.local, 1)
+    assert not torch.allclose(out1["samples"].x, from_local.x)  # iteration 1: the network
+    assert st1.ahead is None  # nothing sampled ahead: the samples need the new network
+    with pytest.raises(ConfigError, match="algo.sample_from"):
+        small_config("algo=trajopt", "algo.sample_from=global")
+    with pytest.raises(ConfigError, match="algo.sample_from"):
+        small_config("algo.sample_from=policy")

@@ -2,6 +2,7 @@
 # The paper's stated settings (and this project's earlier literal reading of them), every
 # departure of the defaults undone: `python -m dgps.train preset=paper`. RESULTS.md lists what
 # each departure changes and the evidence for it.
+# Task-specific values: conf/preset_task/paper_<task>.yaml.
 task:
   yaw: wrapped              # atan2 yaw, cut at +-pi (the default: continuous in q)
   sample_action: commanded  # samples record the commanded torque (the default: the applied one)
@@ -13,3 +14,5 @@ algo:
   pbar_method: regression   # pbar by regression on the samples (the default: the network's Jacobian)
   clip_targets: false       # supervised targets as the local controller's mean, unclipped
   base_kl_step: 0.1         # eps per step (the authors' value)
+dynamics:
+  fit_state: full           # regress the whole task state (the default: [q, qd], task rows by the kinematics)
