@@ -10,6 +10,8 @@ defaults:
   - dynamics: fitted
   # last, so that it overrides the groups above: `preset=paper` restores the paper's settings
   - preset: default
+  # and the task-specific part of the preset, where there is one (conf/preset_task/<preset>_<task>.yaml)
+  - optional preset_task: ${preset}_${task}
 
 seed: 0
 iterations: 50

@@ -35,7 +35,7 @@ class CostConfig:
     w1: float = 1.0e4
     w2: float = 50.0
     w3: float = 2.0e6
-    w4: float = 10.0
+    w4: float = 1000.0  # planar3's default (conf/task/planar3.yaml); the paper's 10: preset=paper
     w5: float = 5.0e-2
     w6: float = 2.0e3
     w7: float = 1.0e-6

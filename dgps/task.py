@@ -161,8 +161,14 @@ class TaskConfig:
     yaw: str = "unwrapped"
 
 
+# planar3's stage distance weight (conf/task/planar3.yaml): w1 / w4 = 10 as in the paper's arm7 cost;
+# the paper's planar value is planar3_cost_config()'s 10 (RESULTS.md, "differences")
+PLANAR3_STAGE_WEIGHT = 1000.0
+
+
 def planar3_task_config() -> TaskConfig:
-    return TaskConfig()
+    """The planar task with the project's defaults (conf/task/planar3.yaml)."""
+    return TaskConfig(cost=planar3_cost_config(w4=PLANAR3_STAGE_WEIGHT))
 
 
 # arm7 conditions, designed against robots/urdf/arm7.urdf (base = right shoulder, x forward,

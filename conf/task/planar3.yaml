@@ -20,7 +20,7 @@ cost:
   w1: 1.0e4
   w2: 50.0
   w3: 2.0e6
-  w4: 10.0
+  w4: 1000.0   # stage sqrt-distance weight: final/stage ratio w1/w4 = 10, as the paper's own arm7 cost (paper: 10, preset=paper; RESULTS.md)
   w5: 5.0e-2
   w6: 2.0e3
   w7: 1.0e-6
