@@ -3,7 +3,7 @@
     1: initialize p_i                                   (PD-style TVLG)
     2: for iteration k = 1..K:
     3:   run p_i to collect samples D_i                 (batched Warp rollouts, seeded noise)
-    4:   fit linear-Gaussian dynamics to D_i            (fitted: GMM+NIW on [q, qd], lifted; analytic: autodiff)
+    4:   fit linear-Gaussian dynamics to D_i            (fitted: GMM+NIW; analytic: Warp autodiff)
     5:   fit the linearized global policy pbar_i        (regression or autograd Jacobian)
     6:   update g_i and b_i from D_i                    (best / worst samples)
     7:   adjust eps                                      (MDGPS step-size rule)
@@ -147,19 +147,28 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
 
 
 @torch.no_grad()
+def noisy_policy_rollouts(comp: Components, ids: torch.Tensor, n: int, seed: int, stream: int) -> Rollouts:
+    """n noisy rollouts of the global policy from each condition ids [C] (rows condition-major,
+    [C * n]): u_t = mu_theta(x_t) + chol(Sigma_theta) noise_t, noise the smoothed exploration noise
+    of (seed, stream, condition, sample) (`dgps.noise.exploration_noise`): a condition's noise does
+    not depend on the other conditions."""
+    cfg, T, dU = comp.cfg, comp.cfg.horizon, comp.task.dU
+    noise = exploration_noise(seed, stream, ids.tolist(), n, T, dU, cfg.task.noise_smooth_sigma)
+    noise = noise.to(comp.device, torch.float64).reshape(len(ids) * n, T, dU)
+    noise = noise @ torch.linalg.cholesky(comp.policy.action_cov.to(noise)).mT  # [C*n, T, dU], N m
+    net = comp.policy.rollout_fn()
+    q0, qd0 = _initial_joint_state(comp, ids, n)
+    return simulate_features(comp.sim, _feature_frames(comp, ids, n), q0, qd0, T,
+                             lambda t, x: net(x).to(torch.float64) + noise[:, t])
+
+
 def sample_policy(comp: Components, iteration: int) -> tuple[SampleBatch, Rollouts]:
     """N noisy rollouts of the global policy from every training condition (`algo.sample_from=
-    global`, on-policy MDGPS): u_t = mu_theta(x_t) + chol(Sigma_theta) noise_t with the same seeded
-    exploration noise as `sample_local`; samples [M, N, T, ...] and the joint states."""
+    global`, on-policy MDGPS), with the same seeded exploration noise as `sample_local`;
+    samples [M, N, T, ...] and the joint states."""
     cfg = comp.cfg
     M, N, T, dU = comp.task.n_train, cfg.samples, cfg.horizon, comp.task.dU
-    noise = exploration_noise(cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU,
-                              cfg.task.noise_smooth_sigma).to(comp.device, torch.float64)
-    noise = noise.reshape(M * N, T, dU) @ torch.linalg.cholesky(comp.policy.action_cov.to(noise)).mT
-    net = comp.policy.rollout_fn()
-    q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
-    ro = simulate_features(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, T,
-                           lambda t, x: net(x).to(torch.float64) + noise[:, t])
+    ro = noisy_policy_rollouts(comp, comp.train_ids, N, cfg.seed, iteration)
     return _sample_batch(comp, ro, M, N, T, dU), ro
 
 

@@ -8,9 +8,16 @@ continues from <run dir>/checkpoints/last.pt with the run's own config; only the
 (iterations, device, record, figures, progress, ...; `dgps.config.RUN_CONTROL_FIELDS`) may be changed
 on the command line. The continuation's recording goes to rollouts.resume<k>.rrd.
 
-Exit status: 0 done; 2 a user error (bad config, robot file or checkpoint: one line on stderr, no
-traceback); 3 the run refused to write a non-finite state (the last checkpoint is intact);
-128 + signal number when SIGINT/SIGTERM stopped it after a consistent checkpoint.
+Run directory: one live run at a time. The run holds an exclusive lock on <run dir>/.lock
+(`dgps.run_io.lock_run_dir`) from before it writes anything there until it exits; a second run
+started into the same directory (or resuming it) refuses at start-up. A start that fails before
+the run begins (config error, directory in use) removes the directory Hydra created for it when
+it holds nothing but the files Hydra wrote for this launch.
+
+Exit status: 0 done; 2 a user error (bad config, robot file or checkpoint, run directory in use:
+one line on stderr, no traceback); 3 the run refused to write a non-finite state (the last
+checkpoint is intact); 128 + signal number when SIGINT/SIGTERM stopped it after a consistent
+checkpoint.
 """
 from __future__ import annotations
 
@@ -48,6 +55,53 @@ def _explicit_keys() -> list[str]:
     return [o.split("=", 1)[0].strip() for o in HydraConfig.get().overrides.task]
 
 
+def _fresh_hydra_files() -> list[Path] | None:
+    """The files Hydra wrote into its output directory for this launch, when that is all it holds:
+    `.hydra/{config,hydra,overrides}.yaml` and the job's log file, still empty (nothing logged yet,
+    so it is not the log of an earlier session in a reused directory). None when the directory
+    holds anything else (a run, a previous session's log, a launcher's record): never removed.
+
+    Called first thing in `main`, before we write anything, so "this launch" is what Hydra did."""
+    from hydra.core.hydra_config import HydraConfig
+
+    hc = HydraConfig.get()
+    out = Path(hc.runtime.output_dir).resolve()
+    if not out.is_dir():
+        return None
+    files = []
+    if hc.output_subdir:
+        files += [out / hc.output_subdir / n for n in ("config.yaml", "hydra.yaml", "overrides.yaml")]
+    for h in logging.getLogger().handlers:
+        if not isinstance(h, logging.FileHandler):
+            continue
+        path = Path(h.baseFilename).resolve()
+        if path.parent == out:
+            if path.exists() and path.stat().st_size > 0:
+                return None
+            files.append(path)
+    allowed = {f.name for f in files} | ({hc.output_subdir} if hc.output_subdir else set())
+    if any(p.name not in allowed for p in out.iterdir()):
+        return None
+    return files
+
+
+def _refuse(message: str, fresh_files: list[Path] | None) -> None:
+    """Exit 2 with one line on stderr; remove Hydra's output directory if this launch put only
+    Hydra's own files there (`_fresh_hydra_files`), so a failed start leaves no empty run directory."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if fresh_files is not None:
+        for h in list(logging.getLogger().handlers):  # close the job log before deleting it
+            if isinstance(h, logging.FileHandler) and Path(h.baseFilename).resolve() in fresh_files:
+                logging.getLogger().removeHandler(h)
+                h.close()
+        from dgps.run_io import remove_dir_holding_only
+
+        remove_dir_holding_only(Path(HydraConfig.get().runtime.output_dir).resolve(), fresh_files)
+    print(message, file=sys.stderr)
+    sys.exit(2)
+
+
 def prepare(cfg: DictConfig):
     """Composed config -> (typed config, run directory); raises ConfigError for user errors."""
     from hydra.core.hydra_config import HydraConfig
@@ -73,35 +127,46 @@ def prepare(cfg: DictConfig):
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> float:
-    from omegaconf import OmegaConf
-
     from dgps.config import ConfigError
-    from dgps.guards import NonFiniteError
+    from dgps.run_io import RunDirInUse, lock_run_dir
 
+    fresh_files = _fresh_hydra_files()
     try:
         typed, run_dir = prepare(cfg)
     except ConfigError as e:
-        print(str(e), file=sys.stderr)
-        sys.exit(2)
+        _refuse(str(e), fresh_files)
     _isolate_warp_cache()
-    from dgps.mdgps import run
-
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config_resolved.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(typed)))
     try:
-        rows = run(typed, run_dir)
-    except ConfigError as e:
-        print(str(e), file=sys.stderr)
-        sys.exit(2)
-    except NonFiniteError as e:
-        print(f"numerical error: {e}", file=sys.stderr)
-        sys.exit(3)
+        lock = lock_run_dir(run_dir)  # before the first write: never touch a live run's files
+    except RunDirInUse as e:
+        _refuse(str(e), fresh_files)
+    with lock:
+        rows = _train(typed, run_dir)
     log.info("run directory: %s", run_dir)
     print(f"run directory: {run_dir}")
     if getattr(rows, "stopped_by", None):
         sys.exit(128 + int(rows.stopped_by))
     last = rows[-1].get("final_dist_train") if rows else None
     return float("nan") if last is None else float(last)
+
+
+def _train(typed, run_dir: Path):
+    """Write the resolved config and run the loop; user and numerical errors exit 2 and 3."""
+    from dgps.config import ConfigError
+    from dgps.guards import NonFiniteError
+    from dgps.mdgps import run
+    from dgps.run_io import write_resolved_config
+
+    write_resolved_config(run_dir, typed)
+    try:
+        return run(typed, run_dir)
+    except ConfigError as e:
+        print(str(e), file=sys.stderr)
+        sys.exit(2)
+    except NonFiniteError as e:
+        print(f"numerical error: {e}", file=sys.stderr)
+        sys.exit(3)
 
 
 if __name__ == "__main__":
