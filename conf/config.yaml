@@ -59,7 +59,7 @@ dynamics:
   prior_strength: 1.0
   cov_floor: 1.0e-6
   analytic_task_rows: full   # analytic F task-space rows: full (d x'/d x) or delta (increments)
-  fit_state: full    # fitted: regress the whole task state (the paper's); joint: [q, qd] only, task rows by the kinematics (dgps/dynamics_lift.py)
+  fit_state: joint   # fitted: regress [q, qd], task rows by the kinematics (dgps/dynamics_lift.py); the paper's whole-state fit: full (preset=paper)
 
 hydra:
   run:

@@ -122,9 +122,9 @@ class DynamicsConfig:
     prior_strength: float = 1.0
     cov_floor: float = 1.0e-6
     analytic_task_rows: str = "full"  # analytic F's task-space rows: "full" (d x'/d x) or "delta" (increments)
-    # fitted: regress the whole task state ("full", the paper's) or [q; qd] only, lifted to the
-    # task state by the kinematics ("joint"; RESULTS.md, "Learning": the same learning speed)
-    fit_state: str = "full"
+    # fitted: regress [q; qd] only and lift to the task state by the kinematics ("joint"), or
+    # regress the whole task state ("full", the paper's; preset=paper)
+    fit_state: str = "joint"
 
 
 @dataclass

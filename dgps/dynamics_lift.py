@@ -1,6 +1,6 @@
 """Fitted dynamics of the joint state, lifted to the task state by the kinematics
-(`dynamics.fit_state=joint`, an option beside the paper's whole-state regression, the default:
-with the default cost both learn the planar task equally fast, RESULTS.md "Learning").
+(`dynamics.fit_state=joint`, the default; the paper's whole-state regression: `full`,
+preset=paper). RESULTS.md ("Learning") has what it changes.
 
 The task state is x = phi(s) = [s; h(q)] with s = [q; qd] (2n entries) and h the end-effector pose
 relative to the target and to the obstacle (`ReachingTask.state`). Regressing x_{t+1} on all of

@@ -108,7 +108,7 @@ def test_state_dict_round_trip_and_bad_input():
 
 
 def test_config_selects_the_model():
-    comp = build(small_config("dynamics.fit_state=joint"))
+    comp = build(small_config())
     assert isinstance(comp.dynamics_model, JointSpaceFittedDynamics)
-    comp = build(small_config())  # the paper's whole-state fit
+    comp = build(small_config("dynamics.fit_state=full"))  # the paper's whole-state fit
     assert isinstance(comp.dynamics_model, FittedDynamics)

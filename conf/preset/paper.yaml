@@ -14,3 +14,5 @@ algo:
   pbar_method: regression   # pbar by regression on the samples (the default: the network's Jacobian)
   clip_targets: false       # supervised targets as the local controller's mean, unclipped
   base_kl_step: 0.1         # eps per step (the authors' value)
+dynamics:
+  fit_state: full           # regress the whole task state (the default: [q, qd], task rows by the kinematics)
