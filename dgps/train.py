@@ -14,10 +14,14 @@ started into the same directory (or resuming it) refuses at start-up. A start th
 the run begins (config error, directory in use) removes the directory Hydra created for it when
 it holds nothing but the files Hydra wrote for this launch.
 
-Exit status: 0 done; 2 a user error (bad config, robot file or checkpoint, run directory in use:
-one line on stderr, no traceback); 3 the run refused to write a non-finite state (the last
-checkpoint is intact); 128 + signal number when SIGINT/SIGTERM stopped it after a consistent
-checkpoint.
+Command line: a key the schema does not have, or a config-group option conf/ does not hold, is
+refused before Hydra composes anything or creates a run directory, naming the nearest valid ones
+(`iteratons=5`: "config error: iteratons: no such field; did you mean 'iterations'?"; `cli`).
+
+Exit status: 0 done; 2 a user error (bad config, a mistyped key or option, robot file or
+checkpoint, run directory in use: one line on stderr, no traceback); 3 the run refused to write a
+non-finite state (the last checkpoint is intact); 128 + signal number when SIGINT/SIGTERM stopped
+it after a consistent checkpoint.
 """
 from __future__ import annotations
 
@@ -125,6 +129,50 @@ def prepare(cfg: DictConfig):
     return typed, run_dir
 
 
+def _overrides_to_check(argv: list[str]) -> list[str] | None:
+    """The overrides of a command line that composes conf/ (a run, --multirun, and --cfg, --help,
+    --hydra-help, --info, which compose it to show it); None when there is nothing for
+    `check_overrides` to check, and Hydra answers as it always has: shell completion (partial words),
+    --experimental-rerun (a pickled config), --version or a flag Hydra refuses, or another config
+    search path (--config-path, --config-dir, hydra.searchpath), whose groups conf/ does not list."""
+    import contextlib
+    import io
+
+    # the parser hydra.main itself uses, so flags and overrides split exactly as Hydra splits them
+    from hydra._internal.utils import get_args_parser
+
+    try:
+        # quiet: on --version or a bad flag Hydra parses again and prints its own answer
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            args = get_args_parser().parse_args(argv)
+    except SystemExit:
+        return None
+    if args.shell_completion or args.experimental_rerun:
+        return None
+    moves_search_path = any(o.lstrip("+~").startswith("hydra.searchpath") for o in args.overrides)
+    if args.config_path or args.config_dir or moves_search_path:
+        return None
+    return args.overrides
+
+
+def cli() -> None:
+    """`python -m dgps.train` and `dgps-train`: refuse a mistyped key or config-group option with
+    one line naming the nearest valid ones (exit 2), then run Hydra's `main` as before.
+
+    Here, not in `main`: Hydra applies the overrides before `main`'s body runs, and reports a
+    failure itself (several lines, exit 1), so the check has to come first."""
+    from dgps.config import ConfigError, check_overrides
+
+    overrides = _overrides_to_check(sys.argv[1:])
+    if overrides is not None:
+        try:
+            check_overrides(overrides)
+        except ConfigError as e:
+            print(str(e), file=sys.stderr)
+            sys.exit(2)
+    main()
+
+
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> float:
     from dgps.config import ConfigError
@@ -170,4 +218,4 @@ def _train(typed, run_dir: Path):
 
 
 if __name__ == "__main__":
-    main()
+    cli()
