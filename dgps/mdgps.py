@@ -770,7 +770,8 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
                                          f"refusing to checkpoint it (the last checkpoint is intact)")
                 save_checkpoint(last, state, before_replace=lambda: test_hook("checkpoint_write", k))
                 test_hook("checkpointed", k)
-                torch.save(comp.policy.state_dict(), ck_dir / f"policy_iter{k:03d}.pt")
+                # atomic like last.pt: `dgps.eval` may read the newest one while the run goes on
+                save_checkpoint(ck_dir / f"policy_iter{k:03d}.pt", comp.policy.state_dict())
             bar.update(1)
             bar.set_postfix(safe=f"{m['safe_cost_total']:.3g}", dist=_fmt(m.get("final_dist_train")),
                             samples=_fmt(m.get("sample_dist_train")),
