@@ -161,7 +161,8 @@ def cli() -> None:
 
     Here, not in `main`: Hydra applies the overrides before `main`'s body runs, and reports a
     failure itself (several lines, exit 1), so the check has to come first."""
-    from dgps.config import ConfigError, check_overrides
+    from dgps.config import ConfigError
+    from dgps.config_keys import check_overrides
 
     overrides = _overrides_to_check(sys.argv[1:])
     if overrides is not None:
