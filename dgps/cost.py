@@ -119,7 +119,7 @@ class CostConfig:
 
 
 def planar3_cost_config(**overrides: Any) -> CostConfig:
-    """The paper's planar cost (section V-A, DESIGN section 4)."""
+    """The paper's planar cost (section V-A, docs/design.md section 4.4)."""
     return CostConfig(**overrides)
 
 

@@ -1,4 +1,4 @@
-"""Batched Gaussian-mixture EM in torch (the dynamics prior's mixture, DESIGN.md section 3).
+"""Batched Gaussian-mixture EM in torch (the dynamics prior's mixture, docs/design.md section 3.12).
 
 B independent mixtures are fitted at once to weighted point sets z [B, P, D] (weight 0 pads a
 set). The M-step is the MAP update under the covariance prior p(Sigma_k) ~ exp(-0.5 tr(Psi
@@ -20,7 +20,7 @@ __all__ = ["GMM", "fit_gmm", "kmeanspp_init", "moment_match", "safe_cholesky"]
 def _chunk_rows(z: torch.Tensor, per_row: int) -> int:
     """Rows per chunk of the E- and M-step's [B, chunk, K, D] temporaries: ~2 MB in float64 on
     the CPU (cache-sized chunks ran 2-5x faster than one large product on the 2-core machine,
-    bench/NOTES.md change 10), ~32 MB on a GPU (fewer launches)."""
+    docs/performance.md, change 10), ~32 MB on a GPU (fewer launches)."""
     elems = (1 << 18) if z.device.type == "cpu" else (1 << 22)
     return max(1, elems // max(1, per_row))
 
@@ -90,7 +90,7 @@ def _quadratic_features(z: torch.Tensor) -> torch.Tensor:
 
     A Gaussian's log-density and a cluster's weighted moments are both linear in phi(z), so the
     E-step is one product phi(z) @ coefficients and the M-step one product resp' @ phi(z)
-    (bench/NOTES.md, change 16)."""
+    (docs/performance.md, change 16)."""
     D = z.shape[-1]
     return torch.cat([z[..., i:i + 1] * z[..., i:] for i in range(D)] + [z, torch.ones_like(z[..., :1])], -1)
 

@@ -4,7 +4,7 @@ imports just this module starts in the time it takes to import torch).
 Layer l of an L-layer Linear-ReLU-...-Linear MLP is the contiguous [out, in + 1] block [W | b] of
 one flat parameter vector, and every activation buffer carries a trailing ones column, so the bias
 rides in the matrix products (forward and gradient) and one fused-Adam call per step updates every
-parameter (bench/NOTES.md, change 9). `dgps.policy` packs a network and its Adam state into this
+parameter (docs/performance.md, change 9). `dgps.policy` packs a network and its Adam state into this
 form and back; `dgps.supervised_worker` runs the same function in a child process.
 """
 from __future__ import annotations

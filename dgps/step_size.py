@@ -1,7 +1,7 @@
 """The MDGPS step-size rule and the authors' optional adaptation of the dualist bounds.
 
 eps_i = base_kl_step * step_mult_i * T. After each iteration the multiplier follows the ratio of
-the improvement the local model predicted to the improvement actually obtained (DESIGN section 3).
+the improvement the local model predicted to the improvement actually obtained (docs/design.md section 3.8).
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 With `pipeline=true` a thread samples and fits the next iteration while the main thread runs the
 supervised step. Both issue thousands of small torch ops, each of which takes the GIL to parse
-its arguments, so in one process they slow each other down (bench/NOTES.md, change 14). In a
+its arguments, so in one process they slow each other down (docs/performance.md, change 14). In a
 child process the loop has its own interpreter: the main thread only waits on a pipe.
 
 The child runs the same ops on the same inputs with the same number of torch threads, compiled

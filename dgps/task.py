@@ -1,7 +1,7 @@
 """The reaching task with a cylinder obstacle: conditions, the state map and its Jacobian.
 
 A condition i is (q0 [n], target pose [4, 4], obstacle pose [4, 4]); the obstacle is a vertical
-cylinder (yaw 0) centred at the obstacle position. The state (DESIGN section 4, paper V-A/V-B) is
+cylinder (yaw 0) centred at the obstacle position. The state (docs/design.md section 4.3, paper V-A/V-B) is
 
     planar3 (dX = 12): x = [q (3), qd (3), g (3), o (3)]
         g = (ee_x - t_x, ee_y - t_y, ee_yaw - t_yaw),  o = (ee_x - o_x, ee_y - o_y, ee_yaw)
@@ -150,7 +150,7 @@ _PLANAR_TEST = [([0.199, 0.717, 97.9], [0.678, -0.088])]
 
 @dataclass
 class TaskConfig:
-    """The reaching task (defaults: planar3, DESIGN section 4)."""
+    """The reaching task (defaults: planar3, docs/design.md section 4)."""
 
     robot: str = "planar3"
     obstacle_radius: float = 0.05
@@ -551,7 +551,7 @@ class ReachingTask:
 
 
 def planar3_task(robot: Any = None, **cost_overrides: Any) -> ReachingTask:
-    """The paper's planar task (DESIGN section 4): 4 training + 1 test conditions."""
+    """The paper's planar task (docs/design.md section 4.2): 4 training + 1 test conditions."""
     cfg = planar3_task_config()
     cfg.cost = planar3_cost_config(**cost_overrides)
     return ReachingTask.from_config(cfg, robot)

@@ -154,10 +154,10 @@ def _planar3_hand_mass_matrix(q, l1, l2, m, a, izz):
 
 
 def test_planar3_mass_matrix_hand_computed():
-    """planar3 against the paper's geometry (DESIGN 4): solid cylinders r = 0.025 m, masses 1.272,
-    0.848 kg, lengths 0.30, 0.20 m starting 0.0 / 0.035 m after their joints; joint spacing 0.335,
-    0.27 m. The distal body (0.424 kg cylinder + 0.1 kg gripper) is taken from the Robot after checking
-    its mass and COM against the same geometry."""
+    """planar3 against the paper's geometry (docs/design.md section 4.1): solid cylinders
+    r = 0.025 m, masses 1.272, 0.848 kg, lengths 0.30, 0.20 m starting 0.0 / 0.035 m after their
+    joints; joint spacing 0.335, 0.27 m. The distal body (0.424 kg cylinder + 0.1 kg gripper) is
+    taken from the Robot after checking its mass and COM against the same geometry."""
     robot = load_robot("planar3")
     dyn = ArmDynamics(robot, dt=0.03, substeps=30)
     r = 0.025

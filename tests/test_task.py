@@ -9,7 +9,7 @@ from dgps.task import (ConditionConfig, ReachingTask, TaskConfig, arm7_task, pla
                        rpy_matrix, so3_left_jacobian_inv, wrap_angle)
 
 F64 = torch.float64
-L1, L2, L3 = 0.335, 0.27, 0.195  # DESIGN section 4
+L1, L2, L3 = 0.335, 0.27, 0.195  # docs/design.md section 4.1
 
 
 @pytest.fixture(scope="module")

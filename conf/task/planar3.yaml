@@ -1,4 +1,4 @@
-# The paper's 3-DoF planar arm (DESIGN section 4). Angles in degrees.
+# The paper's 3-DoF planar arm (docs/design.md section 4.1). Angles in degrees.
 name: planar3
 robot: planar3
 dt: 0.03

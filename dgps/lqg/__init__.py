@@ -1,4 +1,4 @@
-"""Trajectory-distribution core and batched dualist LQG solver (DESIGN.md section 3, paper eqs. 6-12).
+"""Trajectory-distribution core and batched dualist LQG solver (docs/design.md section 3, paper eqs. 6-12).
 
 Pure torch; imports no simulator. Shapes are batch-first: M conditions, T steps, dX, dU, dZ = dX + dU.
 """

@@ -2,7 +2,7 @@
 
 Warp-language matrix expressions give every intermediate its own matrix value: `Q = Q + w * S`
 loads S, writes w * S, writes the sum and copies it back, 2 KB each at 16 x 16. In the fused
-sweep these copies, not the arithmetic, took most of the time (bench/NOTES.md, ninth session).
+sweep these copies, not the arithmetic, took most of the time (docs/performance.md, change 28).
 The functions here take their matrices by reference (`wp.ref`, also straight from an array
 element) and write the result in place, with the loops over a row's elements innermost so that
 the compiler vectorizes them.

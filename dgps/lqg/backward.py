@@ -1,4 +1,4 @@
-"""Batched max-entropy LQG backward pass for the augmented cost (DESIGN.md section 3).
+"""Batched max-entropy LQG backward pass for the augmented cost (docs/design.md sections 3.4-3.5).
 
 For multipliers of shape [M, C] (C candidates per condition) the augmented cost
     L~ = (L + eta P_prior + omega P_good - nu P_bad) / D,  D = eta + omega - nu

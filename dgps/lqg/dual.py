@@ -1,4 +1,4 @@
-"""Batched dual solver for the dualist LQG update (paper eqs. 6-12, DESIGN.md section 3).
+"""Batched dual solver for the dualist LQG update (paper eqs. 6-12, docs/design.md sections 3.6-3.7).
 
 Problem, per condition m:  min_p E_p[sum l]  s.t.  KL(p||prior) <= eps,  KL(p||good) <= chi,
 KL(p||bad) >= xi, with multipliers eta >= 0, 0 <= omega <= max_omega, 0 <= nu <= max_nu. For given
@@ -85,7 +85,8 @@ class DualistResult:
     """Per-condition result of `dualist_update` (all tensors [M] unless stated).
 
     kl_good / kl_bad are zeros when good / bad is not given. `fallback[m]` is one of
-    "none", "drop_bad", "drop_good_bad"; `feasible[m]` is False whenever a fallback was used.
+    "none", "drop_bad", "drop_good_bad" (infeasible="relax") or "capped" (infeasible="cap");
+    `feasible[m]` is False whenever a fallback was used.
     `status[m]` says how the solution was reached. n_passes: sequential batched sweeps.
     """
 

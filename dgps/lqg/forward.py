@@ -1,5 +1,5 @@
 """Forward pass (state-action marginals of a TVLG policy under linear-Gaussian dynamics) and the
-Laplace expected cost (DESIGN.md section 3).
+Laplace expected cost (docs/design.md section 3.2).
 
 The public functions take M-batched objects. The `*_batched` helpers take raw tensors with any
 number of leading batch axes that broadcast against the dynamics' [M] axis (the dual solver uses

@@ -1,5 +1,5 @@
 """KL divergence between trajectory distributions sharing dynamics and initial state, and the
-quadratic form of -log q(u|x) (DESIGN.md section 3).
+quadratic form of -log q(u|x) (docs/design.md section 3.3).
 
 KL(p||q) = sum_t E_{x~p_t} KL(N(K_p x + k_p, C_p) || N(K_q x + k_q, C_q)); the state marginals are
 those of p (the new distribution).

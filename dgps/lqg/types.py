@@ -1,4 +1,4 @@
-"""Validated, immutable linear-Gaussian objects of the LQG core (DESIGN.md section 3).
+"""Validated, immutable linear-Gaussian objects of the LQG core (docs/design.md section 3.1).
 
 All are batch-first: M conditions, T time steps, dX state, dU action, dZ = dX + dU.
 Every field is cast to float64 unless `dtype=` is given, and put on the first field's device.

@@ -1,7 +1,7 @@
 <?xml version="1.0"?>
 <!--
   arm7: a 7-DoF anthropomorphic right arm with humanoid proportions, written for this project
-  (stand-in for CENTAURO's right arm, whose model is not available; DESIGN.md section 4).
+  (stand-in for CENTAURO's right arm, whose model is not available; docs/design.md section 4.1).
 
   Frames: the base link is the right shoulder (fixed to the torso, which is not modelled):
   x forward, y to the robot's left (towards the torso), z up. At q = 0 the arm hangs straight

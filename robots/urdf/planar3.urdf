@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!--
-  planar3: the paper's 3-DoF planar arm (DESIGN.md section 4), written for this project.
+  planar3: the paper's 3-DoF planar arm (docs/design.md section 4.1), written for this project.
 
   Frames: base frame x forward, z up. All joint axes are vertical (+z), so the arm moves in the
   horizontal plane z = 0 and gravity (0, 0, -9.81) does no work on the joints. Every link lies
