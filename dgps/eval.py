@@ -399,14 +399,17 @@ def write_recording(ev: Evaluation, cfg: Config, out: Path) -> Path:
     comp, path = ev.comp, out / "eval.rrd"
     names = [c.name for c in ev.conditions]
     conds = [comp.task.conditions[c.cid] for c in ev.conditions]
-    rec = RolloutRecorder(path, run_name=f"{ev.run_dir.name}-eval{ev.iteration:03d}", time_stride=cfg.record_stride)
+    rec = RolloutRecorder(path, run_name=f"{ev.run_dir.name}-eval{ev.iteration:03d}", time_stride=cfg.record_stride,
+                          robot=comp.robot)
     try:
         rec.log_scene(torch.stack([c.target_position for c in conds]).numpy(),
                       torch.stack([c.obstacle_position for c in conds]).numpy(),
                       comp.task.obstacle_radius, comp.task.obstacle_height, names)
-        rec.log_rollouts(ev.iteration, names, _arm_points(comp, ev.policy_q), cfg.task.dt, label="policy")
+        rec.log_rollouts(ev.iteration, names, _arm_points(comp, ev.policy_q), cfg.task.dt, label="policy",
+                         q=ev.policy_q)
         if ev.noisy_q is not None:
-            rec.log_rollouts(ev.iteration, names, _arm_points(comp, ev.noisy_q), cfg.task.dt, label="noisy")
+            rec.log_rollouts(ev.iteration, names, _arm_points(comp, ev.noisy_q), cfg.task.dt, label="noisy",
+                             q=ev.noisy_q)
     finally:
         rec.close()
     return path

@@ -27,6 +27,7 @@ def test_short_run_writes_every_output(tmp_path, algo):
         assert all(r[key] not in ("", "nan", "inf") for r in table), key
     summary = read_summary(tmp_path / "rollouts.rrd")
     assert set(summary["/world/train_0/sample_0/arm"]) >= {"iteration", "sim_time"}
+    assert "/world/train_0/sample_0/links" in summary and "/world/test_0/policy/links" in summary
     assert "/world/train_0/obstacle" in summary and "/world/train_0/target" in summary
     assert "/world/test_0/policy/arm" in summary
     assert "iteration" in summary["/metrics/safe_cost_total"]
