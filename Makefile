@@ -47,29 +47,38 @@ bench-learning: $(STAMP)
 figures: $(STAMP)
 	$(PY) -m dgps.plots $(SWEEP) $(if $(OUT),--out $(OUT))
 
-# The sweeps behind RESULTS.md (issue 6): paper settings, seeds 0-4, N_JOBS parallel processes.
+# The sweeps behind RESULTS.md: seeds 0-9 on planar3 and 0-4 on arm7, N_JOBS parallel processes,
+# each experiment one command (make sweep-planar3, ...), then `make figures SWEEP=runs/sweeps/<task>`.
 N_JOBS ?= 2
-SEEDS  ?= 0,1,2,3,4
-SWEEP_ARGS = --multirun hydra/launcher=joblib hydra.launcher.n_jobs=$(N_JOBS) seed=$(SEEDS) \
+PLANAR_SEEDS ?= 0,1,2,3,4,5,6,7,8,9
+ARM_SEEDS    ?= 0,1,2,3,4
+PLANAR_ITERS ?= 25
+ARM_ITERS    ?= 50
+SWEEP_ARGS = --multirun hydra/launcher=joblib hydra.launcher.n_jobs=$(N_JOBS) \
 	record=false figures=false progress=false pipeline=false
+PLANAR = $(SWEEP_ARGS) task=planar3 seed=$(PLANAR_SEEDS) iterations=$(PLANAR_ITERS)
+ARM    = $(SWEEP_ARGS) task=arm7 seed=$(ARM_SEEDS) iterations=$(ARM_ITERS)
 sweeps: sweep-planar3 sweep-arm7 sweep-dynamics
 # one solver thread and no pipeline thread per job: N_JOBS processes already share the cores
 # (results do not depend on either)
 sweep-planar3 sweep-arm7 sweep-dynamics: export DGPS_LQG_THREADS = 1
 
+# MDGPS, B-MDGPS and D-MDGPS with the default bounds (bounds=relative), B- and D-MDGPS with the
+# authors' (bounds=authors), MDGPS without the 1/6 and 2/6 worst samples
 sweep-planar3: $(STAMP)
-	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=mdgps,bmdgps,dmdgps \
-		hydra.sweep.dir=runs/sweeps/planar3/main
-	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=mdgps_drop_worst algo.drop_worst=1,2 \
+	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps hydra.sweep.dir=runs/sweeps/planar3/main
+	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=authors hydra.sweep.dir=runs/sweeps/planar3/authors_bounds
+	$(PY) -m dgps.train $(PLANAR) algo=mdgps_drop_worst algo.drop_worst=1,2 \
 		hydra.sweep.dir=runs/sweeps/planar3/drop_worst
 
 sweep-arm7: $(STAMP)
-	$(PY) -m dgps.train $(SWEEP_ARGS) task=arm7 algo=mdgps,bmdgps,dmdgps \
-		hydra.sweep.dir=runs/sweeps/arm7/main
+	$(PY) -m dgps.train $(ARM) algo=mdgps,bmdgps,dmdgps hydra.sweep.dir=runs/sweeps/arm7/main
+	$(PY) -m dgps.train $(ARM) algo=bmdgps,dmdgps bounds=authors hydra.sweep.dir=runs/sweeps/arm7/authors_bounds
 
+# D-MDGPS with analytic dynamics; with sweep-planar3's fitted runs beside it, the paired
+# analytic - fitted comparison (make figures SWEEP=runs/sweeps/planar3)
 sweep-dynamics: $(STAMP)
-	$(PY) -m dgps.train $(SWEEP_ARGS) task=planar3 algo=dmdgps dynamics=analytic \
-		hydra.sweep.dir=runs/sweeps/planar3/analytic
+	$(PY) -m dgps.train $(PLANAR) algo=dmdgps dynamics=analytic hydra.sweep.dir=runs/sweeps/planar3/analytic
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

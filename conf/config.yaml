@@ -8,6 +8,8 @@ defaults:
   - task: planar3
   - algo: dmdgps
   - dynamics: fitted
+  # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/dualist_bounds.py)
+  - bounds: relative
   # last, so that it overrides the groups above: `preset=paper` restores the paper's settings
   - preset: default
   # and the task-specific part of the preset, where there is one (conf/preset_task/<preset>_<task>.yaml)
@@ -43,7 +45,11 @@ algo:
   init_step_mult: 1.0
   min_step_mult: 0.5
   max_step_mult: 3.0
-  adapt_dualist_bounds: false
+  good_bad_model: open_loop # g and b: open_loop (the authors', covariance good_bad_cov I), samples, local_cov, local (p_i re-centred on the samples)
+  dualist_bounds: fixed     # chi and xi: fixed (chi T, xi T, the authors'), authors_scaled, relative or adaptive (dgps/dualist_bounds.py)
+  chi_rel: 0.85             # relative/adaptive: KL(p_new || g) <= chi_rel KL(p_plain || g), p_plain the MDGPS step
+  xi_rel: 1.15              # relative/adaptive: KL(p_new || b) >= xi_rel KL(p_plain || b)
+  adapt_factor: 1.5         # adaptive: each update's gap change
   pbar_method: jacobian   # pbar from the network's Jacobian at the samples; the paper's regression: preset=paper
   dual_fallback: cap   # infeasible bounds: best dual within the caps (cap) or drop xi, then chi (relax)
   warm_multipliers: true   # dual solve tries last iteration's (omega, nu) first, kept only if KKT-certified

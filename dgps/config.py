@@ -98,11 +98,22 @@ class AlgoConfig:
     max_nu: float = 2.0
     n_good: int = 1
     n_bad: int = 1
-    good_bad_cov: float = 0.03
+    good_bad_cov: float = 0.03  # the good/bad covariance (open_loop: c I) or its floor (samples)
+    # how g and b are fitted (dgps/good_bad.py fit_good_bad): "open_loop" (the authors': the
+    # sample's actions, covariance good_bad_cov I), "samples" (residual covariance, floored),
+    # "local_cov" (open loop with p_i's covariance) or "local" (p_i re-centred on the samples)
+    good_bad_model: str = "open_loop"
+    # how chi and xi are set each iteration (dgps/dualist_bounds.py): "fixed" (chi T, xi T, the
+    # authors'), "authors_scaled" (their scaling by step_mult and the b/p cost ratio), "relative"
+    # (chi_rel KL(p_plain || g), xi_rel KL(p_plain || b), p_plain the MDGPS step) or "adaptive" (relative, factors adjusted by
+    # the improvement each update brought)
+    dualist_bounds: str = "fixed"
+    chi_rel: float = 0.85  # relative/adaptive: the update must end this fraction of the MDGPS step's KL to g
+    xi_rel: float = 1.15   # relative/adaptive: and this multiple of its KL to b
+    adapt_factor: float = 1.5  # adaptive: a bound's gap (1 - chi_rel, xi_rel - 1) widens or narrows by this
     init_step_mult: float = 1.0
     min_step_mult: float = 0.5
     max_step_mult: float = 3.0
-    adapt_dualist_bounds: bool = False
     pbar_method: str = "jacobian"  # or "regression" (preset=paper)
     dual_fallback: str = "cap"  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
     warm_multipliers: bool = True  # try last iteration's (omega, nu) first; kept only when KKT-certified
@@ -293,6 +304,14 @@ def validate(c: Config) -> None:
     if (a.use_good or a.use_bad) and a.n_good * a.use_good + a.n_bad * a.use_bad > c.samples:
         _fail("algo.n_good + algo.n_bad", a.n_good + a.n_bad, f"must be <= samples = {c.samples}")
     _positive("algo.good_bad_cov", a.good_bad_cov)
+    _choice("algo.good_bad_model", a.good_bad_model, ("open_loop", "samples", "local_cov", "local"))
+    _choice("algo.dualist_bounds", a.dualist_bounds, ("fixed", "authors_scaled", "relative", "adaptive"))
+    if not 0 < a.chi_rel <= 1:
+        _fail("algo.chi_rel", a.chi_rel, "must be in (0, 1]")
+    if not a.xi_rel >= 1:
+        _fail("algo.xi_rel", a.xi_rel, "must be >= 1")
+    if not a.adapt_factor > 1:
+        _fail("algo.adapt_factor", a.adapt_factor, "must be > 1")
     _positive("algo.min_step_mult", a.min_step_mult)
     if a.max_step_mult < a.min_step_mult:
         _fail("algo.max_step_mult", a.max_step_mult, f"must be >= algo.min_step_mult = {a.min_step_mult}")

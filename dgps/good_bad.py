@@ -1,4 +1,4 @@
-"""Good and bad trajectory distributions g_i, b_i (Algorithm 1 step 6, DESIGN.md section 3).
+"""Good and bad trajectory distributions g_i, b_i (Algorithm 1 step 6, docs/design.md section 3.10).
 
 Per condition the usable samples are ranked by total cost; g is fitted to the n_good lowest and
 b to the n_b highest by the same per-t regression as pbar (dgps.linearize_policy), with a fixed
@@ -14,7 +14,8 @@ import torch
 from dgps.lqg import LinearGaussianPolicy
 from dgps.samples import SampleBatch
 
-__all__ = ["rank_samples", "select_good_bad", "drop_worst_mask", "fit_trajectory_distribution"]
+__all__ = ["rank_samples", "select_good_bad", "drop_worst_mask", "fit_trajectory_distribution", "fit_good_bad",
+           "recentred_local", "GOOD_BAD_MODELS"]
 
 
 def _check_cost(cost: torch.Tensor, valid: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -96,7 +97,9 @@ def fit_trajectory_distribution(samples: SampleBatch, idx: torch.Tensor, cov: fl
 
     samples [M, N, T, ...], idx [M, n] (from select_good_bad). One sample: open loop, K = 0,
     k = its actions. Several: per-t regression of u on x (dgps.linearize_policy.fit_linear_gaussian,
-    prior K0 = 0). cov: a float c (c I) or [dU, dU]; cov_mode "fixed" uses it as the covariance,
+    prior K0 = 0). cov: a float c (c I), [dU, dU] or per condition and step [M, T, dU, dU] (for
+    example the local controller's own covariance, algo.good_bad_cov_mode=local); cov_mode "fixed"
+    uses it as the covariance,
     "floor" raises the fitted residual covariance's eigenvalues to at least those of c I
     (a float c is required there). Returns float64 K [M, T, dU, dX], k [M, T, dU], cov [M, T, dU, dU].
     """
@@ -118,8 +121,9 @@ def fit_trajectory_distribution(samples: SampleBatch, idx: torch.Tensor, cov: fl
     if cov_mode == "fixed":
         c = torch.as_tensor(cov, dtype=torch.float64, device=dev)
         c = c * eye if c.dim() == 0 else c
-        if tuple(c.shape) != (dU, dU):
-            raise ValueError(f"cov: expected a float or shape [dU, dU] = [{dU}, {dU}], got {list(c.shape)}")
+        if tuple(c.shape) not in ((dU, dU), (M, T, dU, dU)):
+            raise ValueError(f"cov: expected a float or shape [dU, dU] = [{dU}, {dU}] or [M, T, dU, dU] = "
+                             f"[{M}, {T}, {dU}, {dU}], got {list(c.shape)}")
         C = c.expand(M, T, dU, dU).contiguous()
     else:
         if isinstance(cov, torch.Tensor) and cov.numel() != 1:
@@ -131,3 +135,49 @@ def fit_trajectory_distribution(samples: SampleBatch, idx: torch.Tensor, cov: fl
         C = (V * ev.clamp_min(floor)[..., None, :]) @ V.mT
         C = 0.5 * (C + C.mT)
     return LinearGaussianPolicy(K, k, C)
+
+
+def recentred_local(samples: SampleBatch, idx: torch.Tensor, local: LinearGaussianPolicy) -> LinearGaussianPolicy:
+    """The local controller p_i re-centred on the selected samples: p_i's gains K and covariance,
+    with k_t chosen so that the mean action at each selected sample's state is that sample's action
+    (the mean of u - K x over the selected usable samples). KL(p_i || this) is then
+    0.5 sum_t d_t' C_t^-1 d_t with d_t the selected samples' mean deviation from p_i's mean action:
+    how far the best (worst) samples' exploration departed from p_i, in units of its own noise,
+    with no term from the gains (an open-loop g would pull K towards 0).
+
+    samples [M, N, T, ...], idx [M, n]; returns float64 K [M, T, dU, dX], k [M, T, dU], cov.
+    """
+    sub = samples.select(idx)
+    K = local.K.to(torch.float64)
+    x, u = sub.x.to(torch.float64), sub.u.to(torch.float64)
+    resid = u - (K.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1)  # [M, n, T, dU]
+    w = sub.usable().to(torch.float64)[:, :, None, None]
+    k = (resid * w).sum(1) / w.sum(1).clamp_min(1.0)
+    return LinearGaussianPolicy(K.clone(), k, local.cov.to(torch.float64).clone())
+
+
+GOOD_BAD_MODELS = ("open_loop", "samples", "local_cov", "local")
+
+
+def fit_good_bad(samples: SampleBatch, idx: torch.Tensor, model: str, cov: float,
+                 local: LinearGaussianPolicy) -> LinearGaussianPolicy:
+    """g or b for `algo.good_bad_model`:
+    - "open_loop": the authors' fit (one sample: its actions, K = 0) with covariance cov I;
+    - "samples": the same fit with the selected samples' residual covariance, floored at cov I
+      (with one sample, the floor);
+    - "local_cov": the open-loop fit with the current local controller's covariance;
+    - "local": `local` re-centred on the selected samples (`recentred_local`): its gains and
+      covariance, so that neither the covariance nor the feedback gains add to KL(local || g).
+      The loop passes p_i here, and with relative bounds re-centres the plain MDGPS step instead
+      (dgps.mdgps.iteration, step 8), so that the KL to g measures only the mean offset from
+      that step.
+    """
+    if model == "open_loop":
+        return fit_trajectory_distribution(samples, idx, cov)
+    if model == "samples":
+        return fit_trajectory_distribution(samples, idx, cov, cov_mode="floor")
+    if model == "local_cov":
+        return fit_trajectory_distribution(samples, idx, local.cov.to(torch.float64))
+    if model == "local":
+        return recentred_local(samples, idx, local)
+    raise ValueError(f"algo.good_bad_model: expected one of {GOOD_BAD_MODELS}, got {model!r}")

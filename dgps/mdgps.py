@@ -34,7 +34,8 @@ from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
 from dgps.sampling import (Rollouts, linear_gaussian_offset, simulate_features, simulate_linear_gaussian,
                            simulate_mlp)
-from dgps.step_size import adapted_dualist_bounds, update_step_mult
+from dgps.dualist_bounds import BoundState, adapt_relative_bounds, constraint_activity, dualist_bounds
+from dgps.step_size import update_step_mult
 
 log = logging.getLogger(__name__)
 
@@ -228,6 +229,7 @@ class AlgoState:
     ahead: dict | None = None
     omega: torch.Tensor | None = None  # [M], last multipliers of good / bad: the dual's warm pair
     nu: torch.Tensor | None = None
+    bounds: BoundState | None = None  # the adaptive dualist bounds' state (algo.dualist_bounds=adaptive)
 
 
 def laplace_costs(*triples, block: int = 64, backend: str = "auto") -> list[torch.Tensor]:
@@ -280,8 +282,12 @@ def initial_state(comp: Components) -> AlgoState:
     local = init_pd_policy(q0, cfg.horizon, task.dX, cfg.task.init.kp, cfg.task.init.kd,
                            cfg.task.init.variance, hold_torque=hold).to(comp.device)
     M = task.n_train
+    bounds = None
+    if cfg.algo.dualist_bounds == "adaptive":
+        bounds = BoundState(torch.full((M,), cfg.algo.chi_rel, dtype=torch.float64),
+                            torch.full((M,), cfg.algo.xi_rel, dtype=torch.float64))
     return AlgoState(0, local, torch.full((M,), cfg.algo.init_step_mult, dtype=torch.float64),
-                     torch.ones(M, dtype=torch.float64))
+                     torch.ones(M, dtype=torch.float64), bounds=bounds)
 
 
 def supervised_update(comp: Components, samples: SampleBatch, local: LinearGaussianPolicy,
@@ -301,7 +307,7 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
 
 def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: PhaseTimer) -> tuple[AlgoState, dict]:
     """One pass of Algorithm 1's loop body; returns the new state and this iteration's metrics."""
-    from dgps.good_bad import fit_trajectory_distribution, select_good_bad
+    from dgps.good_bad import fit_good_bad, recentred_local, select_good_bad
     from dgps.linearize_policy import linearize_policy
 
     cfg, a, task = comp.cfg, comp.cfg.algo, comp.task
@@ -323,11 +329,12 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         good = bad = good_idx = bad_idx = None
         if a.use_good or a.use_bad:
             good_idx, bad_idx = select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
-            good = fit_trajectory_distribution(samples, good_idx, a.good_bad_cov) if a.use_good else None
-            bad = fit_trajectory_distribution(samples, bad_idx, a.good_bad_cov) if a.use_bad else None
+            fit = lambda idx: fit_good_bad(samples, idx, a.good_bad_model, a.good_bad_cov, st.local)  # noqa: E731
+            good = fit(good_idx) if a.use_good else None
+            bad = fit(bad_idx) if a.use_bad else None
     with timer("step_size"):  # step 7
         # every Laplace expected cost this step needs, batched (laplace_costs)
-        adapt = a.adapt_dualist_bounds and (good is not None or bad is not None)
+        adapt = a.dualist_bounds == "authors_scaled" and (good is not None or bad is not None)
         triples = {}
         if st.prev is not None:
             p = st.prev
@@ -343,22 +350,31 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
             step_mult, _, _ = update_step_mult(st.step_mult, lc["prev_pbar"], lc["prev_local"], lc["pbar"],
                                                a.min_step_mult, a.max_step_mult)
         eps = a.base_kl_step * step_mult * T
-        chi = torch.full((M,), a.chi * T, dtype=torch.float64) if good is not None else None
-        xi = torch.full((M,), a.xi * T, dtype=torch.float64) if bad is not None else None
-        if adapt:
-            cur = lc["cur"]
-            bad_cost = lc.get("bad", cur)
-            chi_a, xi_a = adapted_dualist_bounds(torch.full((M,), a.chi * T, dtype=torch.float64),
-                                                 torch.full((M,), a.xi * T, dtype=torch.float64),
-                                                 step_mult, bad_cost, cur)
-            chi = chi_a if chi is not None else None
-            xi = xi_a if xi is not None else None
+        bounds = st.bounds
+        if bounds is not None and (good is not None or bad is not None):  # adaptive: last update's effect
+            bounds = adapt_relative_bounds(bounds, _mean_sample_cost(samples), a.adapt_factor)
     with timer("dual_solve"):  # step 8
+        reference = st.local
+        if a.dualist_bounds in ("relative", "adaptive") and (good is not None or bad is not None):
+            # the bounds are relative to where the plain MDGPS step would end (dgps/dualist_bounds.py)
+            plain = dualist_update(dyn, cost, pbar, eps=eps, eta_init=st.eta, infeasible=a.dual_fallback)
+            reference = _keep_failed(plain.policy, st.local, plain.ok if plain.ok is not None else ok_all(M))
+            if a.good_bad_model == "local":  # g and b re-centred on that step instead of on p_i
+                good = None if good is None else recentred_local(samples, good_idx, reference)
+                bad = None if bad is None else recentred_local(samples, bad_idx, reference)
+        chi, xi = dualist_bounds(
+            a.dualist_bounds, T=T, chi=a.chi, xi=a.xi, reference=reference, dynamics=dyn, good=good, bad=bad,
+            chi_rel=a.chi_rel if bounds is None else bounds.chi_rel,
+            xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step_mult,
+            cost_bad=lc.get("bad", lc.get("cur")), cost_current=lc.get("cur"))
         res = dualist_update(dyn, cost, pbar, good, bad, eps=eps, chi=chi, xi=xi, max_omega=a.max_omega,
                              max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback,
                              **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
-        ok = res.ok if res.ok is not None else torch.ones(M, dtype=torch.bool)
+        ok = res.ok if res.ok is not None else ok_all(M)
         new_local = _keep_failed(res.policy, st.local, ok)
+        if bounds is not None:  # what the adaptive rule judges at the next iteration
+            bounds = BoundState(bounds.chi_rel, bounds.xi_rel, bounds.last_cost,
+                                (res.omega.cpu() > 0) & ok.cpu(), (res.nu.cpu() > 0) & ok.cpu())
     # the next iteration's steps 3-4 need only new_local (seeded noise, the dynamics model's own
     # state): a thread runs them beside steps 9-10 (torch and Warp release the GIL in their
     # kernels). CPU only: Warp's scoped CUDA stream is per device, not per thread.
@@ -407,6 +423,12 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         "sample_dist_train": float(sample_dist.nanmean()),
         "n_passes": int(res.n_passes),
     }
+    act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, xi, res.nu, a.max_omega, a.max_nu)
+    if good is not None or bad is not None:
+        for name in ("good", "bad"):
+            if (good if name == "good" else bad) is not None:
+                for what in ("active", "met", "capped"):
+                    m[f"{name}_{what}_frac"] = float(act[f"{name}_{what}"].double().mean())
     if dist is not None:
         m["final_dist_train"] = float(dist[: M].nanmean())
         m["supervised_loss"] = sl_loss
@@ -421,6 +443,8 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"kl_prior_c{i}"] = float(res.kl_prior[i])
         m[f"kl_good_c{i}"] = float(res.kl_good[i])
         m[f"kl_bad_c{i}"] = float(res.kl_bad[i])
+        m[f"chi_c{i}"] = float(chi[i]) if chi is not None else float("nan")
+        m[f"xi_c{i}"] = float(xi[i]) if xi is not None else float("nan")
         m[f"eta_c{i}"] = float(res.eta[i])
         m[f"omega_c{i}"] = float(res.omega[i])
         m[f"nu_c{i}"] = float(res.nu[i])
@@ -433,9 +457,20 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
 
     new = AlgoState(k + 1, new_local, step_mult, warm(res.eta, st.eta),
                     prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost}, ahead=ahead,
-                    omega=warm(res.omega, st.omega), nu=warm(res.nu, st.nu))
+                    omega=warm(res.omega, st.omega), nu=warm(res.nu, st.nu), bounds=bounds)
     extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
     return new, {"metrics": m, **extras}
+
+
+def ok_all(M: int) -> torch.Tensor:
+    return torch.ones(M, dtype=torch.bool)
+
+
+def _mean_sample_cost(samples: SampleBatch) -> torch.Tensor:
+    """[M] mean total cost of each condition's usable samples (NaN where none is usable)."""
+    total = samples.total_cost().to(torch.float64).cpu()
+    usable = samples.usable().cpu()
+    return torch.where(usable, total, torch.full_like(total, float("nan"))).nanmean(1)
 
 
 def collect(comp: Components, local: LinearGaussianPolicy, k: int, timer: PhaseTimer):
@@ -550,6 +585,7 @@ def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows
         "format": CHECKPOINT_FORMAT, "config": _config_dict(comp.cfg),
         "iteration": st.iteration, "local": _lg_dict(st.local), "step_mult": st.step_mult.cpu(),
         "eta": st.eta.cpu(), "omega": st.omega, "nu": st.nu, "prev": prev,
+        "bounds": None if st.bounds is None else st.bounds.as_dict(),
         "policy": _to(comp.policy.state_dict(), "cpu"),
         "optimizer": _to(optimizer.state_dict(), "cpu"),
         "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
@@ -578,7 +614,8 @@ def restore_state(comp: Components, ck: dict, optimizer, generator) -> AlgoState
     comp.dynamics_model.load_state_dict(_to(ck["dynamics_model"], comp.device))
     prev = None if ck["prev"] is None else {k: _lg_obj(v, comp.device) for k, v in ck["prev"].items()}
     return AlgoState(ck["iteration"], _lg_obj(ck["local"], comp.device), ck["step_mult"].cpu(),
-                     ck["eta"].cpu(), prev, omega=ck.get("omega"), nu=ck.get("nu"))
+                     ck["eta"].cpu(), prev, omega=ck.get("omega"), nu=ck.get("nu"),
+                     bounds=None if ck.get("bounds") is None else BoundState.from_dict(ck["bounds"]))
 
 
 def _to(obj, device):
@@ -719,7 +756,7 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
         table.write()  # drop rows of an iteration that finished after its checkpoint was taken
     names = [f"train_{i}" for i in range(comp.task.n_train)] + [f"test_{i}" for i in range(len(comp.test_ids))]
     rec = RolloutRecorder(_recording_path(run_dir, resumed) if cfg.record else None, run_name=run_dir.name,
-                          spawn=cfg.spawn_viewer, time_stride=cfg.record_stride)
+                          spawn=cfg.spawn_viewer, time_stride=cfg.record_stride, robot=comp.robot)
     conds = comp.task.conditions
     rec.log_scene(torch.stack([c.target_position for c in conds]).numpy(),
                   torch.stack([c.obstacle_position for c in conds]).numpy(),
@@ -746,11 +783,11 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
                 q = out["rollouts"].q.view(M, N, cfg.horizon + 1, -1)
                 rec.log_rollouts(m["iteration"], names[:M], _arm_points(comp, q), cfg.task.dt,
                                  good=None if out["good_idx"] is None else out["good_idx"].cpu().numpy(),
-                                 bad=None if out["bad_idx"] is None else out["bad_idx"].cpu().numpy())
+                                 bad=None if out["bad_idx"] is None else out["bad_idx"].cpu().numpy(), q=q)
                 if out["global_rollouts"] is not None:
                     gq = out["global_rollouts"].q
                     rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt,
-                                     label="policy")
+                                     label="policy", q=gq[:, None])
             for name, sec in timer.seconds.items():
                 m[f"seconds_{name}"] = sec
             m["seconds_iteration"] = timer.total()

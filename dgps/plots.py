@@ -8,7 +8,7 @@ runs by (task, variant, dynamics), aggregates over seeds and writes
   fig4_final_distance_<task>.png  final distance, train and test (fig7_... for arm7);
   fitted_vs_analytic_<task>.png   safe cost, final distance, seconds per iteration;
   (a suffix _<dynamics> when the dynamics is not "fitted");
-- summary.json (per-group statistics, paired D-MDGPS vs MDGPS comparison, and analytic vs fitted
+- summary.json (per-group statistics, paired comparison of every variant against MDGPS on shared seeds, and analytic vs fitted
   dynamics of a variant run with both) and summary.md.
 
 Conventions (also in summary.json["conventions"]):
@@ -61,10 +61,11 @@ class Run:
     seed: int
     columns: dict[str, np.ndarray]
     n_rows: int
+    bounds: str = "fixed"
 
     @property
     def variant(self) -> str:
-        return variant_name(self.algo, self.drop_worst, self.samples)
+        return variant_name(self.algo, self.drop_worst, self.samples, self.bounds)
 
 
 @dataclass
@@ -91,10 +92,15 @@ class Group:
         return np.stack([r.columns[name][:n] for r in self.runs])
 
 
-def variant_name(algo: str, drop_worst: int, samples: int | None) -> str:
+def variant_name(algo: str, drop_worst: int, samples: int | None, bounds: str = "fixed") -> str:
+    """Display name; B-/D-MDGPS with a bound scheme other than the authors' fixed bounds get it
+    in parentheses (algo.dualist_bounds)."""
     if algo == "mdgps_drop_worst":
         return f"MDGPS no {drop_worst}/{samples if samples is not None else '?'} worst"
-    return VARIANT_NAMES.get(algo, algo)
+    name = VARIANT_NAMES.get(algo, algo)
+    if algo in ("bmdgps", "dmdgps") and bounds != "fixed":
+        name += f" ({bounds} bounds)"
+    return name
 
 
 # ---------------------------------------------------------------- reading
@@ -134,7 +140,8 @@ def _identity(run_dir: Path) -> dict:
             return {"task": str(cfg["task"]["name"]), "algo": str(algo["name"]),
                     "drop_worst": int(algo.get("drop_worst", 0) or 0),
                     "dynamics": str(cfg["dynamics"]["kind"]), "seed": int(cfg["seed"]),
-                    "samples": int(cfg["samples"]) if cfg.get("samples") is not None else None}
+                    "samples": int(cfg["samples"]) if cfg.get("samples") is not None else None,
+                    "bounds": str(algo.get("dualist_bounds", "fixed"))}
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{cfg_path}: missing or bad field ({exc!r}); expected task.name, "
                              "algo.name, algo.drop_worst, dynamics.kind, seed, samples") from exc
@@ -241,6 +248,9 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
     out: dict[str, float | int | None] = {}
     safe, touch = get("safe_cost_total"), get("n_touch")
     out["cum_safe_cost"] = _finite(np.sum(safe)) if safe is not None else None
+    # the paper's Fig. 3: MDGPS's safe cost peaks early (iteration 3); the height of that peak
+    out["peak_safe_cost"] = _finite(np.max(safe)) if safe is not None else None
+    out["peak_safe_cost_iteration"] = int(it[int(np.argmax(safe))]) if safe is not None else None
     out["n_touch_total"] = _finite(np.sum(touch)) if touch is not None else None
     for split in ("train", "test"):
         d = get(f"final_dist_{split}")
@@ -251,8 +261,13 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
     return out
 
 
-METRICS = ("cum_safe_cost", "n_touch_total", "iters_to_0.1_train", "iters_to_0.1_test",
-           "final_dist_train", "final_dist_test", "seconds_per_iteration")
+METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "peak_safe_cost_iteration",
+           "iters_to_0.1_train", "iters_to_0.1_test", "final_dist_train", "final_dist_test",
+           "seconds_per_iteration")
+# per-iteration fractions of conditions (metrics.csv, dgps.dualist_bounds.constraint_activity)
+ACTIVITY = ("good_active_frac", "good_met_frac", "good_capped_frac", "bad_active_frac", "bad_met_frac",
+            "bad_capped_frac")
+PAIRED_METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "final_dist_train", "final_dist_test")
 
 
 def summarize_group(g: Group) -> dict:
@@ -267,10 +282,17 @@ def summarize_group(g: Group) -> dict:
             has_col = f"final_dist_{m.rsplit('_', 1)[1]}" in g.runs[0].columns
             entry["n_never_reached"] = sum(v is None for v in vals) if has_col else None
         metrics[m] = entry
+    # fraction of all updates (conditions x iterations) in which each constraint was active, met,
+    # capped: per run the mean over its iterations, then the Student-t interval over seeds
+    activity = {}
+    for name in ACTIVITY:
+        curves = g.curve(name, n)
+        if curves is not None:
+            activity[name] = t_interval(np.nanmean(curves, axis=1).tolist())
     return {"task": g.task, "variant": g.variant, "dynamics": g.dynamics,
             "seeds": [r.seed for r in g.runs], "n_seeds": len(g.runs), "n_iterations": n,
             "max_iterations": max(r.n_rows for r in g.runs), "truncated_runs": g.truncated,
-            "metrics": metrics}
+            "metrics": metrics, "constraint_activity": activity}
 
 
 def bootstrap_mean_ci(d: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = BOOTSTRAP_SEED):
@@ -294,7 +316,7 @@ def paired(a: Group, b: Group) -> dict | None:
     n = min(a.n_iterations, b.n_iterations)
     out = {"task": a.task, "dynamics": a.dynamics, "a": a.variant, "b": b.variant,
            "difference": "a - b", "seeds": seeds, "n_iterations": n}
-    for m in ("cum_safe_cost", "final_dist_train", "final_dist_test"):
+    for m in PAIRED_METRICS:
         va = [run_scalars(ra[s], n)[m] for s in seeds]
         vb = [run_scalars(rb[s], n)[m] for s in seeds]
         if any(v is None for v in va + vb):
@@ -451,12 +473,25 @@ def markdown_table(summary: dict) -> str:
     lines.append("")
     lines.append("Mean ± 95 % Student-t half width over seeds; 'never': runs that never got within "
                  "0.1 m (left out of that mean).")
+    act = [g for g in summary["groups"].values() if g.get("constraint_activity")]
+    if act:
+        cols = [c for c in ACTIVITY if any(c in g["constraint_activity"] for g in act)]
+        lines += ["", "| task | dynamics | variant | " + " | ".join(c.replace("_frac", "").replace("_", " ")
+                                                                   for c in cols) + " |",
+                  "|" + "---|" * (3 + len(cols))]
+        for g in act:
+            cells = [_fmt(g["constraint_activity"].get(c), 2) for c in cols]
+            lines.append(f"| {g['task']} | {g['dynamics']} | {g['variant']} | " + " | ".join(cells) + " |")
+        lines.append("")
+        lines.append("Fraction of updates (conditions x iterations) in which each dualist constraint was "
+                     "active (multiplier > 0), met (bound holds to 10 %) or capped (multiplier at its cap, "
+                     "bound violated); mean ± 95 % interval over seeds.")
     if summary["paired"]:
         lines += ["", "| task | dynamics | a - b | seeds | metric | mean difference | "
                   "bootstrap 95 % | paired t p |", "|---|---|---|---|---|---|---|---|"]
         for p in summary["paired"]:
-            for m in ("cum_safe_cost", "final_dist_train", "final_dist_test"):
-                e = p[m]
+            for m in PAIRED_METRICS:
+                e = p.get(m)
                 if e is None:
                     continue
                 ci = "n/a" if e["bootstrap_ci95"] is None else \
@@ -491,8 +526,8 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
         "paired": [],
     }
     idx = {(g.task, g.variant, g.dynamics): g for g in groups}
-    for (task, variant, dyn), g in idx.items():
-        if variant == "D-MDGPS" and (task, "MDGPS", dyn) in idx:
+    for (task, variant, dyn), g in idx.items():  # every variant against MDGPS on the same seeds
+        if variant != "MDGPS" and (task, "MDGPS", dyn) in idx:
             p = paired(g, idx[(task, "MDGPS", dyn)])
             if p is not None:
                 summary["paired"].append(p)

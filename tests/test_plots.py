@@ -23,18 +23,20 @@ DMDGPS_LAST = {0: 0.06, 1: 0.05, 2: 0.19}  # D - M final distance: +0.01, -0.02,
 
 
 def _write_run(root, num, task, algo, dyn, seed, rows, *, safe, touch, dist, test, secs,
-               drop_worst=0, samples=6):
+               drop_worst=0, samples=6, bounds=None, extra=None):
     d = root / f"{num}_{task}_{algo}_{dyn}_s{seed}"
     d.mkdir(parents=True)
+    b = "" if bounds is None else f"  dualist_bounds: {bounds}\n"
     (d / "config_resolved.yaml").write_text(
-        f"task:\n  name: {task}\nalgo:\n  name: {algo}\n  drop_worst: {drop_worst}\n"
+        f"task:\n  name: {task}\nalgo:\n  name: {algo}\n  drop_worst: {drop_worst}\n{b}"
         f"dynamics:\n  kind: {dyn}\nseed: {seed}\nsamples: {samples}\niterations: 5\n")
+    extra = extra or {}
     with open(d / "metrics.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["iteration", "safe_cost_total", "n_touch", "final_dist_train",
-                    "final_dist_test", "fallback_c0", "seconds_iteration"])
+                    "final_dist_test", "fallback_c0", "seconds_iteration", *extra])
         for i in range(rows):
-            w.writerow([i, safe[i], touch[i], dist[i], test[i], "none", secs[i]])
+            w.writerow([i, safe[i], touch[i], dist[i], test[i], "none", secs[i], *(v[i] for v in extra.values())])
 
 
 def _make_sweep(root):
@@ -136,7 +138,7 @@ def test_single_seed_has_no_interval(summary):
 
 
 def test_paired_dmdgps_vs_mdgps(summary):
-    (p,) = [q for q in summary["paired"] if q["b"] == "MDGPS"]
+    (p,) = [q for q in summary["paired"] if q["b"] == "MDGPS" and q["a"] == "D-MDGPS"]
     assert (p["task"], p["dynamics"], p["a"], p["b"]) == ("planar3", "fitted", "D-MDGPS", "MDGPS")
     assert p["seeds"] == [0, 1, 2]
     c = p["cum_safe_cost"]
@@ -212,3 +214,34 @@ def test_folder_name_fallback_and_duplicate_seed(tmp_path):
     _write_run(tmp_path, 1, "planar3", "dmdgps", "analytic", 4, 2, **kw)
     with pytest.raises(ValueError, match="seed"):
         plots.summarize(tmp_path, out=tmp_path / "o", figures=False)
+
+
+def test_bound_schemes_are_separate_variants_with_their_activity(tmp_path):
+    """D-MDGPS with algo.dualist_bounds=relative is its own group, its constraint activity is the
+    mean over iterations then the interval over seeds, every variant is paired with MDGPS, and
+    the peak of the safe cost is found with its iteration."""
+    common = dict(touch=[0] * 4, dist=[1.0, 0.5, 0.2, 0.1], test=[1.0] * 4, secs=[1] * 4)
+    met = {0: [1.0, 0.5, 0.5, 1.0], 1: [0.0, 0.5, 0.5, 0.0]}  # per-run means 0.75 and 0.25
+    for seed in (0, 1):
+        _write_run(tmp_path, 3 * seed, "planar3", "mdgps", "fitted", seed, 4, safe=[1, 5, 2, 1], **common)
+        _write_run(tmp_path, 3 * seed + 1, "planar3", "dmdgps", "fitted", seed, 4, safe=[1, 2, 3, 1],
+                   bounds="fixed", **common)
+        _write_run(tmp_path, 3 * seed + 2, "planar3", "dmdgps", "fitted", seed, 4, safe=[1, 1, 1, 1],
+                   bounds="relative", extra={"good_met_frac": met[seed], "good_active_frac": [1.0] * 4},
+                   **common)
+    s = plots.summarize(tmp_path, out=tmp_path / "out", figures=False)
+    assert set(s["groups"]) == {"planar3 | MDGPS | fitted", "planar3 | D-MDGPS | fitted",
+                                "planar3 | D-MDGPS (relative bounds) | fitted"}
+    act = s["groups"]["planar3 | D-MDGPS (relative bounds) | fitted"]["constraint_activity"]
+    assert act["good_met_frac"]["mean"] == pytest.approx(0.5)
+    assert act["good_met_frac"]["ci95"] == pytest.approx(
+        [0.5 - stats.t.ppf(0.975, 1) * 0.25 * math.sqrt(2) / math.sqrt(2),
+         0.5 + stats.t.ppf(0.975, 1) * 0.25 * math.sqrt(2) / math.sqrt(2)])
+    assert act["good_active_frac"]["mean"] == pytest.approx(1.0)
+    assert s["groups"]["planar3 | D-MDGPS | fitted"]["constraint_activity"] == {}
+    pairs = {(p["a"], p["b"]) for p in s["paired"]}
+    assert pairs == {("D-MDGPS", "MDGPS"), ("D-MDGPS (relative bounds)", "MDGPS")}
+    m = s["groups"]["planar3 | MDGPS | fitted"]["metrics"]
+    assert m["peak_safe_cost"]["mean"] == pytest.approx(5.0) and m["peak_safe_cost_iteration"]["mean"] == 1
+    table = (tmp_path / "out" / "summary.md").read_text()
+    assert "| planar3 | fitted | D-MDGPS (relative bounds) | " in table and "good met" in table

@@ -14,5 +14,13 @@ algo:
   pbar_method: regression   # pbar by regression on the samples (the default: the network's Jacobian)
   clip_targets: false       # supervised targets as the local controller's mean, unclipped
   base_kl_step: 0.1         # eps per step (the authors' value)
+  # the authors' dualist bounds (conf/bounds/authors.yaml), whatever bounds= says
+  dualist_bounds: fixed
+  good_bad_model: open_loop
+  good_bad_cov: 0.03
+  chi: 0.4
+  xi: 60.0
+  max_omega: 0.1
+  max_nu: 2.0
 dynamics:
   fit_state: full           # regress the whole task state (the default: [q, qd], task rows by the kinematics)

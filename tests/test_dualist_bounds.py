@@ -1,0 +1,222 @@
+"""Dualist bound schemes (dgps/dualist_bounds.py): the KL's scales in closed form, relative bounds
+that bind and are met (or reported infeasible), the adaptive rule, the activity flags, and the
+loop's metrics."""
+import csv
+import math
+
+import pytest
+import torch
+
+from dgps.config import ConfigError
+from dgps.dualist_bounds import (BoundState, adapt_relative_bounds, constraint_activity, constraint_scales,
+                                 dualist_bounds)
+from dgps.lqg import LinearGaussianPolicy, dualist_update
+from dgps.lqg.kl import kl_divergence
+from dgps.lqg.testing import random_problem
+from dgps.mdgps import run
+from tests.loop_helpers import small_config
+
+F64 = torch.float64
+
+
+def _with_cov(p: LinearGaussianPolicy, c: float) -> LinearGaussianPolicy:
+    eye = torch.eye(p.dU, dtype=F64).expand(p.M, p.T, p.dU, p.dU)
+    return LinearGaussianPolicy(p.K.clone(), p.k.clone(), c * eye.contiguous())
+
+
+def test_kl_floor_from_the_covariances_alone_in_closed_form():
+    """Same means, Sigma_p = s I against Sigma_q = c I: KL = 0.5 T dU (s/c - 1 - log(s/c)), all of it
+    in the covariance part (the size of the authors' KL to g: s = 0.5, c = 0.03)."""
+    dyn, _, prior, _, _ = random_problem(M=2, T=20, dX=4, dU=3, seed=1)
+    s, c = 0.5, 0.03
+    p, q = _with_cov(prior, s), _with_cov(prior, c)
+    parts = constraint_scales(p, q, dyn)
+    expect = 0.5 * 20 * 3 * (s / c - 1 - math.log(s / c))
+    assert torch.allclose(parts["covariance"], torch.full((2,), expect, dtype=F64), rtol=1e-12)
+    assert torch.allclose(parts["mean"], torch.zeros(2, dtype=F64), atol=1e-12)
+    assert torch.allclose(parts["feedback"], torch.zeros(2, dtype=F64), atol=1e-12)
+    assert torch.allclose(parts["total"], kl_divergence(p, q, dyn), rtol=1e-12)
+
+
+def test_kl_split_sums_to_the_kl_for_different_means_and_gains():
+    dyn, _, prior, good, _ = random_problem(M=3, T=25, seed=2)
+    parts = constraint_scales(prior, good, dyn)
+    assert bool((parts["mean"] > 0).all()) and bool((parts["feedback"] > 0).all())
+    assert torch.allclose(parts["total"], kl_divergence(prior, good, dyn), rtol=1e-10)
+
+
+def test_fixed_bounds_are_the_authors_totals():
+    dyn, _, prior, good, bad = random_problem(M=3, T=25, seed=0)
+    chi, xi = dualist_bounds("fixed", T=25, chi=0.4, xi=60.0, reference=prior, dynamics=dyn, good=good, bad=bad)
+    assert torch.equal(chi, torch.full((3,), 10.0, dtype=F64)) and torch.equal(xi, torch.full((3,), 1500.0, dtype=F64))
+    chi, xi = dualist_bounds("fixed", T=25, chi=0.4, xi=60.0, reference=prior, dynamics=dyn, good=None, bad=bad)
+    assert chi is None and xi is not None
+    with pytest.raises(ValueError, match="algo.dualist_bounds"):
+        dualist_bounds("sometimes", T=25, chi=0.4, xi=60.0, reference=prior, dynamics=dyn, good=good, bad=bad)
+
+
+def _problem():
+    dyn, cost, prior, good, bad = random_problem(M=4, T=30, seed=3, good_shift=1.0, bad_shift=0.3)
+    return dyn, cost, prior, good, bad
+
+
+def test_relative_good_bound_binds_and_is_met():
+    """chi = chi_rel KL(p_plain || g), p_plain the MDGPS step: binding by construction, and met."""
+    dyn, cost, prior, good, _ = _problem()
+    eps = 0.5 * kl_divergence(good, prior, dyn)  # room to move most of the way to g
+    plain = dualist_update(dyn, cost, prior, eps=eps)
+    chi, _ = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=good,
+                            bad=None, chi_rel=0.7)
+    assert torch.allclose(chi, 0.7 * kl_divergence(plain.policy, good, dyn))
+    res = dualist_update(dyn, cost, prior, good, eps=eps, chi=chi, max_omega=1e4, infeasible="cap")
+    act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, None, res.nu, 1e4, 2.0)
+    assert bool(act["good_active"].all()) and bool(act["good_met"].all()) and not bool(act["good_capped"].any())
+    assert bool(res.feasible.all())
+    assert torch.allclose(res.kl_good, kl_divergence(res.policy, good, dyn), rtol=1e-8)
+    assert bool((res.kl_good <= 1.1 * chi).all())
+    assert bool((res.kl_prior <= 1.1 * eps).all())  # still inside the trust region
+
+
+def test_relative_good_bound_out_of_reach_is_reported_infeasible_and_capped():
+    dyn, cost, prior, good, _ = _problem()
+    eps = 0.5 * kl_divergence(good, prior, dyn)
+    plain = dualist_update(dyn, cost, prior, eps=eps)
+    chi, _ = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=good,
+                            bad=None, chi_rel=0.7)
+    res = dualist_update(dyn, cost, prior, good, eps=eps, chi=chi, max_omega=1e-6, infeasible="cap")
+    act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, None, res.nu, 1e-6, 2.0)
+    assert not bool(res.feasible.any())
+    assert bool(act["good_capped"].all()) and not bool(act["good_met"].any())
+    assert all(f == "capped" for f in res.fallback)
+
+
+def test_relative_bad_bound_binds_and_is_met():
+    dyn, cost, prior, _, bad = _problem()
+    eps = 0.05 * kl_divergence(prior, bad, dyn)
+    plain = dualist_update(dyn, cost, prior, eps=eps)
+    _, xi = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=None,
+                           bad=bad, xi_rel=1.2)
+    assert torch.allclose(xi, 1.2 * kl_divergence(plain.policy, bad, dyn))
+    res = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=1e4, infeasible="cap")
+    act = constraint_activity(res.kl_good, None, res.omega, res.kl_bad, xi, res.nu, 0.1, 1e4)
+    assert bool(act["bad_met"].all()) and bool(act["bad_active"].all()) and bool(res.feasible.all())
+    assert bool((res.kl_bad >= 0.9 * xi).all())
+    assert bool((res.kl_prior <= 1.1 * eps).all())
+
+
+def test_adaptive_rule_widens_after_gain_narrows_after_loss():
+    st = BoundState(torch.full((5,), 0.9, dtype=F64), torch.full((5,), 1.2, dtype=F64),
+                    last_cost=torch.tensor([10.0, 10.0, 10.0, float("nan"), 10.0], dtype=F64),
+                    good_active=torch.tensor([True, True, False, True, True]),
+                    bad_active=torch.tensor([True, False, True, True, True]))
+    now = torch.tensor([8.0, 12.0, 8.0, 8.0, 10.0], dtype=F64)
+    new = adapt_relative_bounds(st, now, factor=2.0)
+    # good gaps 0.1: x2 (cheaper, active), /2 (dearer, active), kept (inactive), kept (nan), kept (equal)
+    assert torch.allclose(new.chi_rel, torch.tensor([0.8, 0.95, 0.9, 0.9, 0.9], dtype=F64))
+    # bad gaps 0.2: x2, kept (inactive), x2, kept (nan), kept (equal)
+    assert torch.allclose(new.xi_rel, torch.tensor([1.4, 1.2, 1.4, 1.2, 1.2], dtype=F64))
+    assert torch.equal(new.last_cost, now)
+    # the gaps stay inside their limits
+    wide = BoundState(torch.full((1,), 0.11, dtype=F64), torch.full((1,), 1.001, dtype=F64),
+                      torch.tensor([1.0], dtype=F64), torch.tensor([True]), torch.tensor([True]))
+    w = adapt_relative_bounds(wide, torch.tensor([0.5], dtype=F64), 2.0)
+    assert float(w.chi_rel) == pytest.approx(0.1)  # gap capped at 0.9
+    n = adapt_relative_bounds(wide, torch.tensor([2.0], dtype=F64), 2.0)
+    assert float(n.xi_rel) == pytest.approx(1.01)  # gap floored at 0.01
+    # the first call only records the cost
+    first = adapt_relative_bounds(BoundState(torch.full((1,), 0.9, dtype=F64), torch.full((1,), 1.1, dtype=F64)),
+                                  torch.tensor([3.0], dtype=F64), 2.0)
+    assert float(first.chi_rel) == 0.9 and float(first.last_cost) == 3.0
+
+
+def test_activity_flags():
+    kl_good = torch.tensor([1.0, 5.0, 5.0], dtype=F64)
+    chi = torch.tensor([2.0, 2.0, 2.0], dtype=F64)
+    omega = torch.tensor([0.0, 0.1, 0.05], dtype=F64)
+    kl_bad = torch.tensor([10.0, 1.0, 1.0], dtype=F64)
+    xi = torch.tensor([5.0, 5.0, 5.0], dtype=F64)
+    nu = torch.tensor([0.0, 2.0, 1.0], dtype=F64)
+    a = constraint_activity(kl_good, chi, omega, kl_bad, xi, nu, max_omega=0.1, max_nu=2.0)
+    assert a["good_active"].tolist() == [False, True, True]
+    assert a["good_met"].tolist() == [True, False, False]
+    assert a["good_capped"].tolist() == [False, True, False]
+    assert a["bad_met"].tolist() == [True, False, False]
+    assert a["bad_capped"].tolist() == [False, True, False]
+    none = constraint_activity(kl_good, None, omega, kl_bad, None, nu, 0.1, 2.0)
+    assert not any(bool(v.any()) for v in none.values())
+
+
+@pytest.mark.parametrize("field,value", [("chi_rel", 1.5), ("chi_rel", 0.0), ("xi_rel", 0.5),
+                                         ("adapt_factor", 1.0), ("dualist_bounds", "loose"),
+                                         ("good_bad_model", "wide")])
+def test_bad_bound_settings_are_refused_by_name(field, value):
+    with pytest.raises(ConfigError, match=f"algo.{field}"):
+        small_config(f"algo.{field}={value}")
+
+
+def _metrics(path):
+    with open(path / "metrics.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.parametrize("scheme", ["relative", "adaptive"])
+def test_loop_relative_bounds_act_and_are_recorded(tmp_path, scheme):
+    """B-MDGPS with relative bounds: nu > 0 in its updates, the bound is finite and positive in
+    metrics.csv and the activity fractions are written; bounds=authors gives the fixed xi T."""
+    cfg = small_config("algo=bmdgps", f"algo.dualist_bounds={scheme}", "algo.xi_rel=2.0", "algo.max_nu=1e6",
+                       "algo.good_bad_model=local", "iterations=3", "record=false", "figures=false")
+    run(cfg, tmp_path / scheme)
+    rows = _metrics(tmp_path / scheme)
+    assert all(float(r["bad_active_frac"]) > 0 for r in rows)
+    assert all(0.0 <= float(r[f"bad_{w}_frac"]) <= 1.0 for r in rows for w in ("active", "met", "capped"))
+    assert all(float(r["xi_c0"]) > 0 and math.isfinite(float(r["xi_c0"])) for r in rows)
+    assert "good_active_frac" not in rows[0]  # B-MDGPS has no good constraint
+    fixed = small_config("algo=bmdgps", "bounds=authors", "iterations=3", "record=false", "figures=false")
+    run(fixed, tmp_path / "fixed")
+    assert all(float(r["xi_c0"]) == 60.0 * fixed.horizon for r in _metrics(tmp_path / "fixed"))
+
+
+def test_adaptive_state_survives_resume(tmp_path):
+    """The adaptive factors are checkpointed: 2 + 1 resumed iterations equal 3 straight ones."""
+    over = ("algo=dmdgps", "algo.dualist_bounds=adaptive", "algo.good_bad_model=local", "algo.max_omega=1e6",
+            "record=false", "figures=false")
+    run(small_config(*over, "iterations=3"), tmp_path / "straight")
+    run(small_config(*over, "iterations=2"), tmp_path / "resumed")
+    run(small_config(*over, "iterations=3"), tmp_path / "resumed")  # continues from its checkpoint
+    a, b = _metrics(tmp_path / "straight"), _metrics(tmp_path / "resumed")
+    strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("seconds")} for r in rows]  # noqa: E731
+    assert strip(a) == strip(b)
+
+
+def test_recentred_local_passes_through_the_sample_and_keeps_the_gains():
+    from dgps.good_bad import recentred_local
+    from dgps.samples import SampleBatch
+
+    dyn, _, prior, _, _ = random_problem(M=2, T=15, dX=4, dU=2, seed=4)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, 15, 4, generator=g, dtype=F64)
+    u = torch.randn(2, 3, 15, 2, generator=g, dtype=F64)
+    samples = SampleBatch(x, u, torch.zeros(2, 3, 15, dtype=F64))
+    idx = torch.tensor([[1], [2]])
+    q = recentred_local(samples, idx, prior)
+    assert torch.equal(q.K, prior.K) and torch.equal(q.cov, prior.cov)
+    for m, n in ((0, 1), (1, 2)):  # the mean action at the sample's states is its action
+        mean = (q.K[m] @ x[m, n].unsqueeze(-1)).squeeze(-1) + q.k[m]
+        assert torch.allclose(mean, u[m, n], atol=1e-12)
+    # KL(p_i || q) has no covariance or gain part: 0.5 sum_t d' C^-1 d with d = k_p - k_q
+    d = prior.k - q.k
+    expect = 0.5 * (d.unsqueeze(-2) @ torch.linalg.inv(prior.cov) @ d.unsqueeze(-1)).sum((-1, -2, -3))
+    assert torch.allclose(kl_divergence(prior, q, dyn), expect, rtol=1e-10)
+    parts = constraint_scales(prior, q, dyn)
+    assert torch.allclose(parts["covariance"], torch.zeros(2, dtype=F64), atol=1e-10)
+    assert torch.allclose(parts["feedback"], torch.zeros(2, dtype=F64), atol=1e-10)
+
+
+def test_bounds_groups_and_the_paper_preset():
+    rel = small_config().algo  # the default
+    assert (rel.dualist_bounds, rel.good_bad_model, rel.max_omega, rel.max_nu) == ("relative", "local", 1e4, 1e4)
+    for over in (["bounds=authors"], ["preset=paper"], ["bounds=adaptive", "preset=paper"]):
+        a = small_config(*over).algo
+        assert (a.dualist_bounds, a.good_bad_model, a.good_bad_cov, a.chi, a.xi, a.max_omega, a.max_nu) == \
+            ("fixed", "open_loop", 0.03, 0.4, 60.0, 0.1, 2.0), over
+    assert small_config("bounds=adaptive").algo.dualist_bounds == "adaptive"
