@@ -20,7 +20,8 @@ of that git revision; `--baseline-overrides "algo=dmdgps"` runs this tree with t
 replacing (or added to) the shared ones; both together run REV with the replaced overrides.
 
 `--jobs K` runs K processes at once, each with its own Warp kernel cache
-($WARP_CACHE_PATH/learning_job<k>, default .cache/warp/learning_job<k>); each training process
+($WARP_CACHE_PATH/learning_job<k>, default .cache/warp/learning_job<k>, seeded with the main
+cache's compiled modules before each run: `dgps.warp_cache`); each training process
 already uses about two threads, so on a 2-core machine more than one job slows every
 iteration. `--reuse` (with `--out` of an earlier run) keeps the runs whose metrics.csv already
 has the requested number of iterations; every other run starts afresh (its directory is
@@ -55,6 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.worktree import WorktreeError, revision_tree
+from dgps.warp_cache import seed_cache
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.10, 0.05)  # metres
@@ -593,6 +595,8 @@ class Runner:
         try:
             if self.stopping.is_set():
                 return RunResult(job.seed, "failed", str(d), error="not started (interrupted)")
+            # the slot's own cache, holding the main cache's modules: a job compiles only what it lacks
+            seed_cache(self.cache_base, self.cache_dir(slot))
             env = dict(os.environ, PYTHONPATH=str(job.variant.tree), PYTHONHASHSEED="0",
                        WARP_CACHE_PATH=str(self.cache_dir(slot)))
             t0 = time.perf_counter()

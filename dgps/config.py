@@ -26,8 +26,8 @@ class ConfigError(ValueError):
 @dataclass
 class ConditionConfig:
     q0: list[float] = field(default_factory=list)  # initial joints, degrees
-    target: list[float] = field(default_factory=list)  # planar3: x, y, yaw deg; arm7: x, y, z, roll, pitch, yaw deg
-    obstacle: list[float] = field(default_factory=list)  # planar3: x, y; arm7: x, y, z (cylinder centre)
+    target: list[float] = field(default_factory=list)  # planar: x, y, yaw deg; spatial: x, y, z, roll, pitch, yaw deg
+    obstacle: list[float] = field(default_factory=list)  # planar: x, y; spatial: x, y, z (cylinder centre)
 
 
 @dataclass
@@ -68,7 +68,12 @@ class InitConfig:
 @dataclass
 class TaskConfig:
     name: str = "planar3"
-    robot: str = "planar3"
+    robot: str = "planar3"  # a robot of robots/urdf/ by name, or a path to a .urdf file
+    # planar (x, y, yaw) or spatial (position, rotation) task features. None (the default) decides
+    # from the robot: planar when every joint axis is along z. None, not a string "auto": a
+    # checkpoint written before this field existed holds no value for it, which must compare equal
+    # for the run to resume (dgps.mdgps._check_resumable)
+    planar: Optional[bool] = None
     dt: float = 0.03
     substeps: int = 30
     obstacle_radius: float = 0.05
@@ -175,11 +180,27 @@ def to_typed(cfg: DictConfig | dict, check_task: bool = True) -> Config:
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or "?"
         msg = str(e).splitlines()[0]
+        if "is not a valid bool" in msg:  # OmegaConf names the type, not the values it accepts
+            msg += "; allowed: true, false" + (", null" if _field_is_optional(key) else "")
         raise ConfigError(f"config error: {key}: {msg}") from None
     validate(typed)
     if check_task:
         validate_task(typed)
     return typed
+
+
+def _field_is_optional(key: str) -> bool:
+    """Whether the schema field at the dotted `key` ('task.planar') accepts null."""
+    import dataclasses
+    import typing
+
+    cls: Any = Config
+    for part in key.split("."):
+        fields = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
+        if part not in fields:
+            return False
+        cls = typing.get_type_hints(cls)[part]
+    return type(None) in typing.get_args(cls)
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:

@@ -23,7 +23,8 @@ import secrets
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-import torch
+# torch is imported where checkpoints are read or written, not here: dgps.train removes the
+# directory of a failed or interrupted start with this module, which must not wait for torch
 
 LOCK_NAME = ".lock"
 RESOLVED_CONFIG_NAME = "config_resolved.yaml"
@@ -84,12 +85,16 @@ def save_checkpoint(path: Path, state: dict[str, Any], before_replace: Callable[
 
     assert_finite(state, f"checkpoint {Path(path).name}")
 
+    import torch
+
     buf = io.BytesIO()
     torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue(), before_replace)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
+    import torch
+
     return torch.load(path, map_location="cpu", weights_only=False)
 
 

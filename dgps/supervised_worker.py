@@ -11,11 +11,16 @@ bitwise those of the in-process eager loop (tests/test_supervised_worker.py). It
 plain `python -m dgps.supervised_worker` subprocess, not multiprocessing's spawn, which would
 re-import the parent's main module (hydra, warp) in the child. Messages are pickled tuples over
 two pipes; a child that died is restarted once per call, and an error in it is raised here.
+
+Ctrl-C is the parent's to handle: the child runs in a process group of its own and ignores
+SIGINT, so a terminal's Ctrl-C neither kills it mid-step (the parent finishes the iteration with
+it before stopping) nor prints its traceback; it exits, quietly, when the parent's pipe closes.
 """
 from __future__ import annotations
 
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import threading
@@ -56,7 +61,8 @@ class SupervisedWorker:
         from_child_r, from_child_w = os.pipe()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "dgps.supervised_worker", str(to_child_r), str(from_child_w), str(self.threads)],
-            pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL)
+            pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL,
+            process_group=0)  # out of the terminal's foreground group: Ctrl-C goes to the parent only
         os.close(to_child_r)
         os.close(from_child_w)
         self._send = os.fdopen(to_child_w, "wb")
@@ -120,7 +126,7 @@ def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
     while True:
         try:
             args = pickle.load(recv)
-        except EOFError:  # the parent closed the pipe or exited
+        except (EOFError, OSError, pickle.UnpicklingError):  # the parent closed the pipe or exited
             return
         try:
             theta, exp_avg, exp_avg_sq = args[0], args[1], args[2]
@@ -128,9 +134,17 @@ def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
             out = (theta, exp_avg, exp_avg_sq, losses)
         except Exception:  # noqa: BLE001 - reported to the parent, which raises it
             out = traceback.format_exc()
-        pickle.dump(out, send, protocol=pickle.HIGHEST_PROTOCOL)
-        send.flush()
+        try:
+            pickle.dump(out, send, protocol=pickle.HIGHEST_PROTOCOL)
+            send.flush()
+        except OSError:  # the parent exited mid-step (stopped by Ctrl-C): nobody to answer
+            try:
+                send.close()  # now, quietly: at exit the unflushed bytes would fail again, noisily
+            except OSError:
+                pass
+            return
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # before torch's import: see the module docstring
     _serve(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))

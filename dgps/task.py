@@ -3,12 +3,14 @@
 A condition i is (q0 [n], target pose [4, 4], obstacle pose [4, 4]); the obstacle is a vertical
 cylinder (yaw 0) centred at the obstacle position. The state (docs/design.md section 4.3, paper V-A/V-B) is
 
-    planar3 (dX = 12): x = [q (3), qd (3), g (3), o (3)]
+    planar, e.g. planar3 (dX = 12): x = [q (3), qd (3), g (3), o (3)]
         g = (ee_x - t_x, ee_y - t_y, ee_yaw - t_yaw),  o = (ee_x - o_x, ee_y - o_y, ee_yaw)
-    arm7 (dX = 26):    x = [q (7), qd (7), g (6), o (6)]
+    spatial, e.g. arm7 (dX = 26):    x = [q (7), qd (7), g (6), o (6)]
         g = (p_ee - p_t, log(R_t' R_ee)),                     o = (p_ee - p_o, log(R_ee))
 
-with positions in the base (world) frame; ee_yaw the continuous yaw0 + sum_i a_i q_i of the planar
+(planar: a robot whose end effector moves in a horizontal plane, every joint axis along z, read off
+the model by `moves_in_horizontal_plane`, or as `task.planar` forces; spatial: any other) with
+positions in the base (world) frame; ee_yaw the continuous yaw0 + sum_i a_i q_i of the planar
 chain (`task.yaw = "unwrapped"`, the default; t_yaw in (-pi, pi]) or, with `task.yaw = "wrapped"`,
 atan2(R_10, R_00) and both yaw terms wrapped to (-pi, pi]; and log the rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix:
 the rotation error expressed in the target frame. Everything comes from the robot's forward
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import torch
 
@@ -34,6 +36,7 @@ __all__ = [
     "TaskConfig",
     "ReachingTask",
     "StateLayout",
+    "moves_in_horizontal_plane",
     "planar3_task_config",
     "arm7_task_config",
     "planar3_task",
@@ -131,6 +134,33 @@ def _planar_yaw_line(robot: Any) -> tuple:
     return (yaw0, *(float(v) for v in a))
 
 
+def moves_in_horizontal_plane(robot: Any) -> bool:
+    """Whether the robot's end effector moves in a horizontal plane, as a planar arm's does: every
+    joint axis along +-z, so the EE Jacobian's rows vz, wx, wy vanish. Read off the model (at
+    q = 0 and random configurations, since one configuration can hide a tilted axis), not the
+    robot's name: a URDF given by path carries no name the task could trust."""
+    n = robot.n_joints
+    gen = torch.Generator().manual_seed(0)
+    q = torch.cat([torch.zeros(1, n, dtype=_F64),
+                   (torch.rand(8, n, generator=gen, dtype=_F64) * 2 - 1) * math.pi])
+    J = robot.ee_jacobian(q).to(_F64)
+    return bool(J[:, 2:5].abs().max() < 1e-9)
+
+
+def _resolve_planar(option: Any, robot: Any) -> bool:
+    """task.planar: None (auto) -> from the robot; True/False force the features (True is refused
+    for a robot whose end effector leaves the horizontal plane: the planar features would drop
+    its height and tilt)."""
+    if option is None:
+        return moves_in_horizontal_plane(robot)
+    if not isinstance(option, bool):
+        raise ValueError(f"planar: expected null (decide from the robot), true or false, got {option!r}")
+    if option and not moves_in_horizontal_plane(robot):
+        raise ValueError("planar: the robot's end effector does not move in a horizontal plane (its joint "
+                         "axes are not all along z); use null (decide from the robot) or false")
+    return option
+
+
 # ---------------------------------------------------------------------------- configs
 @dataclass
 class ConditionConfig:
@@ -159,6 +189,7 @@ class TaskConfig:
     test: list = field(default_factory=lambda: [ConditionConfig(list(_PLANAR_Q0), t, o) for t, o in _PLANAR_TEST])
     cost: CostConfig = field(default_factory=planar3_cost_config)
     yaw: str = "unwrapped"
+    planar: Optional[bool] = None  # planar (x, y, yaw) or spatial features; None: from the robot
 
 
 # planar3's stage distance weight (conf/task/planar3.yaml): w1 / w4 = 10 as in the paper's arm7 cost;
@@ -295,7 +326,7 @@ class ReachingTask:
             raise ValueError("train: needs at least one condition")
         n = self.robot.n_joints
         if self.planar and n != 3:
-            raise ValueError(f"robot: a planar task needs 3 joints, got {n}")
+            raise ValueError(f"robot: a planar task needs 3 joints, got {n} (task.planar=false: spatial features)")
         for c in self.conditions:
             if tuple(c.q0.shape) != (n,):
                 raise ValueError(f"Condition.q0: expected shape [{n}], got {list(c.q0.shape)}")
@@ -316,7 +347,7 @@ class ReachingTask:
             from robots import load_robot
 
             robot = load_robot(rname)
-        planar = rname.startswith("planar")
+        planar = _resolve_planar(_get(cfg, "planar"), robot)
         n = robot.n_joints
         radius = float(_get(cfg, "obstacle_radius", 0.05))
         height = float(_get(cfg, "obstacle_height", 0.4))

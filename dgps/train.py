@@ -6,7 +6,9 @@ directory (resolved config, metrics.csv, checkpoints/, rollouts.rrd, figures/).
 Resume: `python -m dgps.train resume=<run dir>` (or running again with the same hydra.run.dir)
 continues from <run dir>/checkpoints/last.pt with the run's own config; only the run-control fields
 (iterations, device, record, figures, progress, ...; `dgps.config.RUN_CONTROL_FIELDS`) may be changed
-on the command line. The continuation's recording goes to rollouts.resume<k>.rrd.
+on the command line. The continuation's recording goes to rollouts.resume<k>.rrd. `resume=` runs
+Hydra in <run dir> itself (`_resume_in_place`): the session's log is appended to <run dir>/train.log
+and no other run directory is created.
 
 Run directory: one live run at a time. The run holds an exclusive lock on <run dir>/.lock
 (`dgps.run_io.lock_run_dir`) from before it writes anything there until it exits; a second run
@@ -21,7 +23,9 @@ refused before Hydra composes anything or creates a run directory, naming the ne
 Exit status: 0 done; 2 a user error (bad config, a mistyped key or option, robot file or
 checkpoint, run directory in use: one line on stderr, no traceback); 3 the run refused to write a
 non-finite state (the last checkpoint is intact); 128 + signal number when SIGINT/SIGTERM stopped
-it after a consistent checkpoint.
+it after a consistent checkpoint; 130 when Ctrl-C stopped it at start-up or, pressed a second
+time, mid-iteration. Either way one line on stderr says where it stopped and how to resume, no
+traceback (`dgps.interrupt`).
 """
 from __future__ import annotations
 
@@ -29,9 +33,10 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import hydra
-from omegaconf import DictConfig
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 log = logging.getLogger("dgps.train")
@@ -41,15 +46,21 @@ def _isolate_warp_cache() -> None:
     """Parallel launchers run jobs in separate processes: give each its own Warp kernel cache.
 
     Warp reads the path once, at initialization, so a reused worker process keeps the cache of its
-    first job: one cache per worker process, never shared by two processes at once.
+    first job: one cache per worker process, never shared by two processes at once. The job's
+    cache starts with the main cache's compiled modules (`dgps.warp_cache.seed_cache`), so a job
+    compiles only what the main cache lacks.
     """
     from hydra.core.hydra_config import HydraConfig
 
+    from dgps.warp_cache import seed_cache, warp_cache_in_use
+
     hc = HydraConfig.get()
     target = str(hc.launcher.get("_target_", ""))
-    if "joblib" in target or "submitit" in target:
+    if ("joblib" in target or "submitit" in target) and warp_cache_in_use() is None:
         base = os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache" / "warp"))
-        os.environ["WARP_CACHE_PATH"] = str(Path(base) / f"job{hc.job.num}")
+        job = Path(base) / f"job{hc.job.num}"
+        seed_cache(base, job)
+        os.environ["WARP_CACHE_PATH"] = str(job)
 
 
 def _explicit_keys() -> list[str]:
@@ -89,8 +100,8 @@ def _fresh_hydra_files() -> list[Path] | None:
     return files
 
 
-def _refuse(message: str, fresh_files: list[Path] | None) -> None:
-    """Exit 2 with one line on stderr; remove Hydra's output directory if this launch put only
+def _refuse(message: str, fresh_files: list[Path] | None, status: int = 2) -> None:
+    """Exit `status` with one line on stderr; remove Hydra's output directory if this launch put only
     Hydra's own files there (`_fresh_hydra_files`), so a failed start leaves no empty run directory."""
     from hydra.core.hydra_config import HydraConfig
 
@@ -103,7 +114,7 @@ def _refuse(message: str, fresh_files: list[Path] | None) -> None:
 
         remove_dir_holding_only(Path(HydraConfig.get().runtime.output_dir).resolve(), fresh_files)
     print(message, file=sys.stderr)
-    sys.exit(2)
+    sys.exit(status)
 
 
 def prepare(cfg: DictConfig):
@@ -155,12 +166,53 @@ def _overrides_to_check(argv: list[str]) -> list[str] | None:
     return args.overrides
 
 
+def _resume_in_place(argv: list[str]) -> list[str]:
+    """`resume=<run dir>` -> the same command line with `hydra.run.dir=<run dir>` and
+    `hydra.output_subdir=null` added, so that the resumed session logs into <run dir>/train.log and
+    Hydra creates no directory of its own (it would be named after the default task and algorithm,
+    not the resumed run's) and keeps the run's `.hydra/` record of how it was first launched.
+
+    Unchanged when there is nothing to redirect: no resume (or null), a sweep, hydra.run.dir given
+    on the command line (the user's choice), or no checkpoint in the directory, where `prepare`
+    refuses as before and the start removes the directory Hydra made for it. A path Hydra's
+    override grammar cannot quote (both quote characters, or `${`, which it would interpolate)
+    keeps Hydra's directory too."""
+    import contextlib
+    import io
+
+    from hydra._internal.utils import get_args_parser
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            args = get_args_parser().parse_args(argv)
+        overrides = OverridesParser.create().parse_overrides(args.overrides)
+    except Exception:  # noqa: BLE001 - Hydra reports a command line it cannot parse itself
+        return argv
+    if args.multirun or any(o.key_or_group.startswith("hydra.run.dir") for o in overrides):
+        return argv
+    resume = [o.value() for o in overrides if o.key_or_group == "resume" and not o.is_delete()]
+    if not resume or not isinstance(resume[-1], str) or not resume[-1]:
+        return argv
+    run_dir = os.path.abspath(os.path.expanduser(resume[-1]))
+    if not os.path.isfile(os.path.join(run_dir, "checkpoints", "last.pt")) or "${" in run_dir:
+        return argv
+    quote = "'" if "'" not in run_dir else '"'
+    if quote in run_dir:
+        return argv
+    return [*argv, f"hydra.run.dir={quote}{run_dir}{quote}", "hydra.output_subdir=null"]
+
+
 def cli() -> None:
     """`python -m dgps.train` and `dgps-train`: refuse a mistyped key or config-group option with
     one line naming the nearest valid ones (exit 2), then run Hydra's `main` as before.
 
     Here, not in `main`: Hydra applies the overrides before `main`'s body runs, and reports a
-    failure itself (several lines, exit 1), so the check has to come first."""
+    failure itself (several lines, exit 1), so the check has to come first. Ctrl-C from here on is
+    `dgps.interrupt`'s: one line, exit 130."""
+    from dgps import interrupt
+
+    interrupt.install()
     from dgps.config import ConfigError
     from dgps.config_keys import check_overrides
 
@@ -171,33 +223,70 @@ def cli() -> None:
         except ConfigError as e:
             print(str(e), file=sys.stderr)
             sys.exit(2)
+    sys.argv[1:] = _resume_in_place(sys.argv[1:])
     main()
 
 
-@hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
-def main(cfg: DictConfig) -> float:
+def main():
+    """Hydra's entry point: compose conf/ with the command line's overrides and run `_job`.
+
+    hydra is imported here, not at the module's top, so that it loads under `cli`'s Ctrl-C handler."""
+    import hydra
+
+    return hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)(_job)()
+
+
+INTERRUPTED_AT_START = "interrupted during start-up; nothing was run"
+
+
+def _job(cfg: DictConfig) -> float:
+    from dgps import interrupt
     from dgps.config import ConfigError
-    from dgps.run_io import RunDirInUse, lock_run_dir
 
     fresh_files = _fresh_hydra_files()
+    if interrupt.pressed():  # during the imports or Hydra's composition
+        _refuse(INTERRUPTED_AT_START, fresh_files, interrupt.EXIT_INTERRUPTED)
     try:
         typed, run_dir = prepare(cfg)
     except ConfigError as e:
         _refuse(str(e), fresh_files)
-    _isolate_warp_cache()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if interrupt.pressed():
+        _refuse(INTERRUPTED_AT_START, fresh_files, interrupt.EXIT_INTERRUPTED)
+    interrupt.raise_from_now_on()
     try:
-        lock = lock_run_dir(run_dir)  # before the first write: never touch a live run's files
-    except RunDirInUse as e:
-        _refuse(str(e), fresh_files)
-    with lock:
-        rows = _train(typed, run_dir)
+        from dgps.run_io import RunDirInUse, lock_run_dir
+
+        _isolate_warp_cache()
+        run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            lock = lock_run_dir(run_dir)  # before the first write: never touch a live run's files
+        except RunDirInUse as e:
+            _refuse(str(e), fresh_files)
+        with lock:
+            rows = _train(typed, run_dir)
+    except KeyboardInterrupt:  # during the model build, or a second Ctrl-C in the loop: stop now
+        _stop(run_dir, interrupt.EXIT_INTERRUPTED)
+    except Exception:
+        if not interrupt.pressed():
+            raise
+        _stop(run_dir, interrupt.EXIT_INTERRUPTED)  # an error the interruption caused (a broken import)
+    if getattr(rows, "stopped_by", None):  # the first Ctrl-C (or SIGTERM) in the loop: stopped after a checkpoint
+        _stop(run_dir, 128 + int(rows.stopped_by))
     log.info("run directory: %s", run_dir)
     print(f"run directory: {run_dir}")
-    if getattr(rows, "stopped_by", None):
-        sys.exit(128 + int(rows.stopped_by))
     last = rows[-1].get("final_dist_train") if rows else None
     return float("nan") if last is None else float(last)
+
+
+def _stop(run_dir: Path, status: int) -> None:
+    """One line naming where the run stopped and how to go on (`dgps.interrupt.message`), exit `status`."""
+    from dgps import interrupt
+
+    interrupt.leave_on_next()
+    text = interrupt.message(run_dir)
+    log.info("%s", text)
+    print(text, file=sys.stderr)
+    sys.exit(status)
 
 
 def _train(typed, run_dir: Path):

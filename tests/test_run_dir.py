@@ -147,3 +147,25 @@ def test_written_files_get_the_umasks_permissions(tmp_path, umask):
     for name in ("a.bin", "metrics.csv", "last.pt"):
         assert mode(tmp_path / name) == 0o666 & ~umask, (name, oct(mode(tmp_path / name)))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "last.pt", "metrics.csv"]  # no temporaries
+
+
+def test_resume_logs_into_the_resumed_directory_and_creates_no_other(tmp_path):
+    # relative paths from the working directory, where Hydra's default run directory (runs/...) goes
+    env = dict(os.environ, HYDRA_FULL_ERROR="0", PYTHONPATH=str(ROOT))
+    env.pop("DGPS_TEST_KILL_AT", None)
+
+    def start(*extra):
+        return subprocess.run([sys.executable, "-m", "dgps.train", *ARGS, *extra], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=300)
+
+    p = start("hydra.run.dir=runs/first")
+    assert p.returncode == 0, p.stderr[-2000:]
+    launch = (tmp_path / "runs/first/.hydra/overrides.yaml").read_text()
+    p = start("resume=runs/first", "iterations=2")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert sorted(d.name for d in (tmp_path / "runs").iterdir()) == ["first"]
+    log = (tmp_path / "runs/first/train.log").read_text()
+    assert "resumed from runs/first/checkpoints/last.pt at iteration 1" in log
+    assert log.count("run directory: ") == 2  # the first session's log kept, the resumed one appended
+    assert (tmp_path / "runs/first/.hydra/overrides.yaml").read_text() == launch  # how it was launched
+    assert len((tmp_path / "runs/first/metrics.csv").read_text().strip().splitlines()) == 3

@@ -2,7 +2,8 @@
 # Conditions designed against the URDF (dgps/task.py documents how); angles in degrees.
 # Note: the initial hand is already within d_safe = 0.217 m of each obstacle (hinge active at t = 0).
 name: arm7
-robot: arm7
+robot: arm7     # a robot of robots/urdf/ by name, or a path to a .urdf file
+planar: null    # planar (x, y, yaw) or spatial task features; null: from the robot (planar when every joint axis is along z)
 dt: 0.03
 substeps: 30
 obstacle_radius: 0.06

@@ -1,6 +1,7 @@
 # The paper's 3-DoF planar arm (docs/design.md section 4.1). Angles in degrees.
 name: planar3
-robot: planar3
+robot: planar3  # a robot of robots/urdf/ by name, or a path to a .urdf file
+planar: null    # planar (x, y, yaw) or spatial task features; null: from the robot (planar when every joint axis is along z)
 dt: 0.03
 substeps: 30
 obstacle_radius: 0.05
