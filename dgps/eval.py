@@ -448,6 +448,9 @@ def format_table(ev: Evaluation) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (0, or 2 after one line on stderr)."""
+    from dgps.console import quiet_warp
+
+    quiet_warp()
     try:
         args = parse_args(sys.argv[1:] if argv is None else list(argv))
         ev, cfg = run_evaluation(args)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import atexit
 import concurrent.futures
+import contextlib
 import logging
 import time
 from contextlib import contextmanager
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from dgps.config import Config
+from dgps.console import folded_warnings
 from dgps.guards import mean_expansion_over_usable
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
@@ -763,6 +765,8 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
                   comp.task.obstacle_radius, comp.task.obstacle_height, names)
     stop = _StopFlag()
     bar = _progress(cfg, st.iteration)
+    console = contextlib.ExitStack()  # with the bar, the loop's warnings become its warn= count
+    warned = console.enter_context(folded_warnings(fold=cfg.progress))
     try:
         while st.iteration < cfg.iterations and not stop.requested:
             k = st.iteration
@@ -812,11 +816,16 @@ def run(cfg: Config, run_dir: Path) -> RunRows:
             bar.update(1)
             bar.set_postfix(safe=f"{m['safe_cost_total']:.3g}", dist=_fmt(m.get("final_dist_train")),
                             samples=_fmt(m.get("sample_dist_train")),
-                            cost=f"{m['mean_sample_cost']:.3g}", s=f"{m['seconds_iteration']:.1f}")
+                            cost=f"{m['mean_sample_cost']:.3g}", s=f"{m['seconds_iteration']:.1f}",
+                            **({"warn": warned.count} if warned.count else {}))
     finally:
         bar.close()
+        console.close()
         rec.close()
         stop.restore()
+    if warned.count:
+        log.warning("%d warning(s) during the run, counted as warn= on the bar: see %s", warned.count,
+                    run_dir / "train.log")
     if cfg.figures and rows:
         from dgps.figures import plot_run
 

@@ -213,6 +213,9 @@ def cli() -> None:
     from dgps import interrupt
 
     interrupt.install()
+    from dgps.console import quiet_warp
+
+    quiet_warp()  # no Warp greeting or module-load lines between the progress bar's updates
     from dgps.config import ConfigError
     from dgps.config_keys import check_overrides
 
