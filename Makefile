@@ -43,9 +43,15 @@ BENCH_LEARNING_ARGS ?= --seeds 0,1,2 -- algo=mdgps iterations=25
 bench-learning: $(STAMP)
 	$(PY) -m bench.learning $(or $(ARGS),$(BENCH_LEARNING_ARGS))
 
-# make figures SWEEP=runs/multirun/<date>/<time> [OUT=results]
+# make figures: every figure and table of RESULTS.md from the run directories of the sweeps
+# (runs/sweeps/<task> -> results/<task>); make figures SWEEP=<multirun dir> [OUT=<dir>]: one sweep
 figures: $(STAMP)
+ifdef SWEEP
 	$(PY) -m dgps.plots $(SWEEP) $(if $(OUT),--out $(OUT))
+else
+	@for t in planar3 arm7; do if [ -d runs/sweeps/$$t ]; then \
+		echo "runs/sweeps/$$t -> results/$$t"; $(PY) -m dgps.plots runs/sweeps/$$t --out results/$$t || exit 1; fi; done
+endif
 
 # The sweeps behind RESULTS.md: seeds 0-9 on planar3 and 0-4 on arm7, N_JOBS parallel processes,
 # each experiment one command (make sweep-planar3, ...), then `make figures SWEEP=runs/sweeps/<task>`.

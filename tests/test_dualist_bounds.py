@@ -220,3 +220,21 @@ def test_bounds_groups_and_the_paper_preset():
         assert (a.dualist_bounds, a.good_bad_model, a.good_bad_cov, a.chi, a.xi, a.max_omega, a.max_nu) == \
             ("fixed", "open_loop", 0.03, 0.4, 60.0, 0.1, 2.0), over
     assert small_config("bounds=adaptive").algo.dualist_bounds == "adaptive"
+
+
+def test_dualist_scales_command(capsys):
+    """`python -m dgps.dualist_scales`: the authors' open-loop KLs carry the closed-form covariance
+    floor of section 3.10; the re-centred ones have none, and no feedback part."""
+    from dgps.dualist_scales import main
+
+    assert main(["horizon=30", "samples=3", "task.policy.iterations=10"]) == 0
+    out = capsys.readouterr().out
+    # the labels hold "||": the four numbers are the last cells
+    rows = [line.strip().strip("|").split("|")[-4:] for line in out.splitlines() if line.startswith("| KL(")]
+    assert len(rows) == 4
+    cov = [float(r[0]) for r in rows]
+    s, c = 0.5, 0.03  # planar3's initial variance against the authors' covariance
+    assert cov[0] == pytest.approx(0.5 * 30 * 3 * (s / c - 1 - math.log(s / c)), rel=1e-3)
+    assert abs(cov[2]) < 1e-6 and abs(cov[3]) < 1e-6
+    assert all(abs(float(r[2])) < 1e-6 for r in rows[2:])  # no feedback part
+    assert "chi T = 12" in out and "xi T = 1800" in out
