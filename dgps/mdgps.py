@@ -445,8 +445,10 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
         m[f"kl_prior_c{i}"] = float(res.kl_prior[i])
         m[f"kl_good_c{i}"] = float(res.kl_good[i])
         m[f"kl_bad_c{i}"] = float(res.kl_bad[i])
-        m[f"chi_c{i}"] = float(chi[i]) if chi is not None else float("nan")
-        m[f"xi_c{i}"] = float(xi[i]) if xi is not None else float("nan")
+        if chi is not None:  # the bounds of the constraints this variant has
+            m[f"chi_c{i}"] = float(chi[i])
+        if xi is not None:
+            m[f"xi_c{i}"] = float(xi[i])
         m[f"eta_c{i}"] = float(res.eta[i])
         m[f"omega_c{i}"] = float(res.omega[i])
         m[f"nu_c{i}"] = float(res.nu[i])

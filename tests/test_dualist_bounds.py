@@ -170,7 +170,7 @@ def test_loop_relative_bounds_act_and_are_recorded(tmp_path, scheme):
     assert all(float(r["bad_active_frac"]) > 0 for r in rows)
     assert all(0.0 <= float(r[f"bad_{w}_frac"]) <= 1.0 for r in rows for w in ("active", "met", "capped"))
     assert all(float(r["xi_c0"]) > 0 and math.isfinite(float(r["xi_c0"])) for r in rows)
-    assert "good_active_frac" not in rows[0]  # B-MDGPS has no good constraint
+    assert "good_active_frac" not in rows[0] and "chi_c0" not in rows[0]  # B-MDGPS has no good constraint
     fixed = small_config("algo=bmdgps", "bounds=authors", "iterations=3", "record=false", "figures=false")
     run(fixed, tmp_path / "fixed")
     assert all(float(r["xi_c0"]) == 60.0 * fixed.horizon for r in _metrics(tmp_path / "fixed"))
