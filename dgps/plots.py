@@ -399,7 +399,22 @@ def make_figures(groups: list[Group], out: Path) -> tuple[list[str], list[str]]:
             written.append(_save(fig, out / _fig_name(task, "drop", dyn)).name)
         else:
             skipped.append(f"{_fig_name(task, 'drop', dyn)}: needs MDGPS and an 'MDGPS no k/N worst' group")
-        main = [v for v in MAIN_VARIANTS if v in vs]
+        # MDGPS, B-MDGPS, D-MDGPS, then the same variants with other bound schemes
+        main = [v for v in MAIN_VARIANTS if v in vs] + sorted(
+            v for v in vs if v.startswith(("B-MDGPS (", "D-MDGPS (")))
+        active = [v for v in main if any(vs[v].curve(c) is not None for c in ACTIVITY)]
+        if active:
+            fig, ax = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
+            for v in active:
+                for col, a, style in (("good_met_frac", 0, "-"), ("good_capped_frac", 0, ":"),
+                                      ("bad_active_frac", 1, "-"), ("bad_met_frac", 1, ":")):
+                    if vs[v].curve(col) is not None:
+                        _plot_band(ax[a], vs[v], col, f"{v}: {col.replace('_frac', '').replace('_', ' ')}", style)
+            ax[0].set_title("good constraint: met (solid), capped (dotted)")
+            ax[1].set_title("bad constraint: active (solid), met (dotted)")
+            ax[0].set_ylabel("fraction of conditions")
+            fig.suptitle(f"Dualist constraint activity ({tag})")
+            written.append(_save(fig, out / f"constraint_activity_{task}{'' if dyn == 'fitted' else '_' + dyn}.png").name)
         if main:
             fig, ax = plt.subplots(figsize=(6.4, 3.6))
             for v in main:

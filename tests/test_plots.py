@@ -229,7 +229,8 @@ def test_bound_schemes_are_separate_variants_with_their_activity(tmp_path):
         _write_run(tmp_path, 3 * seed + 2, "planar3", "dmdgps", "fitted", seed, 4, safe=[1, 1, 1, 1],
                    bounds="relative", extra={"good_met_frac": met[seed], "good_active_frac": [1.0] * 4},
                    **common)
-    s = plots.summarize(tmp_path, out=tmp_path / "out", figures=False)
+    s = plots.summarize(tmp_path, out=tmp_path / "out")
+    assert "constraint_activity_planar3.png" in s["figures"] and "fig3_safe_cost_planar3.png" in s["figures"]
     assert set(s["groups"]) == {"planar3 | MDGPS | fitted", "planar3 | D-MDGPS | fitted",
                                 "planar3 | D-MDGPS (relative bounds) | fitted"}
     act = s["groups"]["planar3 | D-MDGPS (relative bounds) | fitted"]["constraint_activity"]
