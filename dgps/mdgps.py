@@ -1,42 +1,44 @@
-"""Dualist GPS (Algorithm 1 of the paper), one readable function: `run`.
+"""Dualist GPS, Algorithm 1 of the paper: the components (`build`), the sampling helpers and the
+algorithm, one loop body `iteration` whose steps are named functions:
 
-    1: initialize p_i                                   (PD-style TVLG)
-    2: for iteration k = 1..K:
-    3:   run p_i to collect samples D_i                 (batched Warp rollouts, seeded noise)
-    4:   fit linear-Gaussian dynamics to D_i            (fitted: GMM+NIW; analytic: Warp autodiff)
-    5:   fit the linearized global policy pbar_i        (regression or autograd Jacobian)
-    6:   update g_i and b_i from D_i                    (best / worst samples)
-    7:   adjust eps                                      (MDGPS step-size rule)
-    8:   optimize p_i under the dualist constraints     (batched dual solver)
-    9:   optimize pi_theta (eq. 13)                     (supervised step)
+    1: initialize p_i                                   `initial_state`  (PD-style TVLG)
+    2: for iteration k = 1..K:                          `dgps.runner.run` (checkpoints, metrics.csv, signals)
+    3:   run p_i to collect samples D_i                 `collect`        (batched Warp rollouts, seeded noise)
+    4:   fit linear-Gaussian dynamics to D_i            `collect`        (fitted: GMM+NIW; analytic: Warp autodiff)
+    5:   fit the linearized global policy pbar_i        `fit_pbar`       (regression or autograd Jacobian)
+    6:   update g_i and b_i from D_i                    `fit_good_bad`   (best / worst samples)
+    7:   adjust eps                                     `adjust_step`    (MDGPS step-size rule)
+    8:   optimize p_i under the dualist constraints     `solve_local`    (batched dual solver)
+    9:   optimize pi_theta (eq. 13)                     `supervised_update` (supervised step)
+   10:   evaluate pi_theta                              `sample_global`  (noise-free rollouts)
 
-MDGPS, B-MDGPS, D-MDGPS and "MDGPS no k/N worst" differ only in which constraints step 8 uses and
-which samples step 9 sees; the exploration noise is identical across variants.
+Steps 9-10 run through an execution strategy (`SerialExecution`, or `OverlappedExecution`:
+iteration k+1's steps 3-4 beside them, from cfg.pipeline); the metrics row is
+`dgps.metrics.iteration_metrics`. MDGPS, B-MDGPS, D-MDGPS and "MDGPS no k/N worst" differ only in
+which constraints step 8 uses and which samples step 9 sees; the exploration noise is identical
+across variants. `run`, `checkpoint_state`, `restore_state` and the other runner names are
+importable from here (they live in `dgps.runner`).
 """
 from __future__ import annotations
 
 import atexit
 import concurrent.futures
-import contextlib
 import logging
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import numpy as np
 import torch
 
 from dgps.config import Config
-from dgps.console import folded_warnings
 from dgps.guards import mean_expansion_over_usable
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
-from dgps.policy import make_optimizer
 from dgps.samples import SampleBatch
 from dgps.sampling import (Rollouts, linear_gaussian_offset, simulate_features, simulate_linear_gaussian,
                            simulate_mlp)
-from dgps.dualist_bounds import BoundState, adapt_relative_bounds, constraint_activity, dualist_bounds
+from dgps.dualist_bounds import BoundState, adapt_relative_bounds, dualist_bounds
+from dgps.metrics import iteration_metrics
 from dgps.step_size import update_step_mult
 
 log = logging.getLogger(__name__)
@@ -189,7 +191,7 @@ def _sample_batch(comp: Components, ro: Rollouts, M: int, N: int, T: int, dU: in
 
 @torch.no_grad()
 def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
-    """Noise-free rollouts of pi_theta from every condition (train then test); final EE distance [C]."""
+    """Step 10: noise-free rollouts of pi_theta from every condition (train then test); final EE distance [C]."""
     from dgps.rollout_kernels import MAX_LAYERS
 
     ids = torch.arange(len(comp.task.conditions))
@@ -307,100 +309,227 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
     return float(losses[-50:].mean()) if len(losses) else float("nan")
 
 
-def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: PhaseTimer) -> tuple[AlgoState, dict]:
-    """One pass of Algorithm 1's loop body; returns the new state and this iteration's metrics."""
-    from dgps.good_bad import fit_good_bad, recentred_local, select_good_bad
-    from dgps.linearize_policy import linearize_policy
-
-    cfg, a, task = comp.cfg, comp.cfg.algo, comp.task
-    k, T, M = st.iteration, cfg.horizon, task.n_train
-
-    if st.ahead is not None:  # steps 3-4 ran beside the previous iteration's steps 9-10
-        samples, ro, dyn, cost = (st.ahead[n] for n in ("samples", "rollouts", "dynamics", "cost"))
-        timer.seconds.update(st.ahead["seconds"])
-        timer.background.update(st.ahead["seconds"])
-    else:
-        samples, ro, dyn, cost = collect(comp, st.local, k, timer)
+def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: PhaseTimer,
+              execution: "SerialExecution | None" = None) -> tuple[AlgoState, dict]:
+    """One pass of Algorithm 1's loop body, steps 3-10 (docs/design.md section 2); returns the new
+    state and {"metrics": the row of metrics.csv, "samples", "rollouts", "global_rollouts" (None
+    without a global policy), "good_idx", "bad_idx"}. `execution` runs steps 9-10, with or without
+    iteration k+1's steps 3-4 beside them (default: `execution_for(cfg)`, from cfg.pipeline)."""
+    a, k = comp.cfg.algo, st.iteration
+    execution = execution if execution is not None else execution_for(comp.cfg, comp.device)
+    samples, ro, dyn, cost = collected_ahead(st, timer) or collect(comp, st.local, k, timer)  # steps 3-4
     if k == 0 and a.train_policy:  # catch pi_theta up to the initial controllers before linearizing it
         with timer("supervised"):
             supervised_update(comp, samples, st.local, optimizer, generator)
-    with timer("pbar_fit"):  # step 5 (trajectory optimization: the trust region around p_i itself)
-        pbar = (linearize_policy(comp.policy, samples, method=a.pbar_method) if a.kl_reference == "pbar"
-                else st.local)
+    with timer("pbar_fit"):  # step 5
+        pbar = fit_pbar(comp, st, samples)
     with timer("good_bad"):  # step 6
-        good = bad = good_idx = bad_idx = None
-        if a.use_good or a.use_bad:
-            good_idx, bad_idx = select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
-            fit = lambda idx: fit_good_bad(samples, idx, a.good_bad_model, a.good_bad_cov, st.local)  # noqa: E731
-            good = fit(good_idx) if a.use_good else None
-            bad = fit(bad_idx) if a.use_bad else None
+        gb = fit_good_bad(comp, st, samples)
     with timer("step_size"):  # step 7
-        # every Laplace expected cost this step needs, batched (laplace_costs)
-        adapt = a.dualist_bounds == "authors_scaled" and (good is not None or bad is not None)
-        triples = {}
-        if st.prev is not None:
-            p = st.prev
-            triples.update(prev_pbar=(p["pbar"], p["dyn"], p["cost"]),
-                           prev_local=(p["local"], p["dyn"], p["cost"]), pbar=(pbar, dyn, cost))
-        if adapt:
-            triples["cur"] = (st.local, dyn, cost)
-            if bad is not None:
-                triples["bad"] = (bad, dyn, cost)
-        lc = dict(zip(triples, laplace_costs(*triples.values()))) if triples else {}
-        step_mult = st.step_mult
-        if st.prev is not None:
-            step_mult, _, _ = update_step_mult(st.step_mult, lc["prev_pbar"], lc["prev_local"], lc["pbar"],
-                                               a.min_step_mult, a.max_step_mult)
-        eps = a.base_kl_step * step_mult * T
-        bounds = st.bounds
-        if bounds is not None and (good is not None or bad is not None):  # adaptive: last update's effect
-            bounds = adapt_relative_bounds(bounds, _mean_sample_cost(samples), a.adapt_factor)
+        step = adjust_step(comp, st, samples, gb, pbar, dyn, cost)
     with timer("dual_solve"):  # step 8
-        reference = st.local
-        if a.dualist_bounds in ("relative", "adaptive") and (good is not None or bad is not None):
-            # the bounds are relative to where the plain MDGPS step would end (dgps/dualist_bounds.py)
-            plain = dualist_update(dyn, cost, pbar, eps=eps, eta_init=st.eta, infeasible=a.dual_fallback)
-            reference = _keep_failed(plain.policy, st.local, plain.ok if plain.ok is not None else ok_all(M))
-            if a.good_bad_model == "local":  # g and b re-centred on that step instead of on p_i
-                good = None if good is None else recentred_local(samples, good_idx, reference)
-                bad = None if bad is None else recentred_local(samples, bad_idx, reference)
-        chi, xi = dualist_bounds(
-            a.dualist_bounds, T=T, chi=a.chi, xi=a.xi, reference=reference, dynamics=dyn, good=good, bad=bad,
-            chi_rel=a.chi_rel if bounds is None else bounds.chi_rel,
-            xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step_mult,
-            cost_bad=lc.get("bad", lc.get("cur")), cost_current=lc.get("cur"))
-        res = dualist_update(dyn, cost, pbar, good, bad, eps=eps, chi=chi, xi=xi, max_omega=a.max_omega,
-                             max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback,
-                             **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
-        ok = res.ok if res.ok is not None else ok_all(M)
-        new_local = _keep_failed(res.policy, st.local, ok)
-        if bounds is not None:  # what the adaptive rule judges at the next iteration
-            bounds = BoundState(bounds.chi_rel, bounds.xi_rel, bounds.last_cost,
-                                (res.omega.cpu() > 0) & ok.cpu(), (res.nu.cpu() > 0) & ok.cpu())
-    # the next iteration's steps 3-4 need only new_local (seeded noise, the dynamics model's own
-    # state): a thread runs them beside steps 9-10 (torch and Warp release the GIL in their
-    # kernels). CPU only: Warp's scoped CUDA stream is per device, not per thread.
-    ahead = None
-    pending = None
-    worker = None
-    if _pipelined(cfg, comp.device) and k + 1 < cfg.iterations:
+        sol = solve_local(comp, st, samples, gb, step, pbar, dyn, cost)
+
+    def supervise_and_evaluate(worker):  # steps 9-10 (`worker`: the supervised step's child process, or None)
+        if not a.train_policy:  # trajectory optimization: no global policy
+            return float("nan"), None, None
+        with timer("supervised"):  # step 9
+            loss = supervised_update(comp, samples, sol.local, optimizer, generator, worker)
+        with timer("evaluation"):  # step 10
+            return (loss, *sample_global(comp))
+
+    (sl_loss, gro, dist), ahead = execution.beside_next_collect(comp, sol.local, k, timer, supervise_and_evaluate)
+    m = iteration_metrics(comp, k, samples, ro, step, sol, sl_loss, dist)
+    new = AlgoState(k + 1, sol.local, step.step_mult, sol.eta, ahead=ahead, omega=sol.omega, nu=sol.nu,
+                    prev={"pbar": pbar, "local": sol.local, "dyn": dyn, "cost": cost}, bounds=sol.bounds)
+    return new, {"metrics": m, "samples": samples, "rollouts": ro, "global_rollouts": gro,
+                 "good_idx": sol.good_bad.good_idx, "bad_idx": sol.good_bad.bad_idx}
+
+
+# ----------------------------------------------------------------------------------------------
+# the steps of `iteration`
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class GoodBad:
+    """Step 6's result: g_i and b_i (LinearGaussianPolicy [M, T, ...], None where the variant does
+    not use it) and the samples they were fitted to, good_idx [M, n_good] / bad_idx [M, n_bad]
+    (None for a variant that uses neither)."""
+
+    good: LinearGaussianPolicy | None = None
+    bad: LinearGaussianPolicy | None = None
+    good_idx: torch.Tensor | None = None
+    bad_idx: torch.Tensor | None = None
+
+    @property
+    def used(self) -> bool:
+        return self.good is not None or self.bad is not None
+
+
+@dataclass
+class StepSize:
+    """Step 7's result, every tensor [M] on the CPU."""
+
+    step_mult: torch.Tensor  # the MDGPS step multiplier
+    eps: torch.Tensor  # KL bound to pbar_i: base_kl_step * step_mult * T
+    bounds: BoundState | None  # the adaptive relative bounds, moved by the last update's effect
+    cost_bad: torch.Tensor | None = None  # Laplace expected cost of b_i (of p_i without b), authors_scaled only
+    cost_current: torch.Tensor | None = None  # Laplace expected cost of p_i, authors_scaled only
+
+
+@dataclass
+class LocalSolve:
+    """Step 8's result."""
+
+    local: LinearGaussianPolicy  # the new p_i [M, T, ...]; a condition whose update failed keeps its old one
+    res: object  # the dual solver's result (dgps.lqg.dualist_update): multipliers, KLs, flags [M]
+    ok: torch.Tensor  # [M] bool, the update succeeded
+    chi: torch.Tensor | None  # [M] the bound on KL(p || g) (None without g)
+    xi: torch.Tensor | None  # [M] the bound on KL(p || b) (None without b)
+    good_bad: GoodBad  # g and b as the solve used them (re-centred with algo.good_bad_model=local)
+    bounds: BoundState | None  # the adaptive bounds' state with this update's activity
+    eta: torch.Tensor  # [M] CPU, the next warm starts: a failed update keeps the last multiplier
+    omega: torch.Tensor
+    nu: torch.Tensor
+
+
+def collected_ahead(st: AlgoState, timer: PhaseTimer):
+    """Steps 3-4 of this iteration if the pipeline ran them beside the previous iteration's steps
+    9-10 (their phases join `timer` as background phases), else None."""
+    if st.ahead is None:
+        return None
+    timer.seconds.update(st.ahead["seconds"])
+    timer.background.update(st.ahead["seconds"])
+    return tuple(st.ahead[n] for n in ("samples", "rollouts", "dynamics", "cost"))
+
+
+def fit_pbar(comp: Components, st: AlgoState, samples: SampleBatch) -> LinearGaussianPolicy:
+    """Step 5: pbar_i, the global policy linearized at the samples [M, T, ...] (section 3.9); with
+    algo.kl_reference=previous (trajectory optimization) the trust region's centre is p_i itself."""
+    from dgps.linearize_policy import linearize_policy
+
+    a = comp.cfg.algo
+    return linearize_policy(comp.policy, samples, method=a.pbar_method) if a.kl_reference == "pbar" else st.local
+
+
+def fit_good_bad(comp: Components, st: AlgoState, samples: SampleBatch) -> GoodBad:
+    """Step 6: g_i and b_i fitted to each condition's n_good best / n_bad worst usable samples
+    (section 3.10), only for the variants that use them."""
+    from dgps.good_bad import fit_good_bad as fit, select_good_bad
+
+    a = comp.cfg.algo
+    if not (a.use_good or a.use_bad):
+        return GoodBad()
+    good_idx, bad_idx = select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
+    fit_one = lambda idx: fit(samples, idx, a.good_bad_model, a.good_bad_cov, st.local)  # noqa: E731
+    return GoodBad(fit_one(good_idx) if a.use_good else None, fit_one(bad_idx) if a.use_bad else None,
+                   good_idx, bad_idx)
+
+
+def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodBad, pbar: LinearGaussianPolicy,
+                dyn, cost) -> StepSize:
+    """Step 7 (section 3.8): the step multiplier from last iteration's predicted against actual
+    improvement (from iteration 1 on), eps_i = base_kl_step * step_mult_i * T, and what the
+    dualist bounds chi_i / xi_i need (step 8 sets them: they may be relative to the plain step):
+    the adaptive bounds moved by the last update's effect, the expected costs of authors_scaled.
+    Every Laplace expected cost this step needs is batched in one `laplace_costs`."""
+    a, T = comp.cfg.algo, comp.cfg.horizon
+    adapt = a.dualist_bounds == "authors_scaled" and gb.used
+    triples = {}
+    if st.prev is not None:
+        p = st.prev
+        triples.update(prev_pbar=(p["pbar"], p["dyn"], p["cost"]),
+                       prev_local=(p["local"], p["dyn"], p["cost"]), pbar=(pbar, dyn, cost))
+    if adapt:
+        triples["cur"] = (st.local, dyn, cost)
+        if gb.bad is not None:
+            triples["bad"] = (gb.bad, dyn, cost)
+    lc = dict(zip(triples, laplace_costs(*triples.values()))) if triples else {}
+    step_mult = st.step_mult
+    if st.prev is not None:
+        step_mult, _, _ = update_step_mult(st.step_mult, lc["prev_pbar"], lc["prev_local"], lc["pbar"],
+                                           a.min_step_mult, a.max_step_mult)
+    bounds = st.bounds
+    if bounds is not None and gb.used:  # adaptive: last update's effect
+        bounds = adapt_relative_bounds(bounds, _mean_sample_cost(samples), a.adapt_factor)
+    return StepSize(step_mult, a.base_kl_step * step_mult * T, bounds, lc.get("bad", lc.get("cur")), lc.get("cur"))
+
+
+def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodBad, step: StepSize,
+                pbar: LinearGaussianPolicy, dyn, cost) -> LocalSolve:
+    """Step 8 (sections 3.4-3.7): the new p_i [M, T, ...] from the batched dual solve under KL(p || pbar)
+    <= eps and the dualist constraints. With relative bounds (algo.dualist_bounds=relative |
+    adaptive) the plain MDGPS step is solved first: chi / xi are relative to where it ends (and
+    with algo.good_bad_model=local g and b are re-centred on it). A condition whose update failed
+    keeps its previous controller and its last multipliers (section 7.2)."""
+    from dgps.good_bad import recentred_local
+
+    a, T, M = comp.cfg.algo, comp.cfg.horizon, comp.task.n_train
+    reference = st.local
+    if a.dualist_bounds in ("relative", "adaptive") and gb.used:
+        # the bounds are relative to where the plain MDGPS step would end (dgps/dualist_bounds.py)
+        plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback)
+        reference = _keep_failed(plain.policy, st.local, plain.ok if plain.ok is not None else ok_all(M))
+        if a.good_bad_model == "local":  # g and b re-centred on that step instead of on p_i
+            gb = GoodBad(None if gb.good is None else recentred_local(samples, gb.good_idx, reference),
+                         None if gb.bad is None else recentred_local(samples, gb.bad_idx, reference),
+                         gb.good_idx, gb.bad_idx)
+    bounds = step.bounds
+    chi, xi = dualist_bounds(
+        a.dualist_bounds, T=T, chi=a.chi, xi=a.xi, reference=reference, dynamics=dyn, good=gb.good, bad=gb.bad,
+        chi_rel=a.chi_rel if bounds is None else bounds.chi_rel,
+        xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step.step_mult,
+        cost_bad=step.cost_bad, cost_current=step.cost_current)
+    res = dualist_update(dyn, cost, pbar, gb.good, gb.bad, eps=step.eps, chi=chi, xi=xi, max_omega=a.max_omega,
+                         max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback,
+                         **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
+    ok = res.ok if res.ok is not None else ok_all(M)
+    if bounds is not None:  # what the adaptive rule judges at the next iteration
+        bounds = BoundState(bounds.chi_rel, bounds.xi_rel, bounds.last_cost,
+                            (res.omega.cpu() > 0) & ok.cpu(), (res.nu.cpu() > 0) & ok.cpu())
+
+    def warm(solved, last):  # a failed update keeps the last multiplier (where there is one)
+        return torch.where(ok.cpu(), solved.cpu(), solved.cpu() if last is None else last.cpu())
+
+    return LocalSolve(_keep_failed(res.policy, st.local, ok), res, ok, chi, xi, gb, bounds,
+                      warm(res.eta, st.eta), warm(res.omega, st.omega), warm(res.nu, st.nu))
+
+
+# ----------------------------------------------------------------------------------------------
+# how steps 9-10 run: alone, or beside the next iteration's steps 3-4
+# ----------------------------------------------------------------------------------------------
+class SerialExecution:
+    """Steps 9-10 alone (pipeline=false, CUDA, on-policy samples, the last iteration)."""
+
+    def beside_next_collect(self, comp: Components, new_local: LinearGaussianPolicy, k: int, timer: PhaseTimer,
+                            steps_9_10):
+        """Run steps_9_10(worker=None) for iteration k; returns (its result, None: nothing done ahead)."""
+        return steps_9_10(None), None
+
+
+class OverlappedExecution(SerialExecution):
+    """Steps 9-10 of iteration k beside iteration k+1's steps 3-4 (`collect`) in the pipeline thread.
+
+    Those need only the new p_i (seeded noise, the dynamics model's own state), and torch and Warp
+    release the GIL in their kernels; the supervised step's Adam loop runs in a child process
+    (cfg.supervised_worker), whose small ops would otherwise share the GIL with the thread. CPU only:
+    Warp's scoped CUDA stream is per device, not per thread. The numbers are bitwise those of
+    `SerialExecution`."""
+
+    def beside_next_collect(self, comp: Components, new_local: LinearGaussianPolicy, k: int, timer: PhaseTimer,
+                            steps_9_10):
+        """Returns (steps_9_10(worker)'s result, AlgoState.ahead of iteration k+1 or None)."""
+        cfg = comp.cfg
+        if k + 1 >= cfg.iterations:
+            return super().beside_next_collect(comp, new_local, k, timer, steps_9_10)
         model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
         bg_timer = timer.for_iteration(k + 1)
         pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
-        # the Adam loop's small ops would share this process's GIL with the thread's
-        worker = supervised_worker(cfg.threads) if cfg.supervised_worker and a.train_policy else None
-    sl_loss, gro, dist = float("nan"), None, None
-    try:
-        if a.train_policy:
-            with timer("supervised"):  # step 9
-                sl_loss = supervised_update(comp, samples, new_local, optimizer, generator, worker)
-            with timer("evaluation"):
-                gro, dist = sample_global(comp)
-    finally:
-        if pending is not None:
+        worker = supervised_worker(cfg.threads) if cfg.supervised_worker and cfg.algo.train_policy else None
+        try:
+            result = steps_9_10(worker)
+        finally:
             with timer("background_wait"):
                 concurrent.futures.wait([pending])  # never return while it still changes the model
-    if pending is not None:
         try:
             s1, ro1, dyn1, cost1 = pending.result()
             ahead = {"samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
@@ -409,61 +538,13 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
             # after this iteration's checkpoint, exactly as with pipeline=false
             comp.dynamics_model.load_state_dict(model_state)
             log.info("pipeline: iteration %d's sampling/dynamics fit failed ahead (%s); redone in its turn", k + 1, e)
+            ahead = None
+        return result, ahead
 
-    d = task.cost.distance(samples.x)  # [M, N, T]
-    safe = task.cost.safe_distance_cost(samples.x)  # [M, N]
-    usable = samples.usable()
-    sample_dist = final_distance(comp, ro, comp.train_ids.repeat_interleave(cfg.samples)).view(M, -1)
-    sample_dist = torch.where(usable, sample_dist, torch.full_like(sample_dist, float("nan")))
-    m = {
-        "iteration": k,
-        "safe_cost_total": float(safe[usable].sum()),
-        "n_touch": int(((d < 0).any(-1) & usable).sum()),
-        "n_unsafe": int(((d < cfg.task.cost.d_safe).any(-1) & usable).sum()),
-        "n_failed_samples": int((~usable).sum()),
-        "mean_sample_cost": float(samples.total_cost()[usable].mean()),
-        "sample_dist_train": float(sample_dist.nanmean()),
-        "n_passes": int(res.n_passes),
-    }
-    act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, xi, res.nu, a.max_omega, a.max_nu)
-    if good is not None or bad is not None:
-        for name in ("good", "bad"):
-            if (good if name == "good" else bad) is not None:
-                for what in ("active", "met", "capped"):
-                    m[f"{name}_{what}_frac"] = float(act[f"{name}_{what}"].double().mean())
-    if dist is not None:
-        m["final_dist_train"] = float(dist[: M].nanmean())
-        m["supervised_loss"] = sl_loss
-        if len(comp.test_ids):
-            m["final_dist_test"] = float(dist[M:].nanmean())
-    for i in range(M):
-        m[f"sample_dist_c{i}"] = float(sample_dist[i].nanmean())
-        if dist is not None:
-            m[f"final_dist_c{i}"] = float(dist[i])
-        m[f"eps_c{i}"] = float(eps[i])
-        m[f"step_mult_c{i}"] = float(step_mult[i])
-        m[f"kl_prior_c{i}"] = float(res.kl_prior[i])
-        m[f"kl_good_c{i}"] = float(res.kl_good[i])
-        m[f"kl_bad_c{i}"] = float(res.kl_bad[i])
-        if chi is not None:  # the bounds of the constraints this variant has
-            m[f"chi_c{i}"] = float(chi[i])
-        if xi is not None:
-            m[f"xi_c{i}"] = float(xi[i])
-        m[f"eta_c{i}"] = float(res.eta[i])
-        m[f"omega_c{i}"] = float(res.omega[i])
-        m[f"nu_c{i}"] = float(res.nu[i])
-        m[f"feasible_c{i}"] = int(bool(res.feasible[i]))
-        m[f"fallback_c{i}"] = res.fallback[i] if res.fallback else "none"
-        m[f"status_c{i}"] = res.status[i] if res.status else "none"
-        m[f"update_ok_c{i}"] = int(bool(ok[i]))
-    def warm(solved, last):  # a failed update keeps the last multiplier (where there is one)
-        return torch.where(ok.cpu(), solved.cpu(), solved.cpu() if last is None else last.cpu())
 
-    new = AlgoState(k + 1, new_local, step_mult, warm(res.eta, st.eta),
-                    prev={"pbar": pbar, "local": new_local, "dyn": dyn, "cost": cost}, ahead=ahead,
-                    omega=warm(res.omega, st.omega), nu=warm(res.nu, st.nu), bounds=bounds)
-    extras = {"samples": samples, "rollouts": ro, "global_rollouts": gro, "good_idx": good_idx, "bad_idx": bad_idx}
-    return new, {"metrics": m, **extras}
+def execution_for(cfg: Config, device: torch.device) -> SerialExecution:
+    """`OverlappedExecution` where the loop may overlap iterations (`_pipelined`), else `SerialExecution`."""
+    return OverlappedExecution() if _pipelined(cfg, device) else SerialExecution()
 
 
 def ok_all(M: int) -> torch.Tensor:
@@ -478,7 +559,10 @@ def _mean_sample_cost(samples: SampleBatch) -> torch.Tensor:
 
 
 def collect(comp: Components, local: LinearGaussianPolicy, k: int, timer: PhaseTimer):
-    """Steps 3-4 of iteration k: (samples, rollouts, fitted dynamics, mean cost expansion)."""
+    """Steps 3-4 of iteration k: samples (SampleBatch [M, N, T, ...]) of p_i (of pi_theta with
+    algo.sample_from=global), their rollouts (Rollouts [M * N, ...]), the dynamics fitted to them
+    (LinearGaussianDynamics [M, T, ...]) and the cost expansion averaged over the usable samples
+    (QuadraticCost [M, T, ...])."""
     with timer("sampling"):  # step 3 (on-policy: the global policy once it has been trained)
         if comp.cfg.algo.sample_from == "global" and k > 0:
             samples, ro = sample_policy(comp, k)
@@ -533,348 +617,17 @@ def _keep_failed(new: LinearGaussianPolicy, old: LinearGaussianPolicy, ok: torch
     return LinearGaussianPolicy(pick(new.K, old.K), pick(new.k, old.k), pick(new.cov, old.cov))
 
 
-# ----------------------------------------------------------------------------------------------
-# the run: loop, outputs, checkpoints
-# ----------------------------------------------------------------------------------------------
-def _lg_dict(obj) -> dict | None:
-    """LinearGaussianPolicy/-Dynamics/QuadraticCost -> {'type', every field incl. cached factors} (CPU).
-
-    The cached factors (chol, inv_cov, ...) are saved as they are, not recomputed on load: the solver
-    may have built them another way, and recomputing would break the bitwise resume."""
-    if obj is None:
-        return None
-    return {"type": type(obj).__name__, **{n: t.detach().cpu() for n, t in obj._all_tensors().items()}}
+# the runner's names, importable from here as before (`from dgps.mdgps import run`); dgps.runner
+# imports this module, so they resolve on first use
+_RUNNER_NAMES = frozenset({
+    "run", "RunRows", "RunObserver", "checkpoint_state", "restore_state", "CHECKPOINT_FORMAT", "_lg_dict", "_lg_obj",
+    "_to", "_arm_points", "_config_dict", "_check_resumable", "_load_for_resume", "_recording_path", "_ObservedTimer",
+    "_report_exclusions", "_StopFlag", "_progress", "_fmt"})
 
 
-def _lg_obj(d: dict | None, device):
-    """Inverse of `_lg_dict`, on `device`."""
-    if d is None:
-        return None
-    import dgps.lqg as lqg
+def __getattr__(name: str):
+    if name in _RUNNER_NAMES:
+        import dgps.runner
 
-    cls = getattr(lqg, d["type"])
-    obj = object.__new__(cls)
-    for n in cls._tensor_fields + cls._cached_fields:
-        object.__setattr__(obj, n, d[n].to(device))
-    return obj
-
-
-def _arm_points(comp: Components, q: torch.Tensor) -> np.ndarray:
-    """q [..., n] -> polyline points [..., n + 2, 3] (base, joints, end effector)."""
-    with torch.no_grad():
-        return comp.robot.link_poses(q.to(torch.float64).cpu())[..., :3, 3].numpy()
-
-
-CHECKPOINT_FORMAT = 2
-
-
-def _config_dict(cfg: Config) -> dict:
-    from dataclasses import asdict
-
-    return asdict(cfg)
-
-
-def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows: list) -> dict:
-    """Everything the next iteration needs (CPU tensors), plus the config and the metrics so far.
-
-    Network weights and buffers (input standardization, Sigma_theta), Adam state, the supervised
-    step's minibatch generator, torch/NumPy/Python (and CUDA) global RNGs, p_i, step multipliers,
-    the eta, omega and nu warm starts, last iteration's pbar/p_i/dynamics/cost for the step rule, the dynamics
-    model's state (sample buffer and GMM warm start).
-    """
-    import random
-
-    prev = None if st.prev is None else {k: _lg_dict(v) for k, v in st.prev.items()}
-    ck = {
-        "format": CHECKPOINT_FORMAT, "config": _config_dict(comp.cfg),
-        "iteration": st.iteration, "local": _lg_dict(st.local), "step_mult": st.step_mult.cpu(),
-        "eta": st.eta.cpu(), "omega": st.omega, "nu": st.nu, "prev": prev,
-        "bounds": None if st.bounds is None else st.bounds.as_dict(),
-        "policy": _to(comp.policy.state_dict(), "cpu"),
-        "optimizer": _to(optimizer.state_dict(), "cpu"),
-        "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
-        "numpy_rng": np.random.get_state(), "python_rng": random.getstate(),
-        "dynamics_model": _to(st.ahead["model_state"] if st.ahead is not None
-                              else comp.dynamics_model.state_dict(), "cpu"), "metrics": rows,
-    }
-    if comp.device.type == "cuda":
-        ck["cuda_rng"] = torch.cuda.get_rng_state_all()
-    return ck
-
-
-def restore_state(comp: Components, ck: dict, optimizer, generator) -> AlgoState:
-    """Inverse of `checkpoint_state`: loads learners and RNGs in place, returns the AlgoState."""
-    import random
-
-    comp.policy.load_state_dict(ck["policy"])
-    optimizer.load_state_dict(ck["optimizer"])  # moves the state to the parameters' device
-    generator.set_state(ck["generator"])
-    torch.set_rng_state(ck["torch_rng"])
-    if "numpy_rng" in ck:
-        np.random.set_state(ck["numpy_rng"])
-        random.setstate(ck["python_rng"])
-    if "cuda_rng" in ck and comp.device.type == "cuda":
-        torch.cuda.set_rng_state_all(ck["cuda_rng"])
-    comp.dynamics_model.load_state_dict(_to(ck["dynamics_model"], comp.device))
-    prev = None if ck["prev"] is None else {k: _lg_obj(v, comp.device) for k, v in ck["prev"].items()}
-    return AlgoState(ck["iteration"], _lg_obj(ck["local"], comp.device), ck["step_mult"].cpu(),
-                     ck["eta"].cpu(), prev, omega=ck.get("omega"), nu=ck.get("nu"),
-                     bounds=None if ck.get("bounds") is None else BoundState.from_dict(ck["bounds"]))
-
-
-def _to(obj, device):
-    """Nested dicts/lists/tuples of tensors moved to `device` (other leaves unchanged)."""
-    if torch.is_tensor(obj):
-        return obj.to(device)
-    if isinstance(obj, dict):
-        return {k: _to(v, device) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_to(v, device) for v in obj)
-    return obj
-
-
-def _check_resumable(cfg: Config, ck: dict, path: Path) -> None:
-    """A checkpoint continues only the run it came from: every field outside RUN_CONTROL_FIELDS must match."""
-    from dgps.config import RUN_CONTROL_FIELDS, ConfigError, flatten
-
-    if "config" not in ck:
-        return
-    old, new = flatten(ck["config"]), flatten(_config_dict(cfg))
-    diff = [k for k in sorted(set(old) | set(new))
-            if k.split(".")[0] not in RUN_CONTROL_FIELDS and old.get(k) != new.get(k)]
-    if diff:
-        k = diff[0]
-        raise ConfigError(f"config error: {k} = {new.get(k)!r}: the checkpoint {path} was written with "
-                          f"{k} = {old.get(k)!r}; resume with the run's own config ({len(diff)} field(s) differ)")
-
-
-def _load_for_resume(path: Path) -> dict:
-    from dgps.config import ConfigError
-    from dgps.run_io import load_checkpoint
-
-    try:
-        ck = load_checkpoint(path)
-    except Exception as e:  # noqa: BLE001 - any unpickling problem is a bad file
-        raise ConfigError(f"config error: resume: {str(path)!r} is not a readable checkpoint "
-                          f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-    if not isinstance(ck, dict) or "iteration" not in ck or "policy" not in ck:
-        raise ConfigError(f"config error: resume: {str(path)!r} is not a dgps checkpoint")
-    return ck
-
-
-def _recording_path(run_dir: Path, resumed: bool) -> Path:
-    """rollouts.rrd for a fresh run; a resumed run continues in rollouts.resume<k>.rrd (k = 1, 2, ...)
-    so the earlier recording is never overwritten (open them together in the viewer)."""
-    if not resumed and not (run_dir / "rollouts.rrd").exists():
-        return run_dir / "rollouts.rrd"
-    k = 1
-    while (run_dir / f"rollouts.resume{k}.rrd").exists():
-        k += 1
-    return run_dir / f"rollouts.resume{k}.rrd"
-
-
-@dataclass
-class _HookedTimer(PhaseTimer):
-    """PhaseTimer that also passes each phase start to the crash-test hook (dgps.guards.test_hook)."""
-
-    iteration: int = 0
-
-    def for_iteration(self, k: int) -> "PhaseTimer":
-        return _HookedTimer(iteration=k)
-
-    @contextmanager
-    def __call__(self, name: str):
-        from dgps.guards import test_hook
-
-        test_hook(name, self.iteration)
-        with PhaseTimer.__call__(self, name):
-            yield
-
-
-class RunRows(list):
-    """The metrics rows of `run`; `stopped_by` is the signal number that stopped the run early (or None)."""
-
-    stopped_by: int | None = None
-
-
-def _report_exclusions(comp: Components, out: dict, m: dict) -> None:
-    """Log why samples were excluded and why condition updates were kept; count policy-rollout failures."""
-    k, N = m["iteration"], comp.cfg.samples
-    ro, samples = out["rollouts"], out["samples"]
-    usable = samples.usable().reshape(-1).cpu()
-    steps = dict((b, t) for b, t, _ in ro.failures())
-    for b in torch.nonzero(~usable).flatten().tolist():
-        why = (f"simulation non-finite at step {steps[b]}" if b in steps else "non-finite cost")
-        log.warning("iteration %d: condition %d sample %d excluded from every fit: %s", k, b // N, b % N, why)
-    gro = out["global_rollouts"]
-    if gro is None:  # no global policy (algo=trajopt)
-        gro_failures = []
-    else:
-        m["n_failed_policy_rollouts"] = int((~gro.finite).sum())
-        gro_failures = gro.failures()
-    for b, t, _ in gro_failures:
-        log.warning("iteration %d: global policy rollout from condition %d went non-finite at step %d", k, b, t)
-    for i in range(comp.task.n_train):
-        if not m.get(f"update_ok_c{i}", 1):
-            log.warning("iteration %d: condition %d keeps its previous controller (update failed; fallback %s, "
-                        "feasible %s)", k, i, m.get(f"fallback_c{i}"), m.get(f"feasible_c{i}"))
-
-
-def run(cfg: Config, run_dir: Path) -> RunRows:
-    """Train for cfg.iterations, resuming from run_dir/checkpoints/last.pt if present; returns the metrics rows.
-
-    After every iteration (every `checkpoint_every`) last.pt is replaced atomically, so a run killed
-    at any point resumes from its last complete iteration; on the CPU the resumed run's metrics
-    (except seconds_*) and weights are bitwise those of an uninterrupted run. SIGINT/SIGTERM stop
-    after the current iteration's checkpoint (`RunRows.stopped_by`). NaN/Inf never reach the
-    network (a non-finite supervised step is rolled back: policy_update_ok = 0), the checkpoint
-    (refused) or metrics.csv (empty cell, counted in n_nonfinite_metrics).
-    """
-    import copy
-
-    from dgps.guards import NonFiniteError, clean_metrics, find_nonfinite, test_hook
-    from dgps.recording import RolloutRecorder
-    from dgps.run_io import MetricsTable, remove_stale_temporaries, save_checkpoint
-
-    run_dir = Path(run_dir)
-    ck_dir = run_dir / "checkpoints"
-    ck_dir.mkdir(parents=True, exist_ok=True)
-    for p in remove_stale_temporaries(ck_dir) + remove_stale_temporaries(run_dir):
-        log.info("removed %s left by an interrupted write", p)
-    comp = build(cfg)
-    optimizer = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    st = initial_state(comp)
-    rows: list[dict] = []
-    last = ck_dir / "last.pt"
-    resumed = last.exists()
-    if resumed:
-        ck = _load_for_resume(last)
-        _check_resumable(cfg, ck, last)
-        st = restore_state(comp, ck, optimizer, generator)
-        rows = list(ck["metrics"])
-        log.info("resumed from %s at iteration %d", last, st.iteration)
-        print(f"resumed from {last} at iteration {st.iteration}", flush=True)  # the console shows warnings only
-    table = MetricsTable(run_dir / "metrics.csv", rows)
-    if resumed and rows:
-        table.write()  # drop rows of an iteration that finished after its checkpoint was taken
-    names = [f"train_{i}" for i in range(comp.task.n_train)] + [f"test_{i}" for i in range(len(comp.test_ids))]
-    rec = RolloutRecorder(_recording_path(run_dir, resumed) if cfg.record else None, run_name=run_dir.name,
-                          spawn=cfg.spawn_viewer, time_stride=cfg.record_stride, robot=comp.robot)
-    conds = comp.task.conditions
-    rec.log_scene(torch.stack([c.target_position for c in conds]).numpy(),
-                  torch.stack([c.obstacle_position for c in conds]).numpy(),
-                  comp.task.obstacle_radius, comp.task.obstacle_height, names)
-    stop = _StopFlag()
-    bar = _progress(cfg, st.iteration)
-    console = contextlib.ExitStack()  # with the bar, the loop's warnings become its warn= count
-    warned = console.enter_context(folded_warnings(fold=cfg.progress))
-    try:
-        while st.iteration < cfg.iterations and not stop.requested:
-            k = st.iteration
-            timer = _HookedTimer(iteration=k)
-            snapshot = copy.deepcopy((comp.policy.state_dict(), optimizer.state_dict()))
-            st, out = iteration(comp, st, optimizer, generator, timer)
-            m = out["metrics"]
-            bad_net = find_nonfinite(comp.policy.state_dict())
-            m["policy_update_ok"] = int(not bad_net)
-            if bad_net:  # never let a NaN into the network: roll the supervised step back
-                log.warning("iteration %d: the supervised step made %s non-finite; keeping the previous weights",
-                            k, ", ".join(bad_net))
-                comp.policy.load_state_dict(snapshot[0])
-                optimizer.load_state_dict(snapshot[1])
-            _report_exclusions(comp, out, m)
-            with timer("logging"):
-                M, N = comp.task.n_train, cfg.samples
-                q = out["rollouts"].q.view(M, N, cfg.horizon + 1, -1)
-                rec.log_rollouts(m["iteration"], names[:M], _arm_points(comp, q), cfg.task.dt,
-                                 good=None if out["good_idx"] is None else out["good_idx"].cpu().numpy(),
-                                 bad=None if out["bad_idx"] is None else out["bad_idx"].cpu().numpy(), q=q)
-                if out["global_rollouts"] is not None:
-                    gq = out["global_rollouts"].q
-                    rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt,
-                                     label="policy", q=gq[:, None])
-            for name, sec in timer.seconds.items():
-                m[f"seconds_{name}"] = sec
-            m["seconds_iteration"] = timer.total()
-            m, nonfinite = clean_metrics(m)
-            m["n_nonfinite_metrics"] = len(nonfinite)
-            if nonfinite:
-                log.warning("iteration %d: non-finite metrics written as empty cells: %s", k, ", ".join(nonfinite))
-            rec.log_metrics(k, {n: v for n, v in m.items() if v is not None and not n.startswith("fallback")})
-            table.append(m)
-            rows = table.rows
-            test_hook("metrics_write", k)
-            if st.iteration % cfg.checkpoint_every == 0 or st.iteration == cfg.iterations or stop.requested:
-                state = checkpoint_state(comp, st, optimizer, generator, rows)
-                bad = find_nonfinite(state)
-                if bad:
-                    raise NonFiniteError(f"iteration {k}: the new state holds non-finite values at {', '.join(bad)}; "
-                                         f"refusing to checkpoint it (the last checkpoint is intact)")
-                save_checkpoint(last, state, before_replace=lambda: test_hook("checkpoint_write", k))
-                test_hook("checkpointed", k)
-                # atomic like last.pt: `dgps.eval` may read the newest one while the run goes on
-                save_checkpoint(ck_dir / f"policy_iter{k:03d}.pt", comp.policy.state_dict())
-            bar.update(1)
-            bar.set_postfix(safe=f"{m['safe_cost_total']:.3g}", dist=_fmt(m.get("final_dist_train")),
-                            samples=_fmt(m.get("sample_dist_train")),
-                            cost=f"{m['mean_sample_cost']:.3g}", s=f"{m['seconds_iteration']:.1f}",
-                            **({"warn": warned.count} if warned.count else {}))
-    finally:
-        bar.close()
-        console.close()
-        rec.close()
-        stop.restore()
-    if warned.count:
-        log.warning("%d warning(s) during the run, counted as warn= on the bar: see %s", warned.count,
-                    run_dir / "train.log")
-    if cfg.figures and rows:
-        from dgps.figures import plot_run
-
-        plot_run(run_dir, title=f"{cfg.task.name} {cfg.algo.name} {cfg.dynamics.kind} seed {cfg.seed}")
-    result = RunRows(rows)
-    if stop.requested:
-        result.stopped_by = stop.signum
-        log.warning("stopped by signal %s after iteration %d; resume by running again in %s", stop.signum,
-                    st.iteration, run_dir)
-    return result
-
-
-def _fmt(v) -> str:
-    return "n/a" if v is None else f"{v:.3f}"
-
-
-def _progress(cfg: Config, start: int):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.algo.name} s{cfg.seed}", disable=not cfg.progress,
-                dynamic_ncols=True)
-
-
-class _StopFlag:
-    """SIGINT/SIGTERM ask the loop to stop after the current iteration's checkpoint; a second one stops now."""
-
-    def __init__(self):
-        import signal
-
-        self.requested = False
-        self.signum: int | None = None
-        self._old = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                self._old[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread
-                pass
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        self.signum = signum
-        log.warning("signal %d: finishing this iteration and its checkpoint, then stopping", signum)
-
-    def restore(self):
-        import signal
-
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
+        return getattr(dgps.runner, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -11,12 +11,28 @@ rest of the batch is unaffected), flagged in `finite`, and excluded downstream.
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable
 
 import torch
 
 log = logging.getLogger(__name__)
+
+# fn(t) at every control step t of every rollout, while an `observe_steps` block runs (else None)
+_STEP_OBSERVER: "Callable[[int], None] | None" = None
+
+
+@contextmanager
+def observe_steps(fn: "Callable[[int], None]"):
+    """Call fn(t) at every control step t of every rollout inside the block (`dgps.runner.run`
+    passes its observer's `step`; the whole-horizon kernels call it for every t before their launch)."""
+    global _STEP_OBSERVER
+    old, _STEP_OBSERVER = _STEP_OBSERVER, fn
+    try:
+        yield
+    finally:
+        _STEP_OBSERVER = old
 
 StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 StateFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -61,10 +77,9 @@ def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, h
     finite = torch.ones(B, dtype=torch.bool, device=q0.device)
     fail_step = torch.full((B,), -1, dtype=torch.long, device=q0.device)
     qs, qds, xs, us = [q], [qd], [], []
-    from dgps.guards import test_hook_step
-
     for t in range(horizon):
-        test_hook_step(t)  # crash-test hook (dgps.guards); no-op unless DGPS_TEST_KILL_AT is set
+        if _STEP_OBSERVER is not None:  # the run's observer (dgps.runner.RunObserver.step)
+            _STEP_OBSERVER(t)
         x = state(q, qd)
         u = action(t, x)
         ok = torch.isfinite(x).all(-1) & torch.isfinite(u).all(-1)
@@ -108,8 +123,6 @@ def simulate(sim, features: FeatureFn, q0: torch.Tensor, qd0: torch.Tensor, hori
 
     features(q, qd, pose) -> x [B, dX] (e.g. `ReachingTask.state_from_pose`); action(t, x) -> u [B, dU].
     """
-    from dgps.guards import test_hook_step
-
     if q0.dim() != 2 or tuple(qd0.shape) != tuple(q0.shape):
         raise ValueError(f"q0, qd0: expected two tensors of shape [B, n], got {list(q0.shape)} and {list(qd0.shape)}")
     if horizon < 1:
@@ -117,7 +130,8 @@ def simulate(sim, features: FeatureFn, q0: torch.Tensor, qd0: torch.Tensor, hori
     xs, us = [], []
 
     def controller(t, q, qd, pose):
-        test_hook_step(t)  # crash-test hook (dgps.guards); no-op unless DGPS_TEST_KILL_AT is set
+        if _STEP_OBSERVER is not None:  # the run's observer (dgps.runner.RunObserver.step)
+            _STEP_OBSERVER(t)
         x = features(q, qd, pose)
         u = action(t, x)
         xs.append(x)
@@ -206,8 +220,6 @@ def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Ten
     offset [B, T, n] (k_t + chol(C_t) noise_t)."""
     import warp as wp
 
-    from dgps.guards import test_hook_step
-
     q0, qd0, B, n = _checked_start(sim, q0, qd0)
     kern = _kernels(sim, frames)
     dX = kern.dX
@@ -216,8 +228,9 @@ def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Ten
         raise ValueError(f"K, offset: expected [B, T, n, dX] = [{B}, T, {n}, {dX}] and [{B}, T, {n}], got "
                          f"{list(K.shape)} and {list(offset.shape)}")
     T = K.shape[1]
-    for t in range(T):  # the crash tests' per-step kill point (a no-op unless armed)
-        test_hook_step(t)
+    if _STEP_OBSERVER is not None:  # the horizon is one launch: the observer sees every step first
+        for t in range(T):
+            _STEP_OBSERVER(t)
     K = K.to(sim.device, sim.dtype).contiguous()
     offset = offset.to(sim.device, sim.dtype).contiguous()
     q, qd, x, u, fail = _whole_horizon_buffers(q0, qd0, T, dX)
@@ -240,8 +253,6 @@ def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, ho
     same rollouts as `simulate` with `task.pose_state_fn` (to rounding), flags and masked rows."""
     import warp as wp
 
-    from dgps.guards import test_hook_step
-
     q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
     kern = _kernels(sim, frames)
     T, vec = horizon, sim.kernels.vecn
@@ -263,7 +274,8 @@ def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, ho
                                  wp.from_torch(x_tm, dtype=kern.vecx), wp.from_torch(fail)],
                         device=sim.warp_device, record_cmd=True)
         for t in range(T):
-            test_hook_step(t)
+            if _STEP_OBSERVER is not None:
+                _STEP_OBSERVER(t)
             u = action(t, x_tm[t])
             if t == 0 and (not isinstance(u, torch.Tensor) or tuple(u.shape) != (B, n)):
                 raise ValueError(f"action output must be a tensor [B, n] = [{B}, {n}], got "
@@ -286,7 +298,6 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
     sums each product in order, torch's matrix product in its own blocks)."""
     import warp as wp
 
-    from dgps.guards import test_hook_step
     from dgps.rollout_kernels import MAX_LAYERS, build_mlp
 
     q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
@@ -307,8 +318,9 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
     for i in range(MAX_LAYERS):
         W, b = layers[i] if i < len(layers) else (dummy, dummy[0])
         args += [f32(W), f32(b)]
-    for t in range(horizon):  # the crash tests' per-step kill point (a no-op unless armed)
-        test_hook_step(t)
+    if _STEP_OBSERVER is not None:  # the horizon is one launch: the observer sees every step first
+        for t in range(horizon):
+            _STEP_OBSERVER(t)
     T, vec = horizon, sim.kernels.vecn
     q, qd, x, u, fail = _whole_horizon_buffers(q0, qd0, T, dX)
     with sim.stream():

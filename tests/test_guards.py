@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from dgps.guards import NonFiniteError, clean_metrics, find_nonfinite, mean_expansion_over_usable, test_hook
+from dgps.guards import NonFiniteError, clean_metrics, find_nonfinite, mean_expansion_over_usable
 from dgps.run_io import MetricsTable, load_checkpoint, read_metrics, save_checkpoint
 from dgps.samples import SampleBatch
 from dgps.sampling import rollout
@@ -84,15 +84,35 @@ def test_checkpoint_refuses_nonfinite_state_and_keeps_the_old_one(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["last.pt"]  # no temporary file left
 
 
-def test_test_hook_is_inert_without_env_and_rejects_bad_spec(monkeypatch):
-    monkeypatch.delenv("DGPS_TEST_KILL_AT", raising=False)
-    test_hook("sampling", 0)  # no-op
-    monkeypatch.setenv("DGPS_TEST_KILL_AT", "phase=sampling")
+def test_kill_observer_fires_once_at_its_point_and_rejects_bad_spec():
+    import signal
+
+    from tests.crash_entry import KillObserver
+
     with pytest.raises(ValueError, match="DGPS_TEST_KILL_AT"):
-        test_hook("sampling", 0)
-    monkeypatch.setenv("DGPS_TEST_KILL_AT", "iteration=5,phase=sampling")
-    test_hook("sampling", 0)  # other iteration: no-op
-    test_hook("dual_solve", 5)  # other phase: no-op
+        KillObserver("phase=sampling")
+    sent = []
+    obs = KillObserver("iteration=5,phase=sampling", kill=sent.append)
+    obs.phase_started("sampling", 0)  # other iteration: no-op
+    obs.phase_started("dual_solve", 5)  # other phase: no-op
+    obs.step(0)
+    assert sent == []
+    obs.phase_started("sampling", 5)
+    obs.phase_started("sampling", 5)  # once only
+    assert sent == [signal.SIGKILL]
+    sent.clear()
+    obs = KillObserver("iteration=1,phase=evaluation,step=3,signal=TERM", kill=sent.append)
+    obs.phase_started("evaluation", 1)  # the phase start itself is not the point
+    obs.step(2)
+    assert sent == []
+    obs.step(3)
+    obs.step(3)
+    assert sent == [signal.SIGTERM]
+    obs = KillObserver("iteration=0,phase=checkpoint_write", kill=sent.append)
+    obs.metrics_written(0)
+    obs.checkpointed(0)
+    obs.checkpoint_written(0)
+    assert sent == [signal.SIGTERM, signal.SIGKILL]
 
 
 def test_cost_expansion_over_usable_samples_only():

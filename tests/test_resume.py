@@ -1,6 +1,7 @@
 """Crash safety: runs killed (SIGKILL) mid-sampling, mid-solve, mid-checkpoint-write and after the
 metrics write, or stopped by SIGTERM, resume to metrics and weights bitwise equal to an uninterrupted
-run of the same seed (CPU); the pipelined loop equals the sequential one. Kill points come from the DGPS_TEST_KILL_AT hook (dgps.guards)."""
+run of the same seed (CPU); the pipelined loop equals the sequential one. Kill points come from
+DGPS_TEST_KILL_AT, read by the test entry point tests/crash_entry.py (an observer of `dgps.runner.run`)."""
 import csv
 import os
 import signal
@@ -24,7 +25,8 @@ def train(run_dir, *extra, kill=None, env_extra=None):
     if kill:
         env["DGPS_TEST_KILL_AT"] = kill
     env.update(env_extra or {})
-    return subprocess.run([sys.executable, "-m", "dgps.train", *ARGS, *extra, f"hydra.run.dir={run_dir}"],
+    entry = "tests.crash_entry" if kill else "dgps.train"  # the kill points are the test entry's observer
+    return subprocess.run([sys.executable, "-m", entry, *ARGS, *extra, f"hydra.run.dir={run_dir}"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
 
 
