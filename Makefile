@@ -69,16 +69,16 @@ sweeps: sweep-planar3 sweep-arm7 sweep-dynamics
 # (results do not depend on either)
 sweep-planar3 sweep-arm7 sweep-dynamics: export DGPS_LQG_THREADS = 1
 
-# MDGPS, B-MDGPS and D-MDGPS with the default bounds (bounds=relative), B- and D-MDGPS with the
-# authors' (bounds=authors), MDGPS without the 1/6 and 2/6 worst samples
+# MDGPS, B-MDGPS and D-MDGPS with the relative bounds (bounds=relative), B- and D-MDGPS with the
+# authors' (bounds=authors, the default), MDGPS without the 1/6 and 2/6 worst samples
 sweep-planar3: $(STAMP)
-	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps hydra.sweep.dir=runs/sweeps/planar3/main
+	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps bounds=relative hydra.sweep.dir=runs/sweeps/planar3/main
 	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=authors hydra.sweep.dir=runs/sweeps/planar3/authors_bounds
 	$(PY) -m dgps.train $(PLANAR) algo=mdgps_drop_worst algo.drop_worst=1,2 \
 		hydra.sweep.dir=runs/sweeps/planar3/drop_worst
 
 sweep-arm7: $(STAMP)
-	$(PY) -m dgps.train $(ARM) algo=mdgps,bmdgps,dmdgps hydra.sweep.dir=runs/sweeps/arm7/main
+	$(PY) -m dgps.train $(ARM) algo=mdgps,bmdgps,dmdgps bounds=relative hydra.sweep.dir=runs/sweeps/arm7/main
 	$(PY) -m dgps.train $(ARM) algo=bmdgps,dmdgps bounds=authors hydra.sweep.dir=runs/sweeps/arm7/authors_bounds
 
 # D-MDGPS with analytic dynamics; with sweep-planar3's fitted runs beside it, the paired

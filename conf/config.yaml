@@ -9,7 +9,7 @@ defaults:
   - algo: dmdgps
   - dynamics: fitted
   # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/dualist_bounds.py)
-  - bounds: relative
+  - bounds: authors
   # last, so that it overrides the groups above: `preset=paper` restores the paper's settings
   - preset: default
   # and the task-specific part of the preset, where there is one (conf/preset_task/<preset>_<task>.yaml)

@@ -213,9 +213,9 @@ def test_recentred_local_passes_through_the_sample_and_keeps_the_gains():
 
 
 def test_bounds_groups_and_the_paper_preset():
-    rel = small_config().algo  # the default
+    rel = small_config("bounds=relative").algo
     assert (rel.dualist_bounds, rel.good_bad_model, rel.max_omega, rel.max_nu) == ("relative", "local", 1e4, 1e4)
-    for over in (["bounds=authors"], ["preset=paper"], ["bounds=adaptive", "preset=paper"]):
+    for over in ([], ["bounds=authors"], ["preset=paper"], ["bounds=adaptive", "preset=paper"]):  # [] the default
         a = small_config(*over).algo
         assert (a.dualist_bounds, a.good_bad_model, a.good_bad_cov, a.chi, a.xi, a.max_omega, a.max_nu) == \
             ("fixed", "open_loop", 0.03, 0.4, 60.0, 0.1, 2.0), over
