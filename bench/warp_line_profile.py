@@ -2,6 +2,7 @@
 
     python -m bench.warp_line_profile lqg-sweep [--reps 30] [--top 25]
     python -m bench.warp_line_profile tvlg-rollout
+    python -m bench.warp_line_profile linearize [--robot arm7]
 
 pyinstrument and cProfile see a kernel launch as one opaque call, and `perf` alone sees the
 JIT-loaded kernel as anonymous addresses. This script runs the workload under `perf record`
@@ -17,7 +18,9 @@ workloads:
 - lqg-sweep: the fused LQG sweep (`dgps.lqg._sweep_kernels`) on the planted problem of
   bench/lqg (64 candidates per launch, one thread);
 - tvlg-rollout: planar3's fused linear-Gaussian rollout (`dgps.rollout_kernels`), 24 rollouts
-  of 500 steps.
+  of 500 steps;
+- linearize: the forward-mode step Jacobian (`ArmDynamics.linearize`, `_kernels.linearize_kernel`)
+  of planar3 (or --robot) at 1024 states.
 """
 from __future__ import annotations
 
@@ -83,7 +86,24 @@ def _workload_tvlg_rollout():
     return kern, run
 
 
-WORKLOADS = {"lqg-sweep": _workload_lqg_sweep, "tvlg-rollout": _workload_tvlg_rollout}
+def _workload_linearize():
+    import warp as wp
+
+    from physics import ArmDynamics
+    from physics.testing import interior_states
+    from robots import load_robot
+
+    robot = load_robot(os.environ.get("WLP_ROBOT", "planar3"))
+    sim = ArmDynamics(robot)
+    q, qd, tau = interior_states(robot, 1024, seed=0, torque_fraction=0.5)
+    kern = sim.kernels.linearize_kernel
+    _with_line_tables(wp, kern.module)
+    run = lambda: sim.linearize(q, qd, tau, method="forward")  # noqa: E731
+    return kern, run
+
+
+WORKLOADS = {"lqg-sweep": _workload_lqg_sweep, "tvlg-rollout": _workload_tvlg_rollout,
+             "linearize": _workload_linearize}
 
 
 def _with_line_tables(wp, module) -> None:
@@ -137,8 +157,15 @@ def report(perf_data: str, info_path: str, top: int) -> None:
     base_s, sym, cpp, obj, kfile = open(info_path).read().split("\n")[:5]
     base = int(base_s)
     nm = subprocess.run(["nm", "-S", obj], capture_output=True, text=True, check=True).stdout
-    row = next(line.split() for line in nm.splitlines() if line.split()[-1] == sym)
-    fstart, fsize = int(row[0], 16), int(row[1], 16)
+    rows = [line.split() for line in nm.splitlines()]
+    row = next(r for r in rows if r[-1] == sym)
+    fstart = int(row[0], 16)
+    # the whole text of the object (the kernel's own wp.funcs are separate functions when the
+    # compiler does not inline them): assumes the loader keeps the section's layout
+    text = [(int(r[0], 16), int(r[1], 16)) for r in rows if len(r) == 4 and r[2] in "tT"]
+    lo_off = min(a for a, _ in text)
+    hi_off = max(a + n for a, n in text)
+    base -= fstart  # load address of offset 0
     script = subprocess.run(["perf", "script", "-i", perf_data, "-F", "ip,sym"],
                             capture_output=True, text=True).stdout.splitlines()
     counts, copies, total = collections.Counter(), 0, 0
@@ -148,8 +175,8 @@ def report(perf_data: str, info_path: str, top: int) -> None:
             continue
         total += 1
         ip = int(parts[0], 16)
-        if base <= ip < base + fsize:
-            counts[ip - base + fstart] += 1
+        if base + lo_off <= ip < base + hi_off:
+            counts[ip - base] += 1
         elif len(parts) > 1 and re.match(r"__mem(move|cpy|set)", parts[1]):
             copies += 1
     inside = sum(counts.values())
@@ -188,8 +215,11 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--freq", type=int, default=2000, help="perf sampling frequency [Hz]")
+    ap.add_argument("--robot", default=None, help="linearize: the robot (default planar3)")
     ap.add_argument("--child-info", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.robot:
+        os.environ["WLP_ROBOT"] = a.robot  # read by the child
     if a.child_info:
         return _child(a.workload, a.reps, a.child_info)
     for tool in ("perf", "addr2line", "nm"):

@@ -5,7 +5,8 @@ relative to target and obstacle, are functions of q). One control step is s' = s
 
     d x_{t+1} / d x_t = J_phi(s_{t+1}) [A_t, 0],     d x_{t+1} / d u_t = J_phi(s_{t+1}) B_t,
 
-with A_t, B_t from Warp autodiff of the whole step and J_phi = d phi / d s. F_t is the average of
+with A_t, B_t the exact Jacobians of the whole step (`ArmDynamics.linearize`, forward-mode
+tangents through the substeps) and J_phi = d phi / d s. F_t is the average of
 these per-sample Jacobians over the N samples of a condition, f_t = mean(x_{t+1}) - F_t mean(z_t)
 (so the model passes through the sample means) and W_t the covariance of the one-step residuals
 plus a floor. The initial state distribution is the sample mean and covariance of x_0 plus the
@@ -33,7 +34,8 @@ StateJacobianFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Ten
 class AnalyticDynamics:
     """`update(samples) -> LinearGaussianDynamics` [M, T, ...] by linearizing the simulator.
 
-    sim: a `physics.ArmDynamics` (its `linearize(q, qd, tau) -> (A [B,2n,2n], B [B,2n,n])`);
+    sim: a `physics.ArmDynamics` (its `linearize(q, qd, tau, method="forward") -> (A [B,2n,2n],
+    B [B,2n,n])`);
     state_jacobian: the Jacobian of the task's state map; condition_ids [M] maps the sample
     batch's rows to the task's condition indices; cov_floor: added to W_t and to the x_0 covariance.
     """
@@ -62,7 +64,8 @@ class AnalyticDynamics:
         q, qd = s[:, :, :-1, :n].reshape(-1, n), s[:, :, :-1, n:].reshape(-1, n)
         sim_dtype = self.sim.dtype
         A, B, qn, qdn = self.sim.linearize(q.to(sim_dtype), qd.to(sim_dtype),
-                                          u[:, :, :-1].reshape(-1, dU).to(sim_dtype), return_step=True)
+                                          u[:, :, :-1].reshape(-1, dU).to(sim_dtype), return_step=True,
+                                          method="forward")
         A, B = A.to(torch.float64), B.to(torch.float64)
         cond = self.condition_ids.to(x.device).view(M, 1, 1).expand(M, N, T - 1).reshape(-1)
         # J_phi at the simulated successor of each sample state (equal to the sample's next state

@@ -1,4 +1,4 @@
-"""Batched forward dynamics of a serial revolute chain in Warp, with exact linearization by autodiff.
+"""Batched forward dynamics of a serial revolute chain in Warp, with exact linearization.
 
 `ArmDynamics` holds the model (robot constants on the device, generated kernels: see
 `physics/_kernels.py` for the mass-matrix and Newton-Euler bias algorithms), which never changes
@@ -23,7 +23,10 @@ Why this scheme:
   first order in h (tested: doubling the substeps halves the drift; at 30 substeps it is ~1.3 % of
   the kinetic energy over 3 s for planar3 spinning at 2 rad/s);
 - autodiff: the update is explicit apart from one SPD linear solve, so the recorded substeps
-  differentiate exactly without an iterative (non-replayable) solver.
+  differentiate exactly without an iterative (non-replayable) solver, in reverse mode on a tape
+  (`linearize(method="tape")`, the reference) or by forward-mode tangents carried through the
+  substeps in one kernel (`method="forward"`, the default: implicit differentiation of the solve,
+  inverse-dynamics derivatives by forward-mode Newton-Euler; see `_kernels.substep_tangent`).
 The default of 30 substeps matches the original's 1 ms physics step.
 
 Conventions:
@@ -372,20 +375,45 @@ class ArmDynamics:
         self._last_nonfinite = fail >= 0
         return out
 
-    def linearize(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, return_step: bool = False):
-        """Exact Jacobians of `step` by Warp reverse-mode autodiff over all recorded substeps.
+    def linearize(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, return_step: bool = False,
+                  method: str = "forward"):
+        """Exact Jacobians of `step`.
 
         q, qd, tau [B, n] -> A [B, 2n, 2n] = d[q'; qd'] / d[q; qd], B [B, 2n, n] = d[q'; qd'] / d tau.
-        One forward recording and 2n backward passes, each for the whole batch at once (row r of
+        With return_step=True also returns (q_next, qd_next) [B, n] (equal to `step`).
+
+        method="forward" (default): forward-mode tangents in one Warp launch, one thread per
+        element: the state and its [2n, 3n] tangent (d/dq, d/dqd, d/dtau) go through every
+        substep together; per substep the tangent is pushed through the implicit-Euler solve by
+        implicit differentiation, with the inverse-dynamics derivatives from forward-mode
+        recursive Newton-Euler (`_kernels.substep_tangent`). Equal to "tape" to round-off.
+        method="tape": Warp reverse-mode autodiff over all recorded substeps (the reference): one
+        forward recording and 2n backward passes, each for the whole batch at once (row r of
         every element's Jacobian comes from seeding output coordinate r with ones everywhere; the
         environments are independent, so the seeds do not mix).
-        With return_step=True also returns the recorded (q_next, qd_next) [B, n] (equal to `step`).
         """
+        if method not in ("forward", "tape"):
+            raise ValueError(f"method must be 'forward' or 'tape', got {method!r}")
         q = self._check("q", q, None)
         Bn = q.shape[0]
         qd = self._check("qd", qd, Bn)
         tau = self._check("tau", tau, Bn)
         n, S = self.n, self.substeps
+        if method == "forward":
+            q_next = torch.empty_like(q)
+            qd_next = torch.empty_like(qd)
+            J = q.new_empty(Bn, 2 * n, 3 * n)
+            with self._stream():
+                wp.launch(
+                    self._k.linearize_kernel,
+                    dim=Bn,
+                    inputs=[self._model, self._wp(q), self._wp(qd), self._wp(tau), self._k.scalar(self.h), S],
+                    outputs=[self._wp(q_next), self._wp(qd_next), wp.from_torch(J)],
+                    device=self._wp_device,
+                )
+            A, Bm = J[:, :, : 2 * n].contiguous(), J[:, :, 2 * n :].contiguous()  # as the tape's
+            self._flag(q_next, qd_next, A, Bm)
+            return (A, Bm, q_next, qd_next) if return_step else (A, Bm)
         ws = self._workspaces.pop(Bn, None)
         if ws is None:
             ws = _Workspace(self._k, Bn, S, self._wp_device)

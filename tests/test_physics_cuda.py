@@ -30,8 +30,10 @@ def test_cuda_matches_cpu(name, dtype):
     for a, b in zip(cpu.step(q, qd, tau), gpu.step(q.cuda(), qd.cuda(), tau.cuda())):
         assert b.device.type == "cuda"
         torch.testing.assert_close(b.cpu(), a, **tol)
-    for a, b in zip(cpu.linearize(q, qd, tau), gpu.linearize(q.cuda(), qd.cuda(), tau.cuda())):
-        torch.testing.assert_close(b.cpu(), a, **tol)
+    for method in ("forward", "tape"):
+        for a, b in zip(cpu.linearize(q, qd, tau, method=method),
+                        gpu.linearize(q.cuda(), qd.cuda(), tau.cuda(), method=method)):
+            torch.testing.assert_close(b.cpu(), a, **tol)
     T = 20
     taus = tau[:, None].expand(16, T, n).contiguous()
     roll_tol = tol if dtype == F64 else dict(rtol=1e-2, atol=1e-2)  # float32 rounding compounds over T
