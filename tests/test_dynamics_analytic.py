@@ -53,6 +53,7 @@ def test_analytic_F_equals_finite_differences_planar3():
     _check("planar3")
 
 
+@pytest.mark.slow  # arm7's forward-mode linearization module: ~4 minutes to compile on a cold cache
 def test_analytic_F_equals_finite_differences_arm7():
     _check("arm7")
 

@@ -14,7 +14,12 @@ from robots import load_robot
 F64 = torch.float64
 
 
-@pytest.fixture(scope="module", params=["planar3", "arm7"])
+# arm7's forward-mode module takes about 4 minutes to compile on a 2-core CPU with a cold Warp
+# cache (planar3's 13 s): its tests run in `make test-slow`
+ARM7_SLOW = pytest.param("arm7", marks=pytest.mark.slow)
+
+
+@pytest.fixture(scope="module", params=["planar3", ARM7_SLOW])
 def setup(request):
     robot = load_robot(request.param)
     dyn = ArmDynamics(robot, dt=0.03, substeps=30)
@@ -131,7 +136,7 @@ def edge_states(robot, seed=4):
     return q, qd, tau
 
 
-@pytest.mark.parametrize("name", ["planar3", "arm7"])
+@pytest.mark.parametrize("name", ["planar3", ARM7_SLOW])
 def test_forward_tangents_equal_the_tape_on_stops_and_clipped_torques(name):
     robot = load_robot(name)
     dyn = ArmDynamics(robot, dt=0.03, substeps=30)
@@ -153,8 +158,9 @@ def test_forward_tangents_equal_the_tape_on_stops_and_clipped_torques(name):
     assert torch.all(B[6 * n + 2] == 0)
 
 
-def test_forward_tangents_equal_the_tape_without_joint_limits_and_in_float32():
-    robot = load_robot("arm7")
+@pytest.mark.parametrize("name", ["planar3", ARM7_SLOW])
+def test_forward_tangents_equal_the_tape_without_joint_limits_and_in_float32(name):
+    robot = load_robot(name)
     q, qd, tau = edge_states(robot, seed=7)
     dyn = ArmDynamics(robot, dt=0.03, substeps=30, joint_limits=False)
     J = torch.cat(dyn.linearize(q, qd, tau, method="forward"), 2)
