@@ -161,21 +161,18 @@ def constraint_activity(kl_good: torch.Tensor, chi: torch.Tensor | None, omega: 
 
 def constraint_scales(local: LinearGaussianPolicy, q: LinearGaussianPolicy,
                       dynamics: LinearGaussianDynamics) -> dict[str, torch.Tensor]:
-    """KL(p || q) [M] split into where its size comes from (sums over t of the per-step terms of
-    dgps.lqg.kl.kl_terms): "covariance" 0.5 (tr(C_q^-1 C_p) - dU + log det C_q - log det C_p),
-    which no change of p's mean can remove; "mean" 0.5 m' C_q^-1 m with m the difference of the
-    means at p's mean state; "feedback" 0.5 tr(C_q^-1 dK S_x dK') from p's state spread; and
-    "total".
+    """KL(p || q) [M] split into where its size comes from (sums over t of the pieces of
+    dgps.lqg.kl.kl_pieces, p = `local`): "covariance" 0.5 (tr(C_q^-1 C_p) - dU + log det C_q -
+    log det C_p), which no change of p's mean can remove; "mean" 0.5 m' C_q^-1 m with m the
+    difference of the means at p's mean state; "feedback" 0.5 tr(C_q^-1 dK S_x dK') from p's
+    state spread; and "total".
     """
     from dgps.lqg.forward import state_marginals
+    from dgps.lqg.kl import kl_pieces
 
     mu_x, S_x = state_marginals(local.K, local.k, local.cov, dynamics)
-    Lq = q.inv_cov
-    dK, dk = local.K - q.K, local.k - q.k
-    m = (dK @ mu_x.unsqueeze(-1)).squeeze(-1) + dk
-    mean = 0.5 * (m.unsqueeze(-2) @ Lq @ m.unsqueeze(-1)).squeeze((-2, -1))
-    feedback = 0.5 * ((Lq @ dK) * (dK @ S_x)).sum((-2, -1))
-    cov = 0.5 * ((Lq * local.cov).sum((-2, -1)) - local.dU + q.logdet - local.logdet)
-    parts = {"covariance": cov.sum(-1), "mean": mean.sum(-1), "feedback": feedback.sum(-1)}
+    p = kl_pieces(local.K, local.k, local.cov, local.logdet, mu_x, S_x, q)
+    parts = {"covariance": 0.5 * (p["tr_cov"] - local.dU + p["logdet_q"] - local.logdet).sum(-1),
+             "mean": 0.5 * p["mean"].sum(-1), "feedback": 0.5 * p["feedback"].sum(-1)}
     parts["total"] = parts["covariance"] + parts["mean"] + parts["feedback"]
     return parts

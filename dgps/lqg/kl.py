@@ -11,7 +11,24 @@ import torch
 from dgps.lqg.forward import _check_pair, state_marginals
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy
 
-__all__ = ["kl_divergence", "kl_divergence_per_t", "policy_log_density_quadratic", "kl_terms"]
+__all__ = ["kl_divergence", "kl_divergence_per_t", "policy_log_density_quadratic", "kl_terms", "kl_pieces"]
+
+
+def kl_pieces(K, k, cov, logdet, mu_x, S_x, q: LinearGaussianPolicy, batch_dims: int = 0
+              ) -> dict[str, torch.Tensor]:
+    """The pieces of the per-step KL(p_t || q_t), each [M, *B, T] (shapes as in `kl_terms`):
+    tr_cov = tr(C_q^-1 C_p), logdet_q = log det C_q, mean = m' C_q^-1 m with m = dK mu_x + dk
+    (the means' offset at p's mean state) and feedback = tr(C_q^-1 dK S_x dK') (p's state spread
+    through the gains' difference). KL_t = 0.5 (tr_cov - dU + logdet_q - logdet_p + mean + feedback)."""
+    M, T, dU, dX = q.M, q.T, q.dU, q.dX
+    shp = (1,) * batch_dims
+    Lq = q.inv_cov.reshape(M, *shp, T, dU, dU)
+    dK = K - q.K.reshape(M, *shp, T, dU, dX)
+    dk = k - q.k.reshape(M, *shp, T, dU)
+    m = (dK @ mu_x.unsqueeze(-1)).squeeze(-1) + dk
+    return {"tr_cov": (Lq * cov).sum((-2, -1)), "logdet_q": q.logdet.reshape(M, *shp, T),
+            "mean": (m.unsqueeze(-2) @ Lq @ m.unsqueeze(-1)).squeeze((-2, -1)),
+            "feedback": ((Lq @ dK) * (dK @ S_x)).sum((-2, -1))}
 
 
 def kl_terms(K, k, cov, logdet, mu_x, S_x, q: LinearGaussianPolicy, batch_dims: int = 0
@@ -21,17 +38,8 @@ def kl_terms(K, k, cov, logdet, mu_x, S_x, q: LinearGaussianPolicy, batch_dims: 
     K [M, *B, T, dU, dX], k [M, *B, T, dU], cov [M, *B, T, dU, dU], logdet [M, *B, T],
     mu_x [M, *B, T, dX], S_x [M, *B, T, dX, dX]; q is M-batched. Returns [M, *B, T].
     """
-    M, T, dU, dX = q.M, q.T, q.dU, q.dX
-    shp = (1,) * batch_dims
-    Lq = q.inv_cov.reshape(M, *shp, T, dU, dU)
-    dK = K - q.K.reshape(M, *shp, T, dU, dX)
-    dk = k - q.k.reshape(M, *shp, T, dU)
-    m = (dK @ mu_x.unsqueeze(-1)).squeeze(-1) + dk
-    mean_term = (m.unsqueeze(-2) @ Lq @ m.unsqueeze(-1)).squeeze((-2, -1))
-    tr_feedback = ((Lq @ dK) * (dK @ S_x)).sum((-2, -1))
-    tr_cov = (Lq * cov).sum((-2, -1))
-    out = 0.5 * (tr_cov - dU + q.logdet.reshape(M, *shp, T) - logdet + mean_term + tr_feedback)
-    return out
+    p = kl_pieces(K, k, cov, logdet, mu_x, S_x, q, batch_dims)
+    return 0.5 * (p["tr_cov"] - q.dU + p["logdet_q"] - logdet + p["mean"] + p["feedback"])
 
 
 def kl_divergence_per_t(p: LinearGaussianPolicy, q: LinearGaussianPolicy,
