@@ -128,8 +128,8 @@ def build(n: int, scalar) -> SimpleNamespace:
         return V
 
     @wp.func
-    def cholesky_solve(A: matn, rhs: vecn) -> vecn:
-        """x = A^{-1} rhs for symmetric positive definite A; NaN when A is not (reported upstream)."""
+    def cholesky_factor(A: matn) -> matn:
+        """Lower Cholesky factor L (A = L L^T) of a symmetric positive definite A."""
         L = matn()
         for i in range(wp.static(N)):
             for j in range(wp.static(N)):
@@ -142,6 +142,11 @@ def build(n: int, scalar) -> SimpleNamespace:
                         L[i, i] = wp.sqrt(s)
                     else:
                         L[i, j] = s / L[j, j]
+        return L
+
+    @wp.func
+    def cholesky_subst(L: matn, rhs: vecn) -> vecn:
+        """x = (L L^T)^{-1} rhs by forward and back substitution."""
         y = vecn()
         for i in range(wp.static(N)):
             s = rhs[i]
@@ -159,6 +164,11 @@ def build(n: int, scalar) -> SimpleNamespace:
                     s = s - L[k, i] * x[k]
             x[i] = s / L[i, i]
         return x
+
+    @wp.func
+    def cholesky_solve(A: matn, rhs: vecn) -> vecn:
+        """x = A^{-1} rhs for symmetric positive definite A; NaN when A is not (reported upstream)."""
+        return cholesky_subst(cholesky_factor(A), rhs)
 
     @wp.func
     def substep(model: Model, q: vecn, qd: vecn, tau: vecn, h: scalar):
@@ -465,44 +475,6 @@ def build(n: int, scalar) -> SimpleNamespace:
                     dp = wp.cross(zk, pj - Ps[k])
                     Jq[j, k] = Jq[j, k] + wp.dot(dz, mom) - wp.dot(wp.cross(zj, dp), F)
         return Jq, Jqd
-
-    @wp.func
-    def cholesky_factor(A: matn) -> matn:
-        """Lower Cholesky factor, the same arithmetic as in `cholesky_solve`."""
-        L = matn()
-        for i in range(wp.static(N)):
-            for j in range(wp.static(N)):
-                if j <= i:
-                    s = A[i, j]
-                    for k in range(wp.static(N)):
-                        if k < j:
-                            s = s - L[i, k] * L[j, k]
-                    if j == i:
-                        L[i, i] = wp.sqrt(s)
-                    else:
-                        L[i, j] = s / L[j, j]
-        return L
-
-    @wp.func
-    def cholesky_subst(L: matn, rhs: vecn) -> vecn:
-        """x = (L L^T)^{-1} rhs, the same arithmetic as in `cholesky_solve`."""
-        y = vecn()
-        for i in range(wp.static(N)):
-            s = rhs[i]
-            for k in range(wp.static(N)):
-                if k < i:
-                    s = s - L[i, k] * y[k]
-            y[i] = s / L[i, i]
-        x = vecn()
-        for ii in range(wp.static(N)):
-            i = wp.static(N - 1) - ii
-            s = y[i]
-            for kk in range(wp.static(N)):
-                k = wp.static(N - 1) - kk
-                if k > i:
-                    s = s - L[k, i] * x[k]
-            x[i] = s / L[i, i]
-        return x
 
     @wp.func
     def cholesky_subst_rows(L: matn, Rhs: matnt) -> matnt:
