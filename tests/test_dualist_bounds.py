@@ -60,13 +60,20 @@ def _problem():
     return dyn, cost, prior, good, bad
 
 
-def test_relative_good_bound_binds_and_is_met():
-    """chi = chi_rel KL(p_plain || g), p_plain the MDGPS step: binding by construction, and met."""
+def _relative_good_problem():
+    """The planted problem, eps with room to move most of the way to g, the plain MDGPS step and
+    chi = 0.7 KL(p_plain || g)."""
     dyn, cost, prior, good, _ = _problem()
-    eps = 0.5 * kl_divergence(good, prior, dyn)  # room to move most of the way to g
+    eps = 0.5 * kl_divergence(good, prior, dyn)
     plain = dualist_update(dyn, cost, prior, eps=eps)
     chi, _ = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=good,
                             bad=None, chi_rel=0.7)
+    return dyn, cost, prior, good, eps, plain, chi
+
+
+def test_relative_good_bound_binds_and_is_met():
+    """chi = chi_rel KL(p_plain || g), p_plain the MDGPS step: binding by construction, and met."""
+    dyn, cost, prior, good, eps, plain, chi = _relative_good_problem()
     assert torch.allclose(chi, 0.7 * kl_divergence(plain.policy, good, dyn))
     res = dualist_update(dyn, cost, prior, good, eps=eps, chi=chi, max_omega=1e4, infeasible="cap")
     act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, None, res.nu, 1e4, 2.0)
@@ -78,11 +85,7 @@ def test_relative_good_bound_binds_and_is_met():
 
 
 def test_relative_good_bound_out_of_reach_is_reported_infeasible_and_capped():
-    dyn, cost, prior, good, _ = _problem()
-    eps = 0.5 * kl_divergence(good, prior, dyn)
-    plain = dualist_update(dyn, cost, prior, eps=eps)
-    chi, _ = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=good,
-                            bad=None, chi_rel=0.7)
+    dyn, cost, prior, good, eps, _, chi = _relative_good_problem()
     res = dualist_update(dyn, cost, prior, good, eps=eps, chi=chi, max_omega=1e-6, infeasible="cap")
     act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, None, res.nu, 1e-6, 2.0)
     assert not bool(res.feasible.any())
