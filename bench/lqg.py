@@ -10,7 +10,7 @@ The bounds come from a known multiplier triple per condition: eps, chi, xi are t
 Lagrangian minimizer at (eta0, omega0, nu0) below, so the problem is feasible with all three
 constraints active (eta is doubled for a condition whose Q_uu is not PD at the planted triple).
 
-Sequential reference (written here, after the authors' scheme): per condition, one LQG pass at a
+Sequential reference (`dgps.lqg.dual_reference.reference_update`, after the authors' scheme): per condition, one LQG pass at a
 time (backward pass + forward pass + KLs for C = 1): log-space bisection of eta over
 [1e-8, 1e16] with omega = nu = 0 until |KL_prior - eps| < 0.1 eps, then projected Adam ascent on
 (log eta, omega, nu) with the dual gradient until all three constraints hold to 10 percent, at most
@@ -21,16 +21,15 @@ search scheme gains from what the kernel gains. The batched solver is timed with
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 
 import torch
 
 from dgps.lqg import dualist_update, evaluate_multipliers
+from dgps.lqg.dual_reference import TOL, reference_update  # noqa: F401  (TOL: the bench's tolerance)
 from dgps.lqg.testing import random_problem
 
-TOL = 0.1
 ETA0 = [1.0, 1.5, 0.8, 1.2]
 OMEGA0 = [0.1, 0.05, 0.08, 0.1]
 NU0 = [0.4, 0.6, 0.3, 0.5]
@@ -87,68 +86,9 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
         mdgps.dualist_update = real
     kw = captured["kw"]
     eps, chi, xi, eta_init = kw.pop("eps"), kw.pop("chi"), kw.pop("xi"), kw.pop("eta_init")
+    kw.pop("backend", None)  # the loop's (cfg.accel.sweep): the tables choose their own
     warm = {n: kw.pop(n) for n in ("omega_init", "nu_init") if n in kw}
     return captured["args"], eps, chi, xi, eta_init, dict(kw, _warm=warm)
-
-
-def _pass(prob, m, eta, omega, nu, backend="torch"):
-    """One LQG pass for condition m (C = 1)."""
-    one = lambda v: torch.tensor([[v]], dtype=torch.float64, device=prob[0].device)  # noqa
-    st, _ = evaluate_multipliers(*(o.select(m) for o in prob), one(eta), one(omega), one(nu),
-                                 backend=backend)
-    return {n: float(v[0, 0]) for n, v in st.items()}
-
-
-def _satisfied(st, eps, chi, xi):
-    return (abs(st["kl_prior"] - eps) <= TOL * eps and st["kl_good"] <= chi * (1 + TOL)
-            and st["kl_bad"] >= xi * (1 - TOL))
-
-
-def reference_update(prob, eps, chi, xi, max_omega=0.1, max_nu=2.0, max_passes=500,
-                     lr=(0.1, 0.005, 0.05), backend="torch"):
-    """Sequential reference: per condition bisection of log eta, then projected Adam."""
-    M = prob[0].M
-    out = {n: [] for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "passes")}
-    for m in range(M):
-        e, c, x = float(eps[m]), float(chi[m]), float(xi[m])
-        lo, hi = math.log(1e-8), math.log(1e16)
-        passes = 0
-        st = None
-        while passes < max_passes:
-            mid = 0.5 * (lo + hi)
-            st = _pass(prob, m, math.exp(mid), 0.0, 0.0, backend)
-            passes += 1
-            if not st["ok"] or st["kl_prior"] > e:
-                lo = mid
-            else:
-                hi = mid
-            if st["ok"] and abs(st["kl_prior"] - e) < TOL * e:
-                break
-        theta = [mid, 0.0, 0.0]  # log eta, omega, nu
-        mom, vel = [0.0] * 3, [0.0] * 3
-        b1, b2, k = 0.9, 0.999, 0
-        while passes < max_passes and not (st["ok"] and _satisfied(st, e, c, x)):
-            if not st["ok"]:
-                theta[0] += math.log(2.0)  # Q_uu not PD: eta too small
-            else:
-                eta = math.exp(theta[0])
-                grad = [eta * (st["kl_prior"] - e), st["kl_good"] - c, x - st["kl_bad"]]
-                k += 1
-                for i in range(3):
-                    mom[i] = b1 * mom[i] + (1 - b1) * grad[i]
-                    vel[i] = b2 * vel[i] + (1 - b2) * grad[i] ** 2
-                    step = lr[i] * (mom[i] / (1 - b1**k)) / (math.sqrt(vel[i] / (1 - b2**k)) + 1e-8)
-                    theta[i] += step  # ascent on the dual
-            theta[0] = min(max(theta[0], math.log(1e-8)), math.log(1e16))
-            theta[1] = min(max(theta[1], 0.0), max_omega)
-            theta[2] = min(max(theta[2], 0.0), max_nu)
-            st = _pass(prob, m, math.exp(theta[0]), theta[1], theta[2], backend)
-            passes += 1
-        for n, v in (("eta", math.exp(theta[0])), ("omega", theta[1]), ("nu", theta[2]),
-                     ("kl_prior", st["kl_prior"]), ("kl_good", st["kl_good"]),
-                     ("kl_bad", st["kl_bad"]), ("passes", passes)):
-            out[n].append(v)
-    return out
 
 
 def _violation(kp, kg, kb, eps, chi, xi):

@@ -80,7 +80,7 @@ def main(argv=None) -> int:
                                                      f"v{i}", tmp)
                 p = dual._Problem(*prob, eps, chi, xi, backend="warp")
                 if opts:
-                    wp.set_module_options(ast.literal_eval(opts), module=p._fused.k.module)
+                    wp.set_module_options(ast.literal_eval(opts), module=p.sweep.fused.k.module)
                 outputs.append(p.evaluate(eta, omega, nu, want_policy=False)[0])  # compile, load
                 problems.append(p)
         finally:

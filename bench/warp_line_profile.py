@@ -49,7 +49,7 @@ def _workload_lqg_sweep():
     fused.set_cpu_threads(1)  # the launch on this thread, so that one kernel shows
     prob, eps, chi, xi = make_problem(4, "cpu")
     p = dual._Problem(*prob, eps, chi, xi, backend="warp")
-    kern = p._fused.k.sweep
+    kern = p.sweep.fused.k.sweep
     _with_line_tables(wp, kern.module)
     eta = torch.logspace(-1, 1.5, 16, dtype=torch.float64).expand(4, 16).contiguous()
     omega, nu = torch.full_like(eta, 0.05), torch.full_like(eta, 0.5)

@@ -10,6 +10,9 @@ defaults:
   - dynamics: fitted
   # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/dualist_bounds.py)
   - bounds: authors
+  # which implementation of each accelerated piece runs (conf/accel/, dgps/accel.py): none (the
+  # torch references end to end), cpu (the accelerated ones, today's numbers) or gpu (on device=cuda)
+  - accel: cpu
   # last, so that it overrides the groups above: `preset=paper` restores the paper's settings
   - preset: default
   # and the task-specific part of the preset, where there is one (conf/preset_task/<preset>_<task>.yaml)

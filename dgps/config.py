@@ -145,10 +145,23 @@ class DynamicsConfig:
 
 
 @dataclass
+class AccelConfig:
+    """Which implementation of each accelerated piece runs (conf/accel/; dgps/accel.py): "none"
+    every piece's torch reference, "cpu" the accelerated ones (the default), "gpu" those on
+    device=cuda. The pieces can be chosen one by one too (accel.sweep=torch)."""
+    name: str = "cpu"
+    sweep: str = "warp"  # the dual solver's sweep: "torch" (reference) or "warp" (fused kernel)
+    expected_cost: str = "warp"  # the step-size rule's Laplace costs: "torch" or "warp"
+    rollouts: str = "kernels"  # "steps" (step by step, torch features and controller) or "kernels"
+    supervised: str = "packed"  # the Adam loop: "plain" (opt.step() per minibatch) or "packed"
+
+
+@dataclass
 class Config:
     task: TaskConfig = field(default_factory=TaskConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    accel: AccelConfig = field(default_factory=AccelConfig)
     seed: int = 0
     iterations: int = 50
     samples: int = 6  # per condition per iteration
@@ -167,7 +180,8 @@ class Config:
 
 
 # fields that may change when a run is resumed: they do not change the numbers of the run
-RUN_CONTROL_FIELDS = ("iterations", "device", "record", "spawn_viewer", "record_stride", "figures", "progress",
+# (accel, like device, picks implementations: the same numbers to rounding)
+RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer", "record_stride", "figures", "progress",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
 
 
@@ -267,6 +281,7 @@ def validate(c: Config) -> None:
         _fail("samples", c.samples, "must be >= 2 (dynamics and good/bad fits need two samples)")
     _at_least("horizon", c.horizon, 2)
     _at_least("seed", c.seed, 0)
+    _check_accel(c.accel, c.device)
     _check_device(c.device)
     _at_least("record_stride", c.record_stride, 1)
     _at_least("threads", c.threads, 1)
@@ -348,6 +363,24 @@ def validate(c: Config) -> None:
     _at_least("dynamics.em_iters", d.em_iters, 1)
     _positive("dynamics.prior_strength", d.prior_strength)
     _positive("dynamics.cov_floor", d.cov_floor)
+
+
+ACCEL_NAMES = ("none", "cpu", "gpu")
+
+
+def _check_accel(a: AccelConfig, dev: str) -> None:
+    import torch
+
+    _choice("accel.name", a.name, ACCEL_NAMES)
+    _choice("accel.sweep", a.sweep, ("torch", "warp"))
+    _choice("accel.expected_cost", a.expected_cost, ("torch", "warp"))
+    _choice("accel.rollouts", a.rollouts, ("steps", "kernels"))
+    _choice("accel.supervised", a.supervised, ("plain", "packed"))
+    if a.name == "gpu":
+        if not torch.cuda.is_available():
+            _fail("accel.name", a.name, "CUDA is not available on this machine; allowed here: none, cpu")
+        if not dev.startswith("cuda"):
+            _fail("accel.name", a.name, f"runs on the GPU: needs device=cuda or cuda:N, got device={dev}")
 
 
 def _check_device(dev: str) -> None:

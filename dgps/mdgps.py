@@ -35,8 +35,7 @@ from dgps.guards import mean_expansion_over_usable
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
 from dgps.samples import SampleBatch
-from dgps.sampling import (Rollouts, linear_gaussian_offset, simulate_features, simulate_linear_gaussian,
-                           simulate_mlp)
+from dgps.sampling import Rollouts, linear_gaussian_offset
 from dgps.dualist_bounds import BoundState, adapt_relative_bounds, dualist_bounds
 from dgps.metrics import iteration_metrics
 from dgps.step_size import update_step_mult
@@ -84,9 +83,11 @@ class Components:
     device: torch.device
     train_ids: torch.Tensor  # [M] condition indices of the training conditions
     test_ids: torch.Tensor  # [M_test]
+    accel: object  # dgps.accel.Accel: the implementation of each accelerated piece (cfg.accel)
 
 
 def build(cfg: Config) -> Components:
+    from dgps.accel import accel_for
     from dgps.dynamics_analytic import AnalyticDynamics
     from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
     from dgps.policy import GlobalPolicy
@@ -96,10 +97,12 @@ def build(cfg: Config) -> Components:
 
     torch.set_num_threads(cfg.threads)
     device = torch.device(cfg.device)
+    accel = accel_for(cfg.accel)
     robot = load_robot(cfg.task.robot)
     task = ReachingTask.from_config(cfg.task, robot)
     sim = ArmDynamics(robot, cfg.task.dt, cfg.task.substeps, device=str(device), dtype=torch.float64)
-    task = task.with_fk(sim.ee_pose, sim.device)
+    if accel.warp_fk:  # else pytorch-kinematics, the reference's (accel=none)
+        task = task.with_fk(sim.ee_pose, sim.device)
     M, n = task.n_train, robot.n_joints
     train_ids = torch.arange(M)
     test_ids = torch.arange(M, len(task.conditions))
@@ -115,11 +118,11 @@ def build(cfg: Config) -> Components:
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
                                  cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)
-    if _pipelined(cfg, device) and cfg.iterations > 1 and cfg.supervised_worker:
+    if _pipelined(cfg, device) and cfg.iterations > 1 and cfg.supervised_worker and accel.supervised.uses_worker:
         supervised_worker(cfg.threads)  # the child imports torch while iteration 0 runs
     torch.manual_seed(cfg.seed)
     policy = GlobalPolicy(task.dX, task.dU, hidden=tuple(cfg.task.policy.hidden)).to(device)
-    return Components(cfg, robot, task, sim, model, policy, device, train_ids, test_ids)
+    return Components(cfg, robot, task, sim, model, policy, device, train_ids, test_ids, accel)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -131,12 +134,6 @@ def _initial_joint_state(comp: Components, ids: torch.Tensor, n_per: int) -> tup
     return q0, torch.zeros_like(q0)
 
 
-def _feature_frames(comp: Components, ids: torch.Tensor, n_per: int) -> dict:
-    """The conditions' target and obstacle terms for the rollout kernels' features, once per rollout."""
-    tgt, obs = comp.task.condition_frames(ids.repeat_interleave(n_per), torch.float64, comp.device)
-    return comp.task.feature_frames(tgt, obs)
-
-
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
     """N noisy rollouts of every local controller: samples [M, N, T, ...] and the joint states."""
     cfg = comp.cfg
@@ -146,8 +143,9 @@ def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) 
     rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
     offset = linear_gaussian_offset(rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
     q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
-    # the whole horizon in one Warp launch: controller and features inside (dgps.rollout_kernels)
-    ro = simulate_linear_gaussian(comp.sim, _feature_frames(comp, comp.train_ids, N), q0, qd0, rep(local.K), offset)
+    # cfg.accel.rollouts: one Warp launch for the horizon, or the step-by-step reference (dgps.rollouts)
+    ro = comp.accel.rollouts.linear_gaussian(comp.sim, comp.task, comp.train_ids.repeat_interleave(N), q0, qd0,
+                                             rep(local.K), offset)
     return _sample_batch(comp, ro, M, N, T, dU), ro
 
 
@@ -163,8 +161,8 @@ def noisy_policy_rollouts(comp: Components, ids: torch.Tensor, n: int, seed: int
     noise = noise @ torch.linalg.cholesky(comp.policy.action_cov.to(noise)).mT  # [C*n, T, dU], N m
     net = comp.policy.rollout_fn()
     q0, qd0 = _initial_joint_state(comp, ids, n)
-    return simulate_features(comp.sim, _feature_frames(comp, ids, n), q0, qd0, T,
-                             lambda t, x: net(x).to(torch.float64) + noise[:, t])
+    return comp.accel.rollouts.controlled(comp.sim, comp.task, ids.repeat_interleave(n), q0, qd0, T,
+                                          lambda t, x: net(x).to(torch.float64) + noise[:, t])
 
 
 def sample_policy(comp: Components, iteration: int) -> tuple[SampleBatch, Rollouts]:
@@ -192,17 +190,9 @@ def _sample_batch(comp: Components, ro: Rollouts, M: int, N: int, T: int, dU: in
 @torch.no_grad()
 def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     """Step 10: noise-free rollouts of pi_theta from every condition (train then test); final EE distance [C]."""
-    from dgps.rollout_kernels import MAX_LAYERS
-
     ids = torch.arange(len(comp.task.conditions))
     q0, qd0 = _initial_joint_state(comp, ids, 1)
-    frames, pol, T = _feature_frames(comp, ids, 1), comp.policy, comp.cfg.horizon
-    layers = pol.relu_mlp_layers() if hasattr(pol, "relu_mlp_layers") else None
-    if layers is not None and len(layers) <= MAX_LAYERS:  # the network inside the kernel: one launch
-        ro = simulate_mlp(comp.sim, frames, q0, qd0, T, layers, pol.x_mean, pol.x_std)
-    else:
-        net = pol.rollout_fn()  # the forward pass without nn.Module's per-call layers
-        ro = simulate_features(comp.sim, frames, q0, qd0, T, lambda t, x: net(x).to(torch.float64))
+    ro = comp.accel.rollouts.network(comp.sim, comp.task, ids, q0, qd0, comp.cfg.horizon, comp.policy)
     return ro, final_distance(comp, ro, ids)
 
 
@@ -241,19 +231,19 @@ def laplace_costs(*triples, block: int = 64, backend: str = "auto") -> list[torc
     bookkeeping lives there on every device).
 
     backend "warp" (the default where Warp runs float64 on the device): each triple is one launch
-    of the Warp forward-pass kernel (`policy_expected_cost`). "torch": the triples' conditions
+    of the Warp forward-pass kernel (`dgps.lqg.fused.warp_expected_cost`). "torch": the triples' conditions
     are cut into pieces and packed into blocks of at most `block` conditions, one torch forward
     pass per block (its Python loop over t paid once per block; the state marginals alone are
     ~3 MB per condition, the joint [x; u] covariance is never formed).
     """
     from dgps.lqg import LinearGaussianDynamics, QuadraticCost
-    from dgps.lqg.forward import expected_cost_batched, policy_expected_cost, state_marginals
-    from dgps.lqg.fused import available
+    from dgps.lqg.backends import expected_cost_backend, resolve_backend
+    from dgps.lqg.forward import laplace_expected_cost
 
     dev = triples[0][0].K.device
-    if backend == "warp" or (backend == "auto" and available(dev, triples[0][0].K.dtype)):
-        return [policy_expected_cost(pol.K, pol.k, pol.cov, dyn, cost, backend="warp").cpu()
-                for pol, dyn, cost in triples]
+    if resolve_backend(backend, triples[0][0].K) == "warp":
+        warp_cost = expected_cost_backend("warp")
+        return [warp_cost(pol.K, pol.k, pol.cov, dyn, cost).cpu() for pol, dyn, cost in triples]
     pieces = [(i, m0, min(m0 + block, pol.M)) for i, (pol, _, _) in enumerate(triples)
               for m0 in range(0, pol.M, block)]
     blocks, cur, size = [], [], 0
@@ -272,8 +262,7 @@ def laplace_costs(*triples, block: int = 64, backend: str = "auto") -> list[torc
         K, k, C = cat(0, ("K", "k", "cov"))
         dyn = LinearGaussianDynamics(*cat(1, ("F", "f", "cov", "x0_mean", "x0_cov")), validate=False)
         cost = QuadraticCost(*cat(2, ("L", "l", "c")), validate=False)
-        mu_x, S_x = state_marginals(K, k, C, dyn)
-        out.append(expected_cost_batched(K, k, C, mu_x, S_x, cost).cpu())
+        out.append(laplace_expected_cost(K, k, C, dyn, cost).cpu())
     return list(torch.cat(out).split([pol.M for pol, _, _ in triples]))
 
 
@@ -304,7 +293,8 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
     limit = comp.robot.torque_limit if comp.cfg.algo.clip_targets else None
     x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst, action_limit=limit)
     losses = supervised_step(comp.policy, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size,
-                             lr=pc.lr, generator=generator, optimizer=optimizer, worker=worker)
+                             lr=pc.lr, generator=generator, optimizer=optimizer, worker=worker,
+                             trainer=comp.accel.supervised)
     comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True).to(comp.policy.action_cov))
     return float(losses[-50:].mean()) if len(losses) else float("nan")
 
@@ -443,7 +433,7 @@ def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
         triples["cur"] = (st.local, dyn, cost)
         if gb.bad is not None:
             triples["bad"] = (gb.bad, dyn, cost)
-    lc = dict(zip(triples, laplace_costs(*triples.values()))) if triples else {}
+    lc = dict(zip(triples, laplace_costs(*triples.values(), backend=comp.accel.expected_cost))) if triples else {}
     step_mult = st.step_mult
     if st.prev is not None:
         step_mult, _, _ = update_step_mult(st.step_mult, lc["prev_pbar"], lc["prev_local"], lc["pbar"],
@@ -467,7 +457,8 @@ def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
     reference = st.local
     if a.dualist_bounds in ("relative", "adaptive") and gb.used:
         # the bounds are relative to where the plain MDGPS step would end (dgps/dualist_bounds.py)
-        plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback)
+        plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback,
+                               backend=comp.accel.sweep)
         reference = _keep_failed(plain.policy, st.local, plain.ok if plain.ok is not None else ok_all(M))
         if a.good_bad_model == "local":  # g and b re-centred on that step instead of on p_i
             gb = GoodBad(None if gb.good is None else recentred_local(samples, gb.good_idx, reference),
@@ -480,7 +471,7 @@ def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
         xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step.step_mult,
         cost_bad=step.cost_bad, cost_current=step.cost_current)
     res = dualist_update(dyn, cost, pbar, gb.good, gb.bad, eps=step.eps, chi=chi, xi=xi, max_omega=a.max_omega,
-                         max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback,
+                         max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback, backend=comp.accel.sweep,
                          **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
     ok = res.ok if res.ok is not None else ok_all(M)
     if bounds is not None:  # what the adaptive rule judges at the next iteration
@@ -524,7 +515,8 @@ class OverlappedExecution(SerialExecution):
         model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
         bg_timer = timer.for_iteration(k + 1)
         pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
-        worker = supervised_worker(cfg.threads) if cfg.supervised_worker and cfg.algo.train_policy else None
+        worker = (supervised_worker(cfg.threads) if cfg.supervised_worker and cfg.algo.train_policy
+                  and comp.accel.supervised.uses_worker else None)
         try:
             result = steps_9_10(worker)
         finally:

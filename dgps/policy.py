@@ -10,7 +10,7 @@ diagonal Sigma_theta, 1 / diag(mean of C_p^-1).
 from __future__ import annotations
 
 import warnings
-from typing import Sequence
+from typing import Protocol, Sequence
 
 import torch
 from torch import nn
@@ -22,7 +22,8 @@ from dgps.samples import SampleBatch
 from dgps.supervised_worker import WorkerExited
 
 __all__ = ["GlobalPolicy", "eq13_loss", "supervised_step", "closed_form_covariance",
-           "supervised_targets", "make_optimizer"]
+           "supervised_targets", "make_optimizer", "SupervisedTrainer", "PlainAdamTrainer",
+           "PackedAdamTrainer", "supervised_trainer"]
 
 
 class GlobalPolicy(nn.Module):
@@ -124,7 +125,8 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
                     precision: torch.Tensor, iterations: int = 5000, batch_size: int | None = 128,
                     lr: float = 1e-3, generator: torch.Generator | None = None,
                     optimizer: torch.optim.Optimizer | None = None,
-                    weight_decay: float = 0.0, worker=None) -> torch.Tensor:
+                    weight_decay: float = 0.0, worker=None,
+                    trainer: "SupervisedTrainer | None" = None) -> torch.Tensor:
     """Minimize the eq. 13 mean term by Adam (minibatches drawn with `generator`).
 
     x [S, dX], mu_target [S, dU], precision [S, dU, dU] (SPD). batch_size None: full batch.
@@ -133,6 +135,8 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
     (minibatch loss before each update; on the inputs' device, no host sync inside the loop).
     worker: a `dgps.supervised_worker.SupervisedWorker` to run the Adam loop in (CPU, fused Adam
     from `make_optimizer`; the same numbers, without sharing this process's GIL).
+    trainer: the Adam loop (`SupervisedTrainer`); None: `PackedAdamTrainer` (the plain loop
+    where the packed one does not apply).
     """
     S = x.shape[0]
     if x.dim() != 2 or x.shape[1] != policy.dX:
@@ -162,12 +166,57 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
     linears = _linear_layers(policy)
     chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + 1 + policy.dU * (1 + policy.dU)))))
     policy.train()
-    if _packed_adam_applies(opt, linears):
-        losses = _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker)
-    else:
-        losses = _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+    losses = (trainer or PackedAdamTrainer())(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker)
     policy.eval()
     return losses
+
+
+class SupervisedTrainer(Protocol):
+    """The supervised step's Adam loop: `iterations` minibatch steps of the eq. 13 mean term on
+    the policy's Linear layers `linears`, minibatch j = rows idx_all[j] (None: all) of the
+    standardized inputs xs [S, dX], targets mus [S, dU] and precisions P [S, dU, dU], processed
+    `chunk` steps at a time; `opt`'s parameters and state are left as `opt.step()` leaves them.
+    Returns the losses [iterations] (each minibatch's, before its update). `worker`: a
+    `SupervisedWorker` the loop may run in (used only where `uses_worker`)."""
+
+    name: str
+    uses_worker: bool
+
+    def __call__(self, linears, opt, xs, mus, P, idx_all, iterations: int, chunk: int,
+                 worker=None) -> torch.Tensor: ...
+
+
+class PlainAdamTrainer:
+    """The reference: the hand-written eq. 13 gradient into .grad, then `opt.step()` (any
+    optimizer), one minibatch at a time (`_train_plain`)."""
+
+    name, uses_worker = "plain", False
+
+    def __call__(self, linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=None):
+        return _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+
+
+class PackedAdamTrainer:
+    """The parameters and Adam's moments packed in one flat vector (`dgps.packed_adam`, in
+    `worker`'s process if given): the same numbers as the plain loop with torch's fused Adam
+    (tests/test_policy.py). Any other optimizer runs the plain loop."""
+
+    name, uses_worker = "packed", True
+
+    def __call__(self, linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=None):
+        if _packed_adam_applies(opt, linears):
+            return _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker)
+        return _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+
+
+TRAINERS = {"plain": PlainAdamTrainer, "packed": PackedAdamTrainer}
+
+
+def supervised_trainer(name: str) -> SupervisedTrainer:
+    """The trainer of `accel.supervised`: "plain" (the reference) or "packed"."""
+    if name not in TRAINERS:
+        raise ValueError(f"supervised: expected one of {', '.join(TRAINERS)}, got {name!r}")
+    return TRAINERS[name]()
 
 
 def _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch.Tensor:

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dgps.lqg import expected_cost, forward_pass
-from dgps.lqg.forward import policy_expected_cost
+from dgps.lqg.backends import policy_expected_cost
 from dgps.lqg.testing import random_problem
 
 

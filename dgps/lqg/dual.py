@@ -68,9 +68,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from dgps.lqg.backward import BatchedPolicy, backward_pass_batched, stack_terms
-from dgps.lqg.forward import _check_pair, expected_cost_batched, state_marginals
-from dgps.lqg.kl import kl_terms, policy_log_density_quadratic
+from dgps.lqg.backends import resolve_backend, sweep_backend
+from dgps.lqg.forward import _check_pair
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["dualist_update", "DualistResult", "evaluate_multipliers"]
@@ -107,29 +106,28 @@ class DualistResult:
 
 
 class _Problem:
-    """The fixed data of one update for a subset of conditions.
+    """The fixed data of one update for a subset of conditions, and its sweep.
 
-    backend "torch" sweeps with the batched torch code (backward.py, forward.py, kl.py), "warp"
-    with the fused kernel (fused.py); the root problem's Warp arrays are shared by the subsets
-    made by `select` (candidates carry their root condition index).
+    `sweep` is a `dgps.lqg.sweep.SweepBackend` picked by `backend` (dgps.lqg.backends): "torch"
+    the batched torch reference (backward.py, forward.py, kl.py), "warp" the fused kernel
+    (fused.py), whose root arrays are shared by the subsets made by `select` (candidates carry
+    their root condition index).
     """
 
     def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi, backend: str = "torch"):
         self.dyn, self.cost, self.prior, self.good, self.bad = dyn, cost, prior, good, bad
         self.eps, self.chi, self.xi = eps, chi, xi
-        refs = self._refs()
-        # the fused sweep builds its terms on the device; only the torch sweep needs them here
-        self.stacked = self._stack(refs) if backend != "warp" else None
         self.counter = [0]  # sweeps, shared with the subsets made by `select`
         self.candidates = [0]  # candidate evaluations (LQG passes), shared likewise
-        self.backend = backend
-        self._fused = None
         self._root_idx = torch.arange(dyn.M, device=dyn.F.device)
         self._ref_cols = {"good": 1 if good is not None else None,
                           "bad": (2 if good is not None else 1) if bad is not None else None}
-        if backend == "warp":
-            from dgps.lqg.fused import FusedSweep
-            self._fused = FusedSweep(dyn, cost, refs)
+        # the callers resolve "auto" (`resolve_backend`); any other name is the torch sweep, as before
+        self.sweep = sweep_backend("warp" if backend == "warp" else "torch")(self)
+
+    @property
+    def backend(self) -> str:
+        return self.sweep.name
 
     def select(self, idx: torch.Tensor, drop_bad: bool = False) -> "_Problem":
         s = lambda o: None if o is None else o.select(idx)  # noqa: E731
@@ -139,20 +137,11 @@ class _Problem:
         out.eps = self.eps[idx]
         out.chi = None if self.chi is None else self.chi[idx]
         out.xi = None if (self.xi is None or drop_bad) else self.xi[idx]
-        out.backend, out._fused = self.backend, self._fused
         out._root_idx = self._root_idx[idx]
         out._ref_cols = self._ref_cols
-        # the fused kernel reads the root's terms; only the torch sweep needs the subset's
-        out.stacked = out._stack(out._refs()) if self._fused is None else None
         out.counter, out.candidates = self.counter, self.candidates
+        out.sweep = self.sweep.for_subset(out)
         return out
-
-    def _refs(self) -> list:
-        """Reference policies in term order: prior, then good and bad where given."""
-        return [self.prior] + [q for q in (self.good, self.bad) if q is not None]
-
-    def _stack(self, refs) -> torch.Tensor:
-        return stack_terms(self.cost, [policy_log_density_quadratic(q) for q in refs], self.dyn.dX)
 
     def evaluate(self, eta, omega, nu, want_policy: bool = True, max_candidates: int = 0,
                  rows: torch.Tensor | None = None):
@@ -173,40 +162,8 @@ class _Problem:
         out = {n: torch.cat([p[n] for p in parts]) for n in parts[0]}
         return out, None
 
-    def _sweep_warp(self, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
-        """The fused kernel's sweep: (stats of [m, C] tensors, BatchedPolicy or None)."""
-        m, C = eta.shape
-        D = eta + omega - nu
-        valid = D > 0
-        Ds = torch.where(valid, D, torch.ones_like(D))
-        zero = torch.zeros_like(eta)
-        jg, jb = self._ref_cols["good"], self._ref_cols["bad"]  # reference index in the root
-        use_g = jg is not None and self.good is not None
-        use_b = jb is not None and self.bad is not None
-        cols = [torch.ones_like(eta), eta] + [zero] * (self._fused.n_refs - 1)
-        if use_g:
-            cols[1 + jg] = omega
-        if use_b:
-            cols[1 + jb] = -nu
-        w = torch.stack(cols, -1) / Ds.unsqueeze(-1)
-        cand_m = self._root_idx[rows][:, None].expand(m, C).reshape(-1)
-        kl, cost, ok, bp = self._fused.run(cand_m, w.reshape(m * C, -1), valid.reshape(-1),
-                                           want_policy)
-        kl = kl.reshape(m, C, -1)
-        out = {"kl_prior": kl[..., 0], "kl_good": kl[..., jg] if use_g else zero,
-               "kl_bad": kl[..., jb] if use_b else zero, "cost": cost.reshape(m, C),
-               "ok": ok.reshape(m, C)}
-        if bp is not None:
-            bp = BatchedPolicy(*(t.reshape(m, C, *t.shape[2:]) for t in
-                                 (bp.K, bp.k, bp.cov, bp.prec_chol, bp.logdet)),
-                               bp.ok.reshape(m, C))
-        return out, bp
-
     def _evaluate(self, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
-        if self._fused is not None:
-            out, bp = self._sweep_warp(eta, omega, nu, rows, want_policy)
-        else:
-            out, bp = self._sweep_torch(eta, omega, nu, rows, want_policy)
+        out, bp = self.sweep(self, eta, omega, nu, rows, want_policy)
         ok = out["ok"]
         dual = out["cost"] + eta * (out["kl_prior"] - self.eps[rows, None])
         if self.good is not None:
@@ -215,35 +172,6 @@ class _Problem:
             dual = dual + nu * (self.xi[rows, None] - out["kl_bad"])
         out["dual"] = torch.where(ok, dual, torch.full_like(dual, -math.inf))
         return out, bp
-
-    def _sweep_torch(self, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
-        view = lambda o: None if o is None else o.select(rows)  # noqa: E731
-        dyn, prior, good, bad, cost = (view(o) for o in (self.dyn, self.prior, self.good,
-                                                          self.bad, self.cost))
-        D = eta + omega - nu
-        valid = D > 0
-        Ds = torch.where(valid, D, torch.ones_like(D))
-        cols = [torch.ones_like(eta), eta]
-        if good is not None:
-            cols.append(omega)
-        if bad is not None:
-            cols.append(-nu)
-        w = torch.stack(cols, -1) / Ds.unsqueeze(-1)
-        bp = backward_pass_batched(dyn, self.stacked[rows], w, valid)
-        mu, S = state_marginals(bp.K, bp.k, bp.cov, dyn, batch_dims=1)
-        args = (bp.K, bp.k, bp.cov, bp.logdet, mu, S)
-        zero = torch.zeros_like(eta)
-        out = {"kl_prior": kl_terms(*args, prior, batch_dims=1).sum(-1),
-               "kl_good": zero if good is None else kl_terms(*args, good, 1).sum(-1),
-               "kl_bad": zero if bad is None else kl_terms(*args, bad, 1).sum(-1),
-               "cost": expected_cost_batched(bp.K, bp.k, bp.cov, mu, S, cost, 1)}
-        del mu, S, args
-        ok = bp.ok & torch.isfinite(out["kl_prior"]) & torch.isfinite(out["kl_good"]) & \
-            torch.isfinite(out["kl_bad"]) & torch.isfinite(out["cost"])
-        out["ok"] = ok
-        for n in ("kl_prior", "kl_good", "kl_bad", "cost"):
-            out[n] = torch.where(ok, out[n], torch.zeros_like(out[n]))
-        return out, (bp if want_policy else None)
 
 
 def _eta_search(prob: _Problem, omega, nu, lo, hi, opt, first_uniform: bool = True,
@@ -586,17 +514,6 @@ def _box_kkt(pt, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torc
     return ok & torch.isfinite(pt["dual"])
 
 
-def _resolve_backend(backend: str, like: torch.Tensor) -> str:
-    if backend not in ("auto", "warp", "torch"):
-        raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
-    from dgps.lqg.fused import available
-    ok = available(like.device, like.dtype)
-    if backend == "warp" and not ok:
-        raise ValueError(f"backend: 'warp' needs float64 on cpu or cuda, got {like.dtype} on "
-                         f"{like.device}")
-    return "warp" if (backend == "warp" or (backend == "auto" and ok)) else "torch"
-
-
 def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, omega=None,
                          nu=None, backend: str = "auto"):
     """Lagrangian minimizers for multipliers [M, C] (one sweep): (stats dict of [M, C], BatchedPolicy).
@@ -607,7 +524,7 @@ def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, o
     M = dynamics.M
     z = torch.zeros(M, dtype=dynamics.F.dtype, device=dynamics.F.device)
     prob = _Problem(dynamics, cost, prior, good, bad, z, z if good is not None else None,
-                    z if bad is not None else None, _resolve_backend(backend, dynamics.F))
+                    z if bad is not None else None, resolve_backend(backend, dynamics.F))
     zero = torch.zeros_like(eta)
     return prob.evaluate(eta, zero if omega is None else omega, zero if nu is None else nu)
 
@@ -689,7 +606,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                warm_eta_decades=float(warm_eta_decades), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
                max_candidates=int(max_candidates), infeasible=infeasible)
-    backend = _resolve_backend(backend, like)
+    backend = resolve_backend(backend, like)
     if M <= condition_block:
         return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend,
                             omega_init, nu_init)

@@ -4,17 +4,17 @@ Laplace expected cost (docs/design.md section 3.2).
 The public functions take M-batched objects. The `*_batched` helpers take raw tensors with any
 number of leading batch axes that broadcast against the dynamics' [M] axis (the dual solver uses
 [M, C] candidates); the Python loop runs over t only.
+This is the torch reference: it imports no kernel; the Warp twins live in dgps.lqg.fused and
+are picked by dgps.lqg.backends.
 """
 from __future__ import annotations
-
-import contextlib
 
 import torch
 
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["forward_pass", "expected_cost", "state_marginals", "expected_cost_batched",
-           "policy_expected_cost"]
+           "laplace_expected_cost"]
 
 
 def state_marginals(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
@@ -103,43 +103,14 @@ def expected_cost_batched(K, k, cov, mu_x, S_x, cost: QuadraticCost, batch_dims:
     return (0.5 * quad_mean + lin + c + 0.5 * tr).sum(-1)
 
 
-def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
-                         dyn: LinearGaussianDynamics, cost: QuadraticCost, backend: str = "auto"
-                         ) -> torch.Tensor:
-    """Laplace expected cost [M] of the policies (K [M, T, dU, dX], k, cov) under `dyn`.
-
-    backend "warp": one thread per policy in a Warp kernel (float64 on the CPU or CUDA; the
-    loop over t inside it); "torch": `state_marginals` + `expected_cost_batched`; "auto": warp
-    where available. Both give the same numbers to rounding; non-finite inputs give non-finite
-    costs on both.
-    """
-    from dgps.lqg.fused import available
-
-    if backend not in ("auto", "warp", "torch"):
-        raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
-    use_warp = backend == "warp" or (backend == "auto" and available(K.device, K.dtype))
-    if not use_warp:
-        mu_x, S_x = state_marginals(K, k, cov, dyn)
-        return expected_cost_batched(K, k, cov, mu_x, S_x, cost)
-    import warp as wp
-
-    from dgps.lqg import _cost_kernels
-
-    if K.dtype != torch.float64:
-        raise ValueError(f"backend: 'warp' needs float64, got {K.dtype}")
-    wp.init()
-    kern = _cost_kernels.build(dyn.dX, dyn.dU)
-    c = lambda t: t.detach().to(K.device, torch.float64).contiguous()  # noqa: E731
-    keep = [c(K), c(k), c(cov), c(dyn.F), c(dyn.f), c(dyn.cov), c(dyn.x0_mean), c(dyn.x0_cov),
-            c(cost.L), c(cost.l), c(cost.c)]
-    types = [kern.mat_ux, kern.vec_u, kern.mat_uu, kern.mat_xz, kern.vec_x, kern.mat_xx, kern.vec_x,
-             kern.mat_xx, kern.mat_zz, kern.vec_z, None]
-    out = torch.empty(dyn.M, dtype=torch.float64, device=K.device)
-    args = [wp.from_torch(t, dtype=d) for t, d in zip(keep, types)] + [dyn.T, wp.from_torch(out)]
-    on_cuda = K.device.type == "cuda"  # on torch's current stream there
-    with wp.ScopedStream(wp.stream_from_torch(K.device)) if on_cuda else contextlib.nullcontext():
-        wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=wp.device_from_torch(K.device))
-    return out
+@torch.no_grad()  # a value, not a graph (as the Warp kernel's detached inputs)
+def laplace_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
+                          dyn: LinearGaussianDynamics, cost: QuadraticCost) -> torch.Tensor:
+    """Laplace expected cost [M] of the policies (K [M, T, dU, dX], k, cov) under `dyn`: the
+    reference `ExpectedCost` (dgps.lqg.backends), `state_marginals` + `expected_cost_batched`
+    (any dtype and device). The Warp kernel beside it: `dgps.lqg.fused.warp_expected_cost`."""
+    mu_x, S_x = state_marginals(K, k, cov, dyn)
+    return expected_cost_batched(K, k, cov, mu_x, S_x, cost)
 
 
 def _check_pair(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics) -> None:

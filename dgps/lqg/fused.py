@@ -5,18 +5,24 @@ their -log q quadratics) to Warp arrays once; `run` then takes the candidates (c
 term weights, validity) and returns per candidate the KL to each reference, the expected cost,
 a success flag, and the gains in the layout of `backward_pass_batched`. Zero-copy on CUDA and
 CPU (Warp arrays alias the torch tensors). See `_sweep_kernels` for the kernel.
+
+The accelerated implementations of the LQG pieces, beside their torch references:
+`WarpSweep` (a `dgps.lqg.sweep.SweepBackend`; reference `dgps.lqg.sweep.TorchSweep`) and
+`warp_expected_cost` (an `ExpectedCost` of `dgps.lqg.backends`; reference
+`dgps.lqg.forward.laplace_expected_cost`), one thread per policy in `_cost_kernels`.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-from dgps.lqg.backward import augmented_dynamics, finish_policy
+from dgps.lqg.backward import BatchedPolicy, augmented_dynamics, finish_policy
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
-__all__ = ["FusedSweep", "available", "cpu_threads", "set_cpu_threads"]
+__all__ = ["FusedSweep", "WarpSweep", "warp_expected_cost", "available", "cpu_threads", "set_cpu_threads"]
 
 # CPU launches of Warp kernels run on one core; the candidates of a sweep are independent, so
 # they are split over this many Python threads (ctypes releases the GIL while a kernel runs).
@@ -170,3 +176,72 @@ def _on_cpu_threads(P: int, part) -> None:
         pool = _POOL[n] = ThreadPoolExecutor(n, thread_name_prefix="dgps-lqg")
     for f in [pool.submit(part, bounds[i], bounds[i + 1]) for i in range(n)]:
         f.result()
+
+
+class WarpSweep:
+    """The dual solver's sweep (`dgps.lqg.sweep.SweepBackend`) on the fused kernel: the root
+    problem's data as Warp arrays once (`FusedSweep`), shared by the subsets made by
+    `prob.select` (candidates carry their root condition index, `prob._root_idx`)."""
+
+    name = "warp"
+
+    def __init__(self, prob):
+        refs = [prob.prior] + [q for q in (prob.good, prob.bad) if q is not None]
+        self.fused = FusedSweep(prob.dyn, prob.cost, refs)
+
+    def for_subset(self, prob) -> "WarpSweep":
+        return self  # the kernel reads the root's terms
+
+    def __call__(self, prob, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
+        m, C = eta.shape
+        D = eta + omega - nu
+        valid = D > 0
+        Ds = torch.where(valid, D, torch.ones_like(D))
+        zero = torch.zeros_like(eta)
+        jg, jb = prob._ref_cols["good"], prob._ref_cols["bad"]  # reference index in the root
+        use_g = jg is not None and prob.good is not None
+        use_b = jb is not None and prob.bad is not None
+        cols = [torch.ones_like(eta), eta] + [zero] * (self.fused.n_refs - 1)
+        if use_g:
+            cols[1 + jg] = omega
+        if use_b:
+            cols[1 + jb] = -nu
+        w = torch.stack(cols, -1) / Ds.unsqueeze(-1)
+        cand_m = prob._root_idx[rows][:, None].expand(m, C).reshape(-1)
+        kl, cost, ok, bp = self.fused.run(cand_m, w.reshape(m * C, -1), valid.reshape(-1), want_policy)
+        kl = kl.reshape(m, C, -1)
+        out = {"kl_prior": kl[..., 0], "kl_good": kl[..., jg] if use_g else zero,
+               "kl_bad": kl[..., jb] if use_b else zero, "cost": cost.reshape(m, C),
+               "ok": ok.reshape(m, C)}
+        if bp is not None:
+            bp = BatchedPolicy(*(t.reshape(m, C, *t.shape[2:]) for t in
+                                 (bp.K, bp.k, bp.cov, bp.prec_chol, bp.logdet)),
+                               bp.ok.reshape(m, C))
+        return out, bp
+
+
+def warp_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor, dyn: LinearGaussianDynamics,
+                       cost: QuadraticCost) -> torch.Tensor:
+    """Laplace expected cost [M] of the policies (K [M, T, dU, dX], k, cov) under `dyn`: one
+    thread per policy in a Warp kernel, the loop over t inside it (float64 on the CPU or CUDA).
+    The same numbers as `dgps.lqg.forward.laplace_expected_cost` to rounding
+    (tests/test_lqg_forward.py); non-finite inputs give non-finite costs."""
+    import warp as wp
+
+    from dgps.lqg import _cost_kernels
+
+    if K.dtype != torch.float64:
+        raise ValueError(f"backend: 'warp' needs float64, got {K.dtype}")
+    wp.init()
+    kern = _cost_kernels.build(dyn.dX, dyn.dU)
+    c = lambda t: t.detach().to(K.device, torch.float64).contiguous()  # noqa: E731
+    keep = [c(K), c(k), c(cov), c(dyn.F), c(dyn.f), c(dyn.cov), c(dyn.x0_mean), c(dyn.x0_cov),
+            c(cost.L), c(cost.l), c(cost.c)]
+    types = [kern.mat_ux, kern.vec_u, kern.mat_uu, kern.mat_xz, kern.vec_x, kern.mat_xx, kern.vec_x,
+             kern.mat_xx, kern.mat_zz, kern.vec_z, None]
+    out = torch.empty(dyn.M, dtype=torch.float64, device=K.device)
+    args = [wp.from_torch(t, dtype=d) for t, d in zip(keep, types)] + [dyn.T, wp.from_torch(out)]
+    on_cuda = K.device.type == "cuda"  # on torch's current stream there
+    with wp.ScopedStream(wp.stream_from_torch(K.device)) if on_cuda else contextlib.nullcontext():
+        wp.launch(kern.expected_cost, dim=dyn.M, inputs=args, device=wp.device_from_torch(K.device))
+    return out
