@@ -12,7 +12,8 @@ one small interface each (docs/design.md, "Reference and acceleration"):
 conf/accel/{none,cpu,gpu}.yaml set the four choices (AccelConfig in dgps.config; each can also
 be set alone, e.g. accel.sweep=torch). accel=cpu is the default and today's numbers; accel=none
 runs every piece on its torch reference (the end-effector kinematics too: pytorch-kinematics
-instead of the simulator's Warp FK), except the simulator's own physics step, which has no torch
+instead of the simulator's Warp FK), except the simulator's own physics (its step, the gravity
+torque of the initial controller, the analytic dynamics' linearization), which has no torch
 twin; accel=gpu is accel=cpu's choices on device=cuda.
 """
 from __future__ import annotations
