@@ -10,11 +10,11 @@ The bounds come from a known multiplier triple per condition: eps, chi, xi are t
 Lagrangian minimizer at (eta0, omega0, nu0) below, so the problem is feasible with all three
 constraints active (eta is doubled for a condition whose Q_uu is not PD at the planted triple).
 
-Sequential reference (`dgps.lqg.dual_reference.reference_update`, after the authors' scheme): per condition, one LQG pass at a
-time (backward pass + forward pass + KLs for C = 1): log-space bisection of eta over
-[1e-8, 1e16] with omega = nu = 0 until |KL_prior - eps| < 0.1 eps, then projected Adam ascent on
-(log eta, omega, nu) with the dual gradient until all three constraints hold to 10 percent, at most
-500 passes. The reference runs on the torch sweep (a Python loop over t per pass, as the authors'
+Sequential reference (`dgps.lqg.dual_reference.reference_update`, after the authors' scheme):
+per condition, one LQG pass at a time (backward pass + forward pass + KLs for C = 1): log-space
+bisection of eta over [1e-8, 1e16] with omega = nu = 0 until |KL_prior - eps| < 0.1 eps, then
+projected Adam ascent on (log eta, omega, nu) with the dual gradient until all three constraints
+hold to 10 percent, at most 500 passes. The reference runs on the torch sweep (a Python loop over t per pass, as the authors'
 numpy code did); it is also timed on the fused Warp sweep, so that the table separates what the
 search scheme gains from what the kernel gains. The batched solver is timed with both backends.
 """
@@ -27,7 +27,7 @@ import time
 import torch
 
 from dgps.lqg import dualist_update, evaluate_multipliers
-from dgps.lqg.dual_reference import TOL, reference_update  # noqa: F401  (TOL: the bench's tolerance)
+from dgps.lqg.dual_reference import reference_update
 from dgps.lqg.testing import random_problem
 
 ETA0 = [1.0, 1.5, 0.8, 1.2]

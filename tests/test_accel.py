@@ -82,7 +82,8 @@ def test_sweep_backends_agree_on_a_problem_and_its_subsets():
     z = torch.full((3,), 5.0, dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
     eta = torch.exp(torch.randn(3, 6, generator=g, dtype=torch.float64)) + 1.0
-    omega, nu = 0.1 * torch.rand(3, 6, generator=g, dtype=torch.float64), 0.2 * torch.rand(3, 6, generator=g, dtype=torch.float64)
+    omega = 0.1 * torch.rand(3, 6, generator=g, dtype=torch.float64)
+    nu = 0.2 * torch.rand(3, 6, generator=g, dtype=torch.float64)
     ps = {b: _Problem(*prob, z, z, z, backend=b) for b in ("torch", "warp")}
     assert {b: p.backend for b, p in ps.items()} == {"torch": "torch", "warp": "warp"}
     idx = torch.tensor([2, 0])
