@@ -13,7 +13,7 @@ control step with the task's torch features (`ReachingTask.state`) and the contr
 torch; the physics step itself is the simulator's Warp kernel, which has no torch twin.
 `KernelRollouts` (accel=cpu, gpu) runs the features and the controller inside Warp
 (`simulate_linear_gaussian`, `simulate_mlp`: one launch for the horizon; `simulate_features`:
-the torch controller between per-step launches). tests/test_rollout_engines.py checks the two
+the torch controller between per-step launches). tests/test_accel.py (test_rollout_engines_agree) checks the two
 against each other.
 """
 from __future__ import annotations
