@@ -130,6 +130,15 @@ def read_columns(path: Path) -> tuple[dict[str, np.ndarray], int]:
     return cols, len(rows)
 
 
+def _bound_scheme(algo: dict) -> str:
+    """algo.dualist_bounds, with the factors for the relative and adaptive schemes (their
+    variants differ only there): "relative 0.95/1.05" is chi_rel / xi_rel."""
+    scheme = str(algo.get("dualist_bounds", "fixed"))
+    if scheme in ("relative", "adaptive") and "chi_rel" in algo and "xi_rel" in algo:
+        scheme += f" {float(algo['chi_rel']):g}/{float(algo['xi_rel']):g}"
+    return scheme
+
+
 def _identity(run_dir: Path) -> dict:
     """task/algo/drop_worst/dynamics/seed/samples from config_resolved.yaml, else the folder name."""
     cfg_path = run_dir / "config_resolved.yaml"
@@ -141,7 +150,7 @@ def _identity(run_dir: Path) -> dict:
                     "drop_worst": int(algo.get("drop_worst", 0) or 0),
                     "dynamics": str(cfg["dynamics"]["kind"]), "seed": int(cfg["seed"]),
                     "samples": int(cfg["samples"]) if cfg.get("samples") is not None else None,
-                    "bounds": str(algo.get("dualist_bounds", "fixed"))}
+                    "bounds": _bound_scheme(algo)}
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{cfg_path}: missing or bad field ({exc!r}); expected task.name, "
                              "algo.name, algo.drop_worst, dynamics.kind, seed, samples") from exc

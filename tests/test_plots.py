@@ -23,10 +23,12 @@ DMDGPS_LAST = {0: 0.06, 1: 0.05, 2: 0.19}  # D - M final distance: +0.01, -0.02,
 
 
 def _write_run(root, num, task, algo, dyn, seed, rows, *, safe, touch, dist, test, secs,
-               drop_worst=0, samples=6, bounds=None, extra=None):
+               drop_worst=0, samples=6, bounds=None, factors=None, extra=None):
     d = root / f"{num}_{task}_{algo}_{dyn}_s{seed}"
     d.mkdir(parents=True)
     b = "" if bounds is None else f"  dualist_bounds: {bounds}\n"
+    if factors is not None:  # (chi_rel, xi_rel)
+        b += f"  chi_rel: {factors[0]}\n  xi_rel: {factors[1]}\n"
     (d / "config_resolved.yaml").write_text(
         f"task:\n  name: {task}\nalgo:\n  name: {algo}\n  drop_worst: {drop_worst}\n{b}"
         f"dynamics:\n  kind: {dyn}\nseed: {seed}\nsamples: {samples}\niterations: 5\n")
@@ -246,3 +248,21 @@ def test_bound_schemes_are_separate_variants_with_their_activity(tmp_path):
     assert m["peak_safe_cost"]["mean"] == pytest.approx(5.0) and m["peak_safe_cost_iteration"]["mean"] == 1
     table = (tmp_path / "out" / "summary.md").read_text()
     assert "| planar3 | fitted | D-MDGPS (relative bounds) | " in table and "good met" in table
+
+
+def test_relative_bounds_with_other_factors_are_another_variant(tmp_path):
+    """Two relative-bound sweeps that differ only in chi_rel / xi_rel are two groups, each
+    named by its factors, and each is paired with MDGPS."""
+    common = dict(safe=[1.0] * 3, touch=[0] * 3, dist=[1.0, 0.5, 0.1], test=[1.0] * 3, secs=[1] * 3)
+    for seed in (0, 1):
+        _write_run(tmp_path, 3 * seed, "planar3", "mdgps", "fitted", seed, 3, **common)
+        _write_run(tmp_path, 3 * seed + 1, "planar3", "bmdgps", "fitted", seed, 3, bounds="relative",
+                   factors=(0.85, 1.15), **common)
+        _write_run(tmp_path, 3 * seed + 2, "planar3", "bmdgps", "fitted", seed, 3, bounds="relative",
+                   factors=(0.95, 1.05), **common)
+    s = plots.summarize(tmp_path, out=tmp_path / "out", figures=False)
+    assert set(s["groups"]) == {"planar3 | MDGPS | fitted",
+                                "planar3 | B-MDGPS (relative 0.85/1.15 bounds) | fitted",
+                                "planar3 | B-MDGPS (relative 0.95/1.05 bounds) | fitted"}
+    assert {(p["a"], p["b"]) for p in s["paired"]} == {
+        ("B-MDGPS (relative 0.85/1.15 bounds)", "MDGPS"), ("B-MDGPS (relative 0.95/1.05 bounds)", "MDGPS")}
