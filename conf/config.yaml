@@ -66,6 +66,7 @@ dynamics:
   cov_floor: 1.0e-6
   analytic_task_rows: full   # analytic F task-space rows: full (d x'/d x) or delta (increments)
   fit_state: joint   # fitted: regress [q, qd], task rows by the kinematics (dgps/dynamics_lift.py); the paper's whole-state fit: full (preset=paper)
+  numdiff_eps: 1.0e-6 # numdiff: central-difference step of q, qd, tau (float64; dgps/numdiff.py)
 
 hydra:
   run:

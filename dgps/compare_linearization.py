@@ -1,14 +1,17 @@
-"""Fitted against analytic linearization on the same samples:
+"""Fitted and finite-difference against analytic linearization on the same samples:
 `python -m dgps.compare_linearization task=planar3 [samples=6 horizon=500 seed=0]`.
 
-Collects samples from the initial controller, fits `dynamics=fitted` (GMM + NIW) and
-`dynamics=analytic` (Warp autodiff) on them, and reports per time step the relative error
-||F_fit - F_an||_F / ||F_an||_F and the one-step prediction error of each model on held-out samples
-(drawn with other noise). Writes comparison.csv and comparison.png into the Hydra run directory.
+Collects samples from the initial controller, fits `dynamics=fitted` (GMM + NIW),
+`dynamics=analytic` (the simulator's exact Jacobians) and `dynamics=numdiff` (central differences
+of the simulator's step, `dynamics.numdiff_eps`) on them, and reports per time step the relative
+errors ||F_fit - F_an||_F / ||F_an||_F and ||F_nd - F_an||_F / ||F_an||_F and the one-step
+prediction error of each model on held-out samples (drawn with other noise). Writes
+comparison.csv and comparison.png into the Hydra run directory.
 """
 from __future__ import annotations
 
 import csv
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -18,7 +21,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from dgps.train import CONF_DIR
+from dgps.config import CONF_DIR, ConfigError, to_typed
+from dgps.dynamics_analytic import AnalyticDynamics
+from dgps.dynamics_numdiff import NumDiffDynamics
+from dgps.mdgps import build, initial_state, sample_local
 
 log = logging.getLogger("dgps.compare_linearization")
 
@@ -33,41 +39,45 @@ def one_step_error(dyn, samples) -> torch.Tensor:
     return (err * ok[..., None]).sum((0, 1)) / ok.sum().clamp_min(1)
 
 
+def _rel_F_error(F, ref) -> torch.Tensor:
+    """Mean over conditions of ||F_t - ref_t||_F / ||ref_t||_F per t: [T-1]."""
+    F, ref = F[:, :-1], ref[:, :-1]
+    return ((F - ref).flatten(-2).norm(dim=-1) / ref.flatten(-2).norm(dim=-1).clamp_min(1e-12)).mean(0)
+
+
 def compare(cfg) -> dict[str, np.ndarray]:
-    from dgps.config import DynamicsConfig
-    from dgps.mdgps import build, initial_state, sample_local
-
-    cfg.dynamics = DynamicsConfig(kind="fitted", **{k: v for k, v in vars(cfg.dynamics).items() if k != "kind"})
+    cfg.dynamics = dataclasses.replace(cfg.dynamics, kind="fitted")
     comp = build(cfg)
-    from dgps.dynamics_analytic import AnalyticDynamics
-
-    analytic = AnalyticDynamics(comp.sim, lambda q, qd, c: comp.task.state_jacobian(q, qd, c), comp.robot.n_joints,
-                                comp.train_ids, cov_floor=cfg.dynamics.cov_floor,
-                                task_rows=cfg.dynamics.analytic_task_rows)
+    d = cfg.dynamics
+    args = (comp.sim, lambda q, qd, c: comp.task.state_jacobian(q, qd, c), comp.robot.n_joints, comp.train_ids)
+    analytic = AnalyticDynamics(*args, cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)
+    numdiff = NumDiffDynamics(*args, cov_floor=d.cov_floor, task_rows=d.analytic_task_rows, eps=d.numdiff_eps)
     local = initial_state(comp).local
     train, _ = sample_local(comp, local, iteration=0)
     held, _ = sample_local(comp, local, iteration=1)  # other noise
     fitted_dyn = comp.dynamics_model.update(train)
     analytic_dyn = analytic.update(train)
-    Fa, Ff = analytic_dyn.F[:, :-1], fitted_dyn.F[:, :-1]
-    rel = ((Ff - Fa).flatten(-2).norm(dim=-1) / Fa.flatten(-2).norm(dim=-1).clamp_min(1e-12)).mean(0)
+    numdiff_dyn = numdiff.update(train)
     return {
-        "t": np.arange(Fa.shape[1]),
-        "rel_F_error": rel.cpu().numpy(),
+        "t": np.arange(analytic_dyn.F.shape[1] - 1),
+        "rel_F_error": _rel_F_error(fitted_dyn.F, analytic_dyn.F).cpu().numpy(),
+        "rel_F_error_numdiff": _rel_F_error(numdiff_dyn.F, analytic_dyn.F).cpu().numpy(),
         "pred_error_fitted": one_step_error(fitted_dyn, held).cpu().numpy(),
         "pred_error_analytic": one_step_error(analytic_dyn, held).cpu().numpy(),
+        "pred_error_numdiff": one_step_error(numdiff_dyn, held).cpu().numpy(),
     }
 
 
 def report(res: dict[str, np.ndarray], out_dir: Path, rows: int = 10) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     T1 = len(res["t"])
-    print(f"{'t':>6}{'|F_fit-F_an|/|F_an|':>22}{'pred err fitted':>18}{'pred err analytic':>20}")
+    cols = [("rel_F_error", "|F_fit-F_an|/|F_an|", 22), ("rel_F_error_numdiff", "|F_nd-F_an|/|F_an|", 21),
+            ("pred_error_fitted", "pred err fitted", 18), ("pred_error_analytic", "pred err analytic", 20),
+            ("pred_error_numdiff", "pred err numdiff", 19)]
+    print(f"{'t':>6}" + "".join(f"{title:>{w}}" for _, title, w in cols))
     for t in np.unique(np.linspace(0, T1 - 1, rows).astype(int)):
-        print(f"{t:>6}{res['rel_F_error'][t]:>22.3e}{res['pred_error_fitted'][t]:>18.3e}"
-              f"{res['pred_error_analytic'][t]:>20.3e}")
-    print(f"{'mean':>6}{res['rel_F_error'].mean():>22.3e}{res['pred_error_fitted'].mean():>18.3e}"
-          f"{res['pred_error_analytic'].mean():>20.3e}")
+        print(f"{t:>6}" + "".join(f"{res[k][t]:>{w}.3e}" for k, _, w in cols))
+    print(f"{'mean':>6}" + "".join(f"{res[k].mean():>{w}.3e}" for k, _, w in cols))
     with open(out_dir / "comparison.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(list(res))
@@ -78,10 +88,13 @@ def report(res: dict[str, np.ndarray], out_dir: Path, rows: int = 10) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
-    ax[0].semilogy(res["t"], res["rel_F_error"])
-    ax[0].set_title("relative error of fitted F_t against analytic")
+    ax[0].semilogy(res["t"], res["rel_F_error"], label="fitted")
+    ax[0].semilogy(res["t"], res["rel_F_error_numdiff"], label="numdiff")
+    ax[0].set_title("relative error of F_t against analytic")
+    ax[0].legend()
     ax[1].semilogy(res["t"], res["pred_error_fitted"], label="fitted (GMM + NIW)")
-    ax[1].semilogy(res["t"], res["pred_error_analytic"], label="analytic (Warp autodiff)")
+    ax[1].semilogy(res["t"], res["pred_error_analytic"], label="analytic (exact Jacobians)")
+    ax[1].semilogy(res["t"], res["pred_error_numdiff"], label="numdiff (central differences)", linestyle="--")
     ax[1].set_title("one-step prediction error on held-out samples")
     ax[1].legend()
     for a in ax:
@@ -92,11 +105,9 @@ def report(res: dict[str, np.ndarray], out_dir: Path, rows: int = 10) -> None:
     plt.close(fig)
 
 
-@hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)
+@hydra.main(config_path=str(CONF_DIR), config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
-
-    from dgps.config import ConfigError, to_typed
 
     try:
         typed = to_typed(cfg)

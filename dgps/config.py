@@ -6,6 +6,12 @@ an obstacle already overlapping the arm). Every failure raises `ConfigError` wit
 the field, the value and what is allowed. `resume_config` rebuilds the config of a run being
 resumed (its checkpointed config, with only RUN_CONTROL_FIELDS taken from the new one).
 The command line's keys are checked against this schema by `dgps.config_keys`.
+
+One source of values: conf/'s YAML sets every field; the dataclasses here hold only the types
+(every leaf field is `MISSING`, so a value conf/ forgot is an error, never a silent second
+default). Code outside a Hydra app (tests, tools, benchmarks) gets its config from the YAML with
+`compose(overrides)`; tests/test_config.py fails if a field gets a Python default that the YAML
+also sets.
 """
 from __future__ import annotations
 
@@ -15,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 
@@ -25,123 +31,127 @@ class ConfigError(ValueError):
 
 @dataclass
 class ConditionConfig:
-    q0: list[float] = field(default_factory=list)  # initial joints, degrees
-    target: list[float] = field(default_factory=list)  # planar: x, y, yaw deg; spatial: x, y, z, roll, pitch, yaw deg
-    obstacle: list[float] = field(default_factory=list)  # planar: x, y; spatial: x, y, z (cylinder centre)
+    q0: list[float] = MISSING  # initial joints, degrees
+    target: list[float] = MISSING  # planar: x, y, yaw deg; spatial: x, y, z, roll, pitch, yaw deg
+    obstacle: list[float] = MISSING  # planar: x, y; spatial: x, y, z (cylinder centre)
 
 
 @dataclass
 class CostConfig:
-    kind: str = "sqrt"  # "sqrt" (planar, eq. 14) or "lorentzian" (arm7)
-    w1: float = 1.0e4
-    w2: float = 50.0
-    w3: float = 2.0e6
-    w4: float = 1000.0  # planar3's default (conf/task/planar3.yaml); the paper's 10: preset=paper
-    w5: float = 5.0e-2
-    w6: float = 2.0e3
-    w7: float = 1.0e-6
-    gamma1: float = 1.0e-10
-    gamma2: float = 1.0e-10
-    d_safe: float = 0.15
-    w7_final: float = 0.0  # control cost at the final step (the paper has none)
-    g_weights: Optional[list[float]] = None  # per-component weights of |g|^2 (None: all 1)
-    hinge_length: Optional[float] = None  # hinge Gauss-Newton curvature length (None: d_safe; 0: none)
-    curvature: str = "auto"  # "auto" | "exact" | "psd" (see dgps.cost)
-    distance: str = "analytic"  # "analytic" | "fcl" signed distance in the cost
+    kind: str = MISSING  # "sqrt" (planar, eq. 14) or "lorentzian" (arm7)
+    # the values: conf/task/*.yaml (planar3's w4 1000, the paper's 10: preset=paper)
+    w1: float = MISSING
+    w2: float = MISSING
+    w3: float = MISSING
+    w4: float = MISSING
+    w5: float = MISSING
+    w6: float = MISSING
+    w7: float = MISSING
+    gamma1: float = MISSING
+    gamma2: float = MISSING
+    d_safe: float = MISSING
+    w7_final: float = MISSING  # control cost at the final step (the paper has none)
+    g_weights: Optional[list[float]] = MISSING  # per-component weights of |g|^2 (None: all 1)
+    hinge_length: Optional[float] = MISSING  # hinge Gauss-Newton curvature length (None: d_safe; 0: none)
+    curvature: str = MISSING  # "auto" | "exact" | "psd" (see dgps.cost)
+    distance: str = MISSING  # "analytic" | "fcl" signed distance in the cost
 
 
 @dataclass
 class PolicyConfig:
-    hidden: list[int] = field(default_factory=lambda: [40, 40])
-    iterations: int = 5000  # Adam steps per supervised step
-    batch_size: int = 128
-    lr: float = 1.0e-3
+    hidden: list[int] = MISSING
+    iterations: int = MISSING  # Adam steps per supervised step
+    batch_size: int = MISSING
+    lr: float = MISSING
 
 
 @dataclass
 class InitConfig:
-    kp: float = 1.0  # PD gains of the initial controller (towards the initial joints)
-    kd: float = 0.3
-    variance: float = 1.0  # initial controller's action variance
+    kp: float = MISSING  # PD gains of the initial controller (towards the initial joints)
+    kd: float = MISSING
+    variance: float = MISSING  # initial controller's action variance
 
 
 @dataclass
 class TaskConfig:
-    name: str = "planar3"
-    robot: str = "planar3"  # a robot of robots/urdf/ by name, or a path to a .urdf file
-    # planar (x, y, yaw) or spatial (position, rotation) task features. None (the default) decides
-    # from the robot: planar when every joint axis is along z. None, not a string "auto": a
+    name: str = MISSING
+    robot: str = MISSING  # a robot of robots/urdf/ by name, or a path to a .urdf file
+    # planar (x, y, yaw) or spatial (position, rotation) task features. None (conf/task's value)
+    # decides from the robot: planar when every joint axis is along z. None, not a string "auto": a
     # checkpoint written before this field existed holds no value for it, which must compare equal
     # for the run to resume (dgps.mdgps._check_resumable)
-    planar: Optional[bool] = None
-    dt: float = 0.03
-    substeps: int = 30
-    obstacle_radius: float = 0.05
-    obstacle_height: float = 0.4
-    train: list[ConditionConfig] = field(default_factory=list)
-    test: list[ConditionConfig] = field(default_factory=list)
+    planar: Optional[bool] = MISSING
+    dt: float = MISSING
+    substeps: int = MISSING
+    obstacle_radius: float = MISSING
+    obstacle_height: float = MISSING
+    train: list[ConditionConfig] = MISSING
+    test: list[ConditionConfig] = MISSING
     cost: CostConfig = field(default_factory=CostConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     init: InitConfig = field(default_factory=InitConfig)
-    noise_smooth_sigma: float = 2.0
-    yaw: str = "unwrapped"  # planar yaw features: "unwrapped" (continuous in q) or "wrapped" (cut at +-pi)
+    noise_smooth_sigma: float = MISSING
+    yaw: str = MISSING  # planar yaw features: "unwrapped" (continuous in q) or "wrapped" (cut at +-pi)
     # the action a sample records (dynamics fit, cost, good/bad fits): the torque the simulator
     # "applied" (clipped to the limits) or the one the controller "commanded"
-    sample_action: str = "applied"
+    sample_action: str = MISSING
 
 
 @dataclass
 class AlgoConfig:
-    name: str = "dmdgps"
-    use_good: bool = True
-    use_bad: bool = True
-    drop_worst: int = 0  # drop the k highest-cost samples per condition from the supervised step
-    base_kl_step: float = 1.0  # eps per time step (times T and step_mult); the authors': 0.1 (preset=paper)
-    chi: float = 0.4  # KL bound to the good distribution, per time step (times T)
-    xi: float = 60.0  # KL lower bound to the bad distribution, per time step (times T)
-    max_omega: float = 0.1
-    max_nu: float = 2.0
-    n_good: int = 1
-    n_bad: int = 1
-    good_bad_cov: float = 0.03  # the good/bad covariance (open_loop: c I) or its floor (samples)
+    name: str = MISSING
+    use_good: bool = MISSING
+    use_bad: bool = MISSING
+    drop_worst: int = MISSING  # drop the k highest-cost samples per condition from the supervised step
+    base_kl_step: float = MISSING  # eps per time step (times T and step_mult); the authors': 0.1 (preset=paper)
+    chi: float = MISSING  # KL bound to the good distribution, per time step (times T)
+    xi: float = MISSING  # KL lower bound to the bad distribution, per time step (times T)
+    max_omega: float = MISSING
+    max_nu: float = MISSING
+    n_good: int = MISSING
+    n_bad: int = MISSING
+    good_bad_cov: float = MISSING  # the good/bad covariance (open_loop: c I) or its floor (samples)
     # how g and b are fitted (dgps/good_bad.py fit_good_bad): "open_loop" (the authors': the
     # sample's actions, covariance good_bad_cov I), "samples" (residual covariance, floored),
     # "local_cov" (open loop with p_i's covariance) or "local" (p_i re-centred on the samples)
-    good_bad_model: str = "open_loop"
+    good_bad_model: str = MISSING
     # how chi and xi are set each iteration (dgps/dualist_bounds.py): "fixed" (chi T, xi T, the
     # authors'), "authors_scaled" (their scaling by step_mult and the b/p cost ratio), "relative"
     # (chi_rel KL(p_plain || g), xi_rel KL(p_plain || b), p_plain the MDGPS step) or "adaptive" (relative, factors adjusted by
     # the improvement each update brought)
-    dualist_bounds: str = "fixed"
-    chi_rel: float = 0.85  # relative/adaptive: the update must end this fraction of the MDGPS step's KL to g
-    xi_rel: float = 1.15   # relative/adaptive: and this multiple of its KL to b
-    adapt_factor: float = 1.5  # adaptive: a bound's gap (1 - chi_rel, xi_rel - 1) widens or narrows by this
-    init_step_mult: float = 1.0
-    min_step_mult: float = 0.5
-    max_step_mult: float = 3.0
-    pbar_method: str = "jacobian"  # or "regression" (preset=paper)
-    dual_fallback: str = "cap"  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
-    warm_multipliers: bool = True  # try last iteration's (omega, nu) first; kept only when KKT-certified
+    dualist_bounds: str = MISSING
+    chi_rel: float = MISSING  # relative/adaptive: the update must end this fraction of the MDGPS step's KL to g
+    xi_rel: float = MISSING   # relative/adaptive: and this multiple of its KL to b
+    adapt_factor: float = MISSING  # adaptive: a bound's gap (1 - chi_rel, xi_rel - 1) widens or narrows by this
+    init_step_mult: float = MISSING
+    min_step_mult: float = MISSING
+    max_step_mult: float = MISSING
+    pbar_method: str = MISSING  # "jacobian" or "regression" (preset=paper)
+    dual_fallback: str = MISSING  # infeasible bounds: "cap" (best dual within the caps) or "relax" (drop xi, then chi)
+    warm_multipliers: bool = MISSING  # try last iteration's (omega, nu) first; kept only when KKT-certified
     # the trust region's centre: "pbar" (the linearized global policy, MDGPS) or "previous" (the
     # previous local controller: trajectory optimization, algo=trajopt)
-    kl_reference: str = "pbar"
-    train_policy: bool = True  # step 9 (false: no global policy, algo=trajopt)
-    sample_from: str = "local"  # step 3's samples: the local controllers (Algorithm 1) or the global policy (on-policy)
-    clip_targets: bool = True  # supervised targets clipped to the torque limits the simulator applies
+    kl_reference: str = MISSING
+    train_policy: bool = MISSING  # step 9 (false: no global policy, algo=trajopt)
+    sample_from: str = MISSING  # step 3's samples: the local controllers (Algorithm 1) or the global policy (on-policy)
+    clip_targets: bool = MISSING  # supervised targets clipped to the torque limits the simulator applies
 
 
 @dataclass
 class DynamicsConfig:
-    kind: str = "fitted"  # "fitted" (GMM prior + NIW) or "analytic" (Warp autodiff)
-    n_clusters: int = 20
-    max_buffer_samples: int = 20  # trajectories per condition kept for the GMM prior (GPS default)
-    em_iters: int = 100
-    prior_strength: float = 1.0
-    cov_floor: float = 1.0e-6
-    analytic_task_rows: str = "full"  # analytic F's task-space rows: "full" (d x'/d x) or "delta" (increments)
+    kind: str = MISSING  # "fitted" (GMM prior + NIW), "analytic" (Warp's exact Jacobians) or "numdiff" (central differences)
+    n_clusters: int = MISSING
+    max_buffer_samples: int = MISSING  # trajectories per condition kept for the GMM prior (GPS default)
+    em_iters: int = MISSING
+    prior_strength: float = MISSING
+    cov_floor: float = MISSING
+    analytic_task_rows: str = MISSING  # analytic F's task-space rows: "full" (d x'/d x) or "delta" (increments)
     # fitted: regress [q; qd] only and lift to the task state by the kinematics ("joint"), or
     # regress the whole task state ("full", the paper's; preset=paper)
-    fit_state: str = "joint"
+    fit_state: str = MISSING
+    # numdiff: the central-difference step of q, qd and tau (rad, rad/s, N m), float64 (dgps.numdiff):
+    # truncation error O(eps^2), round-off O(1e-16 / eps); 1e-6 balances the two (about 1e-10 relative)
+    numdiff_eps: float = MISSING
 
 
 @dataclass
@@ -149,26 +159,52 @@ class Config:
     task: TaskConfig = field(default_factory=TaskConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
-    seed: int = 0
-    iterations: int = 50
-    samples: int = 6  # per condition per iteration
-    horizon: int = 500  # T
-    device: str = "cpu"
-    record: bool = True  # write rollouts.rrd
-    spawn_viewer: bool = False
-    record_stride: int = 5  # record every k-th time step of each rollout
-    figures: bool = True
-    progress: bool = True
-    checkpoint_every: int = 1
-    threads: int = 1  # torch CPU threads: the solver's many small batched ops run best on one
-    pipeline: bool = True  # next iteration's sampling + dynamics fit beside this one's steps 9-10
-    supervised_worker: bool = True  # with the pipeline: step 9's Adam loop in a child process (no shared GIL)
-    resume: Optional[str] = None
+    seed: int = MISSING
+    iterations: int = MISSING
+    samples: int = MISSING  # per condition per iteration
+    horizon: int = MISSING  # T
+    device: str = MISSING
+    record: bool = MISSING  # write rollouts.rrd
+    spawn_viewer: bool = MISSING
+    record_stride: int = MISSING  # record every k-th time step of each rollout
+    figures: bool = MISSING
+    progress: bool = MISSING
+    checkpoint_every: int = MISSING
+    threads: int = MISSING  # torch CPU threads: the solver's many small batched ops run best on one
+    pipeline: bool = MISSING  # next iteration's sampling + dynamics fit beside this one's steps 9-10
+    supervised_worker: bool = MISSING  # with the pipeline: step 9's Adam loop in a child process (no shared GIL)
+    resume: Optional[str] = MISSING
 
 
 # fields that may change when a run is resumed: they do not change the numbers of the run
 RUN_CONTROL_FIELDS = ("iterations", "device", "record", "spawn_viewer", "record_stride", "figures", "progress",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
+# fields added after checkpoints were written that act only where another field selects them
+# (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds): a checkpoint
+# without one resumes whatever its value (dgps.runner._check_resumable)
+INERT_WHEN_ABSENT = ("dynamics.numdiff_eps",)
+
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+
+
+def compose_dict(overrides: Iterable[str] = (), config_name: str = "config") -> DictConfig:
+    """conf/ composed by Hydra with `overrides` ('task=arm7', 'samples=3'), untyped; no run
+    directory, no logging set-up. Inside a running Hydra app its own (already initialized) search
+    path is used."""
+    # local: hydra costs ~0.3 s to import, which the supervised worker child and eval need not pay
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        return hydra_compose(config_name=config_name, overrides=list(overrides))
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        return hydra_compose(config_name=config_name, overrides=list(overrides))
+
+
+def compose(overrides: Iterable[str] = (), check_task: bool = True) -> Config:
+    """The typed, validated config conf/ composes with `overrides`: what `python -m dgps.train
+    <overrides>` would run with, for tests and tools that build components without a Hydra app."""
+    return to_typed(compose_dict(overrides), check_task=check_task)
 
 
 def to_typed(cfg: DictConfig | dict, check_task: bool = True) -> Config:
@@ -219,7 +255,9 @@ def resume_config(new: Config, saved: dict, explicit: Iterable[str] = ()) -> Con
     """The config of a resumed run: the checkpoint's `saved` config (a dict, as `asdict(Config)`) with
     RUN_CONTROL_FIELDS from `new`. `explicit`: keys given on the command line ('samples', 'algo',
     'task.policy.lr', ...); one that would change any other field of the run is a ConfigError."""
-    merged = {**saved, **{k: getattr(new, k) for k in RUN_CONTROL_FIELDS}}
+    # a field the checkpoint predates takes the new config's value (conf/'s; `_check_resumable`
+    # still refuses it unless it is None or in INERT_WHEN_ABSENT)
+    merged = OmegaConf.merge(OmegaConf.create(asdict(new)), saved, {k: getattr(new, k) for k in RUN_CONTROL_FIELDS})
     old_flat, new_flat = flatten(saved), flatten(asdict(new))
     for e in explicit:
         e = e.lstrip("+~")
@@ -341,7 +379,9 @@ def validate(c: Config) -> None:
     _choice("algo.dual_fallback", a.dual_fallback, ("cap", "relax"))
     _choice("algo.pbar_method", a.pbar_method, ("regression", "jacobian"))
     _choice("dynamics.analytic_task_rows", d.analytic_task_rows, ("full", "delta"))
-    _choice("dynamics.kind", d.kind, ("fitted", "analytic"))
+    _choice("dynamics.kind", d.kind, ("fitted", "analytic", "numdiff"))
+    if not (math.isfinite(d.numdiff_eps) and 0 < d.numdiff_eps <= 1e-2):
+        _fail("dynamics.numdiff_eps", d.numdiff_eps, "must be in (0, 1e-2] (a central-difference step; 1e-6 in float64)")
     _choice("dynamics.fit_state", d.fit_state, ("joint", "full"))
     _at_least("dynamics.n_clusters", d.n_clusters, 1)
     _at_least("dynamics.max_buffer_samples", d.max_buffer_samples, 1)

@@ -10,9 +10,7 @@ from dataclasses import dataclass, is_dataclass
 from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
-from dgps.config import Config, ConfigError
-
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+from dgps.config import CONF_DIR, Config, ConfigError
 MAX_SUGGESTIONS = 3
 
 

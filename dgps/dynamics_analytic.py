@@ -20,7 +20,7 @@ for x_task) discards. See `python -m dgps.compare_linearization dynamics.analyti
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Optional
 
 import torch
 
@@ -29,6 +29,9 @@ from dgps.samples import SampleBatch
 
 # (q [B, n], qd [B, n], condition index [B]) -> d phi / d s [B, dX, 2n]
 StateJacobianFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+# (q, qd, tau [B, n]) -> (A [B, 2n, 2n], B [B, 2n, n], q' [B, n], qd' [B, n]): the step's Jacobians and the step
+StepLinearizeFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor],
+                           tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
 class AnalyticDynamics:
@@ -38,10 +41,13 @@ class AnalyticDynamics:
     B [B,2n,n])`);
     state_jacobian: the Jacobian of the task's state map; condition_ids [M] maps the sample
     batch's rows to the task's condition indices; cov_floor: added to W_t and to the x_0 covariance.
+    linearize: where A_t, B_t come from (a `StepLinearizeFn`, in the simulator's dtype); None: the
+    simulator's exact forward-mode Jacobians. `dgps.dynamics_numdiff.NumDiffDynamics` passes central
+    differences of `sim.step` and is otherwise this model.
     """
 
     def __init__(self, sim, state_jacobian: StateJacobianFn, n_joints: int, condition_ids: torch.Tensor,
-                 cov_floor: float = 1e-6, task_rows: str = "full"):
+                 cov_floor: float = 1e-6, task_rows: str = "full", linearize: Optional[StepLinearizeFn] = None):
         if cov_floor <= 0:
             raise ValueError(f"cov_floor: must be > 0, got {cov_floor}")
         if task_rows not in ("full", "delta"):
@@ -52,7 +58,11 @@ class AnalyticDynamics:
         self.n = int(n_joints)
         self.condition_ids = torch.as_tensor(condition_ids, dtype=torch.long)
         self.cov_floor = float(cov_floor)
+        self.linearize: StepLinearizeFn = linearize or self._exact_linearize
         self.info: dict = {}
+
+    def _exact_linearize(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor):
+        return self.sim.linearize(q, qd, tau, return_step=True, method="forward")
 
     def jacobians(self, samples: SampleBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample full-state Jacobians: Fx [M, N, T-1, dX, dX], Fu [M, N, T-1, dX, dU]."""
@@ -63,9 +73,7 @@ class AnalyticDynamics:
         s = x[..., : 2 * n]
         q, qd = s[:, :, :-1, :n].reshape(-1, n), s[:, :, :-1, n:].reshape(-1, n)
         sim_dtype = self.sim.dtype
-        A, B, qn, qdn = self.sim.linearize(q.to(sim_dtype), qd.to(sim_dtype),
-                                          u[:, :, :-1].reshape(-1, dU).to(sim_dtype), return_step=True,
-                                          method="forward")
+        A, B, qn, qdn = self.linearize(q.to(sim_dtype), qd.to(sim_dtype), u[:, :, :-1].reshape(-1, dU).to(sim_dtype))
         A, B = A.to(torch.float64), B.to(torch.float64)
         cond = self.condition_ids.to(x.device).view(M, 1, 1).expand(M, N, T - 1).reshape(-1)
         # J_phi at the simulated successor of each sample state (equal to the sample's next state

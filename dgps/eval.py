@@ -152,13 +152,14 @@ def policy_file(run_dir: Path, iteration: int | None) -> tuple[int, Path]:
 
 
 def load_run_config(run_dir: Path) -> Config:
-    """The run's typed config from config_resolved.yaml (validated as at start-up: ConfigError)."""
+    """The run's typed config from config_resolved.yaml (validated as at start-up: ConfigError).
+    A field the run predates takes conf/'s value."""
     from omegaconf import OmegaConf
 
-    from dgps.config import to_typed
+    from dgps.config import compose_dict, to_typed
     from dgps.run_io import RESOLVED_CONFIG_NAME
 
-    return to_typed(OmegaConf.load(run_dir / RESOLVED_CONFIG_NAME))
+    return to_typed(OmegaConf.merge(compose_dict(), OmegaConf.load(run_dir / RESOLVED_CONFIG_NAME)))
 
 
 def load_policy_state(path: Path) -> dict:

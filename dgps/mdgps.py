@@ -32,6 +32,7 @@ import torch
 
 from dgps.config import Config
 from dgps.guards import mean_expansion_over_usable
+from dgps.interfaces import DynamicsModel, Task, WarpSimulator
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.noise import exploration_noise
 from dgps.samples import SampleBatch
@@ -76,10 +77,10 @@ class Components:
     """Everything built once per run from the config (immutable models; learners keep state)."""
 
     cfg: Config
-    robot: object
-    task: object  # dgps.task.ReachingTask
-    sim: object  # physics.ArmDynamics
-    dynamics_model: object  # FittedDynamics | AnalyticDynamics
+    robot: object  # robots.Robot
+    task: Task  # dgps.task.ReachingTask
+    sim: WarpSimulator  # physics.ArmDynamics
+    dynamics_model: DynamicsModel  # by dynamics.kind: (JointSpace)FittedDynamics, AnalyticDynamics, NumDiffDynamics
     policy: torch.nn.Module  # the global policy pi_theta
     device: torch.device
     train_ids: torch.Tensor  # [M] condition indices of the training conditions
@@ -89,6 +90,7 @@ class Components:
 def build(cfg: Config) -> Components:
     from dgps.dynamics_analytic import AnalyticDynamics
     from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+    from dgps.dynamics_numdiff import NumDiffDynamics
     from dgps.policy import GlobalPolicy
     from dgps.task import ReachingTask
     from physics import ArmDynamics
@@ -112,6 +114,9 @@ def build(cfg: Config) -> Components:
             from dgps.dynamics_lift import JointSpaceFittedDynamics
             model = JointSpaceFittedDynamics(model, lambda q, qd, c: task.state_jacobian(q, qd, c), n,
                                              train_ids, task_floor=d.cov_floor)
+    elif d.kind == "numdiff":
+        model = NumDiffDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
+                                cov_floor=d.cov_floor, task_rows=d.analytic_task_rows, eps=d.numdiff_eps)
     else:
         model = AnalyticDynamics(sim, lambda q, qd, c: task.state_jacobian(q, qd, c), n, train_ids,
                                  cov_floor=d.cov_floor, task_rows=d.analytic_task_rows)

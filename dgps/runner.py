@@ -130,13 +130,14 @@ def _to(obj, device):
 
 def _check_resumable(cfg: Config, ck: dict, path: Path) -> None:
     """A checkpoint continues only the run it came from: every field outside RUN_CONTROL_FIELDS must match."""
-    from dgps.config import RUN_CONTROL_FIELDS, ConfigError, flatten
+    from dgps.config import INERT_WHEN_ABSENT, RUN_CONTROL_FIELDS, ConfigError, flatten
 
     if "config" not in ck:
         return
     old, new = flatten(ck["config"]), flatten(_config_dict(cfg))
     diff = [k for k in sorted(set(old) | set(new))
-            if k.split(".")[0] not in RUN_CONTROL_FIELDS and old.get(k) != new.get(k)]
+            if k.split(".")[0] not in RUN_CONTROL_FIELDS and old.get(k) != new.get(k)
+            and not (k in INERT_WHEN_ABSENT and k not in old)]
     if diff:
         k = diff[0]
         raise ConfigError(f"config error: {k} = {new.get(k)!r}: the checkpoint {path} was written with "

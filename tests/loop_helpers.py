@@ -1,9 +1,7 @@
 """Shared helpers for the training-loop tests: small, fast configurations."""
 import os
 
-from hydra import compose, initialize_config_dir
-
-from dgps.config import to_typed
+from dgps.config import compose
 
 CONF = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "conf"))
 
@@ -12,5 +10,4 @@ SMALL = ["iterations=2", "horizon=30", "samples=3", "task.policy.iterations=30",
 
 
 def small_config(*overrides, base=SMALL):
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        return to_typed(compose(config_name="config", overrides=[*base, *overrides]))
+    return compose([*base, *overrides])

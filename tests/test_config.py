@@ -1,12 +1,16 @@
 """Bad configuration values fail fast with the field named (and, on the command line, no traceback)."""
+import dataclasses
 import os
 import subprocess
 import sys
 
 import pytest
 from hydra import compose, initialize_config_dir
+from omegaconf import MISSING, OmegaConf, open_dict
 
-from dgps.config import ConfigError, to_typed
+from dgps import config as schema
+from dgps.config import Config, ConfigError, compose_dict, flatten, to_typed
+from dgps.config_keys import config_groups
 
 CONF = os.path.join(os.path.dirname(__file__), "..", "conf")
 
@@ -21,6 +25,66 @@ def compose_cfg(overrides):
 def test_shipped_configs_validate(algo, task):
     c = to_typed(compose_cfg([f"algo={algo}", f"task={task}"]))
     assert c.algo.name == algo and c.task.name == task
+
+
+def _leaf_defaults(cls=Config, prefix=""):
+    """Every schema field that holds a value of its own ('task.cost.w4' -> 1000.0): a default, or a
+    default_factory that is not a nested section."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        key = prefix + f.name
+        if f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+            if dataclasses.is_dataclass(value):
+                out.update(_leaf_defaults(type(value), key + "."))
+                continue
+            out[key] = value
+        elif f.default is not dataclasses.MISSING and f.default is not MISSING:
+            out[key] = f.default
+    return out
+
+
+def _section_classes(cls=Config):
+    yield cls
+    for f in dataclasses.fields(cls):
+        if f.default_factory is not dataclasses.MISSING and dataclasses.is_dataclass(f.default_factory):
+            yield from _section_classes(f.default_factory)
+
+
+def test_no_default_is_both_in_the_schema_and_in_the_yaml():
+    """conf/ is the one source of values: a schema field with a Python default that the YAML also
+    sets is a second copy, bound to drift (the schema holds types; its leaves are MISSING)."""
+    own = _leaf_defaults()
+    for task in config_groups()["task"]:
+        composed = flatten(OmegaConf.to_container(compose_dict([f"task={task}"]), resolve=True))
+        both = sorted(k for k in own if k in composed or any(c.startswith(k + ".") for c in composed))
+        assert not both, f"task={task}: defaults in dgps/config.py and conf/: {both}"
+
+
+def test_every_schema_leaf_is_missing_and_every_section_is_a_schema_class():
+    assert _leaf_defaults() == {}
+    for cls in _section_classes():
+        assert cls.__module__ == "dgps.config", cls
+
+
+@pytest.mark.parametrize("overrides", [
+    [], ["task=arm7"], ["task=planar3_heldout"], ["preset=paper"], ["task=arm7", "preset=paper"],
+    ["dynamics=analytic"], ["dynamics=numdiff"], ["bounds=relative"], ["bounds=adaptive"], ["algo=trajopt"],
+])
+def test_composing_conf_gives_a_valid_config(overrides):
+    c = schema.compose(overrides)
+    assert isinstance(c, Config)
+    # every leaf came from the YAML: no '???' left anywhere
+    assert "???" not in {str(v) for v in flatten(dataclasses.asdict(c)).values()}
+    assert compose_dict(overrides).dynamics.kind == c.dynamics.kind
+
+
+def test_a_value_missing_from_the_yaml_is_an_error_not_a_silent_default():
+    raw = compose_dict([])
+    with open_dict(raw):
+        del raw.algo["chi"]
+    with pytest.raises(ConfigError, match="algo.chi"):
+        to_typed(raw)
 
 
 BAD = [
@@ -47,6 +111,8 @@ BAD = [
     ("algo.pbar_method=magic", "algo.pbar_method"),
     ("dynamics.kind=neural", "dynamics.kind"),
     ("dynamics.n_clusters=0", "dynamics.n_clusters"),
+    ("dynamics.numdiff_eps=0", "dynamics.numdiff_eps"),
+    ("dynamics.numdiff_eps=0.1", "dynamics.numdiff_eps"),
     ("samples=abc", "samples"),
     ("algo.use_good=maybe", "algo.use_good"),
 ]
