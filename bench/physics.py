@@ -23,6 +23,8 @@ import time
 
 import torch
 
+from dgps.numdiff import step_jacobians
+
 F64 = torch.float64
 
 
@@ -81,15 +83,7 @@ def states(robot, B: int, device, seed: int = 0):
 
 def fd_linearize(dyn, q, qd, tau, eps: float = 1e-6):
     """Central differences of `step`, all 2 * (2n + n) perturbations in one batched call."""
-    B, n = q.shape
-    m = 3 * n
-    z = torch.cat([q, qd, tau], 1)  # [B, 3n]
-    pert = eps * torch.eye(m, dtype=z.dtype, device=z.device)
-    zz = torch.cat([z[:, None] + pert, z[:, None] - pert], 1).reshape(-1, m)  # [B * 2m, 3n]
-    qn, qdn = dyn.step(zz[:, :n], zz[:, n : 2 * n], zz[:, 2 * n :])
-    out = torch.cat([qn, qdn], 1).reshape(B, 2, m, 2 * n)
-    J = ((out[:, 0] - out[:, 1]) / (2 * eps)).transpose(1, 2)  # [B, 2n, 3n]
-    return J[:, :, : 2 * n], J[:, :, 2 * n :]
+    return step_jacobians(dyn.step, q, qd, tau, eps)
 
 
 def main(argv=None) -> int:

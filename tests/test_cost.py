@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dgps.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
+from dgps.numdiff import central_jacobian
 
 F64 = torch.float64
 PLANAR = StateLayout(3, True)
@@ -33,17 +34,8 @@ def _points(layout, M, N, T, seed, o_dist=None):
 
 def _fd_grad(cost, x, u, final, h=1e-6):
     """Central differences of evaluate w.r.t. z = [x, u] at every point: [..., dZ]."""
-    z = torch.cat([x, u], -1)
     dX = x.shape[-1]
-    out = torch.zeros_like(z)
-    for k in range(z.shape[-1]):
-        zp, zm = z.clone(), z.clone()
-        zp[..., k] += h
-        zm[..., k] -= h
-        fp = cost.evaluate(zp[..., :dX], zp[..., dX:], final)
-        fm = cost.evaluate(zm[..., :dX], zm[..., dX:], final)
-        out[..., k] = (fp - fm) / (2 * h)
-    return out
+    return central_jacobian(lambda z: cost.evaluate(z[..., :dX], z[..., dX:], final), torch.cat([x, u], -1), h)
 
 
 def _model(L, l, c, z):

@@ -5,6 +5,7 @@ import torch
 from dgps.compare_linearization import compare, one_step_error
 from dgps.dynamics_analytic import AnalyticDynamics
 from dgps.mdgps import build, initial_state, sample_local
+from dgps.numdiff import central_jacobian
 from tests.loop_helpers import small_config
 
 
@@ -32,16 +33,9 @@ def _check(task_name):
         Fx_s, Fu_s = an_c.jacobians(type(samples)(x[None, None, None].expand(1, 1, 2, dX).clone(),
                                                   u[None, None, None].expand(1, 1, 2, -1).clone(),
                                                   torch.zeros(1, 1, 2)))
-        fd_x = torch.zeros(dX, dX, dtype=torch.float64)
-        for i in range(2 * n):
-            e = torch.zeros(dX, dtype=torch.float64)
-            e[i] = h
-            fd_x[:, i] = (_full_map(comp, x + e, u, m) - _full_map(comp, x - e, u, m)) / (2 * h)
-        fd_u = torch.zeros(dX, n, dtype=torch.float64)
-        for i in range(n):
-            e = torch.zeros(n, dtype=torch.float64)
-            e[i] = h
-            fd_u[:, i] = (_full_map(comp, x, u + e, m) - _full_map(comp, x, u - e, m)) / (2 * h)
+        fd_x = torch.zeros(dX, dX, dtype=torch.float64)  # the task-state columns: x' depends on s only
+        fd_x[:, : 2 * n] = central_jacobian(lambda s: _full_map(comp, torch.cat([s, x[2 * n:]]), u, m), x[: 2 * n], h)
+        fd_u = central_jacobian(lambda uv: _full_map(comp, x, uv, m), u, h)
         scale = fd_x.abs().max()
         assert (Fx_s[0, 0, 0] - fd_x).abs().max() < 1e-6 * scale, task_name
         assert (Fu_s[0, 0, 0] - fd_u).abs().max() < 1e-6 * fd_u.abs().max(), task_name
@@ -74,7 +68,7 @@ def test_analytic_update_well_formed_and_predicts():
 
 def test_compare_tool_reports_finite_errors():
     res = compare(small_config("horizon=15", "samples=3"))
-    for k in ("rel_F_error", "pred_error_fitted", "pred_error_analytic"):
+    for k in ("rel_F_error", "pred_error_fitted", "pred_error_analytic", "rel_F_error_numdiff", "pred_error_numdiff"):
         assert res[k].shape == (14,) and (res[k] >= 0).all() and torch.isfinite(torch.as_tensor(res[k])).all()
 
 
@@ -98,12 +92,7 @@ def test_delta_task_rows_equal_finite_differences_of_the_increment_map():
         out[2 * n:] = xv[2 * n:] + nxt[2 * n:] - now[2 * n:]
         return out
 
-    h = 1e-6
-    fd = torch.zeros(dX, dX, dtype=torch.float64)
-    for i in range(dX):
-        e = torch.zeros(dX, dtype=torch.float64)
-        e[i] = h
-        fd[:, i] = (incr(x + e, u) - incr(x - e, u)) / (2 * h)
+    fd = central_jacobian(lambda xv: incr(xv, u), x, 1e-6)
     assert (delta[0][0, 0, 0] - fd).abs().max() < 1e-6 * fd.abs().max()
     assert torch.equal(delta[0][0, 0, 0, : 2 * n], full[0][0, 0, 0, : 2 * n])
     assert torch.equal(delta[1], full[1])

@@ -6,6 +6,7 @@ from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
 from dgps.dynamics_lift import JointSpaceFittedDynamics
 from dgps.lqg.forward import state_marginals
 from dgps.mdgps import build, initial_state, sample_local
+from dgps.numdiff import central_jacobian
 from dgps.samples import SampleBatch
 from tests.loop_helpers import small_config
 
@@ -26,15 +27,7 @@ def _lifted(comp, cfg=None):
 def _fd_state_jacobian(comp, s, cond, h=1e-6):
     """d state / d [q, qd] by central differences of `task.state` (float64), [dX, 2n]."""
     n = comp.robot.n_joints
-    cols = []
-    for i in range(2 * n):
-        e = torch.zeros(2 * n, dtype=torch.float64)
-        e[i] = h
-        sp, sm = s + e, s - e
-        xp = comp.task.state(sp[None, :n], sp[None, n:], torch.tensor([cond]))[0]
-        xm = comp.task.state(sm[None, :n], sm[None, n:], torch.tensor([cond]))[0]
-        cols.append((xp - xm) / (2 * h))
-    return torch.stack(cols, -1)
+    return central_jacobian(lambda sv: comp.task.state(sv[None, :n], sv[None, n:], torch.tensor([cond]))[0], s, h)
 
 
 @pytest.mark.parametrize("task", ["planar3", "arm7"])

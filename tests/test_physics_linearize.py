@@ -7,6 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from dgps.numdiff import step_jacobians
 from physics import ArmDynamics
 from physics.testing import interior_states
 from robots import load_robot
@@ -30,17 +31,7 @@ METHODS = ["forward", "tape"]
 
 
 def fd_jacobians(dyn, q, qd, tau, eps=1e-6):
-    n = q.shape[1]
-    x = torch.cat([q, qd], 1)
-
-    def f(x, u):
-        return torch.cat(dyn.step(x[:, :n].contiguous(), x[:, n:].contiguous(), u), 1)
-
-    eye = torch.eye(2 * n, dtype=F64)
-    A = torch.stack([(f(x + eps * eye[i], tau) - f(x - eps * eye[i], tau)) / (2 * eps) for i in range(2 * n)], 2)
-    eu = torch.eye(n, dtype=F64)
-    B = torch.stack([(f(x, tau + eps * eu[i]) - f(x, tau - eps * eu[i])) / (2 * eps) for i in range(n)], 2)
-    return A, B
+    return step_jacobians(dyn.step, q, qd, tau, eps)
 
 
 def rel_err(X, ref):

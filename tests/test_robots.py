@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from dgps.numdiff import central_jacobian
 from robots import available_robots, load_robot
 from robots.loader import URDF_DIR
 
@@ -324,12 +325,10 @@ def test_jacobian_matches_finite_differences(name):
     J = r.ee_jacobian(q)
     assert J.shape == (8, 6, r.n_joints) and J.dtype == F64
     h = 1e-6
+    dT = central_jacobian(r.fk, q, h)  # [8, 4, 4, n]
     for j in range(r.n_joints):
-        e = torch.zeros(r.n_joints, dtype=F64)
-        e[j] = h
-        Tp, Tm = r.fk(q + e), r.fk(q - e)
-        dp = (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h)
-        dR = (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h)
+        dp = dT[:, :3, 3, j]
+        dR = dT[:, :3, :3, j]
         W = dR @ r.fk(q)[:, :3, :3].transpose(1, 2)  # skew(omega)
         omega = torch.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], dim=1)
         torch.testing.assert_close(J[:, :3, j], dp, atol=1e-8, rtol=0)

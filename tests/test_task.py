@@ -1,9 +1,11 @@
 """The reaching task: conditions, the state map from kinematics, its Jacobian, reachability."""
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 
+from dgps.numdiff import central_jacobian
 from dgps.task import (ConditionConfig, ReachingTask, TaskConfig, arm7_task, planar3_task, planar3_task_config,
                        rotation_log,
                        rpy_matrix, so3_left_jacobian_inv, wrap_angle)
@@ -245,11 +247,7 @@ def test_so3_left_jacobian_inverse_matches_finite_differences():
     h = 1e-7
     for phi in phis:
         R = _rodrigues(phi[None])[0] if phi.norm() > 0 else torch.eye(3, dtype=F64)
-        fd = torch.zeros(3, 3, dtype=F64)
-        for k in range(3):
-            e = torch.zeros(1, 3, dtype=F64)
-            e[0, k] = h
-            fd[:, k] = (rotation_log(_rodrigues(e)[0] @ R) - rotation_log(_rodrigues(-e)[0] @ R)) / (2 * h)
+        fd = central_jacobian(lambda w: rotation_log(_rodrigues(w[None])[0] @ R), torch.zeros(3, dtype=F64), h)
         torch.testing.assert_close(so3_left_jacobian_inv(phi), fd, rtol=0, atol=1e-7)
 
 
@@ -263,11 +261,7 @@ def test_state_jacobian_matches_finite_differences(which, planar, arm):
     J = task.state_jacobian(q, qd, 1)
     assert tuple(J.shape) == (6, task.dX, 2 * n)
     h = 1e-6
-    fd = torch.zeros_like(J)
-    for k in range(2 * n):
-        e = torch.zeros(2 * n, dtype=F64)
-        e[k] = h
-        fd[..., k] = (task.state(q + e[:n], qd + e[n:], 1) - task.state(q - e[:n], qd - e[n:], 1)) / (2 * h)
+    fd = central_jacobian(lambda s: task.state(s[:, :n], s[:, n:], 1), torch.cat([q, qd], -1), h)
     torch.testing.assert_close(J, fd, rtol=0, atol=1e-7)
 
 
@@ -294,7 +288,8 @@ def test_config_from_plain_dict_and_errors(planar):
     # the project's Hydra schema (dgps.config.TaskConfig) is accepted as is
     from dgps import config as schema
 
-    sc = schema.TaskConfig(train=[schema.ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
+    sc = replace(schema.compose().task,
+                 train=[schema.ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
     assert ReachingTask.from_config(sc, robot=planar.robot).n_train == 1
     bad = TaskConfig(train=[ConditionConfig([-90.0, 20.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
     with pytest.raises(ValueError, match=r"train\[0\]\.q0"):
