@@ -15,8 +15,10 @@ also sets.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Optional
@@ -227,9 +229,6 @@ def to_typed(cfg: DictConfig | dict, check_task: bool = True) -> Config:
 
 def _field_is_optional(key: str) -> bool:
     """Whether the schema field at the dotted `key` ('task.planar') accepts null."""
-    import dataclasses
-    import typing
-
     cls: Any = Config
     for part in key.split("."):
         fields = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
@@ -391,7 +390,7 @@ def validate(c: Config) -> None:
 
 
 def _check_device(dev: str) -> None:
-    import torch
+    import torch  # local: dgps.config loads without torch (the CLI checks its keys before any heavy import)
 
     if dev == "cpu":
         return
@@ -424,6 +423,7 @@ def _load_robot(name: str):
 
 def validate_task(c: Config) -> None:
     """Checks that need the robot: condition lengths, finite values, joint limits, reach, initial overlap."""
+    # local: torch, the task module and the Warp-backed distance only when a config is checked
     import torch
 
     from dgps.task import ReachingTask
@@ -464,7 +464,7 @@ def validate_task(c: Config) -> None:
 
 def _reach(robot) -> tuple[float, Any]:
     """(Sum of the link lengths from the first joint to the end effector, the first joint's position)."""
-    import numpy as np
+    import numpy as np  # local: as in validate_task
     import torch
 
     offs = [np.linalg.norm(robot.joint_origin[i][:3, 3]) for i in range(1, robot.n_joints)]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from contextlib import contextmanager
 
 __all__ = ["quiet_warp", "WarningCounter", "folded_warnings"]
@@ -44,8 +45,6 @@ class WarningCounter(logging.Filter):
 
 def _console_handlers(logger: logging.Logger) -> list[logging.Handler]:
     """The logger's handlers that write to the terminal (stdout or stderr; not train.log)."""
-    import sys
-
     return [h for h in logger.handlers if isinstance(h, logging.StreamHandler)
             and not isinstance(h, logging.FileHandler) and getattr(h, "stream", None) in (sys.stdout, sys.stderr)]
 

@@ -25,12 +25,16 @@ is (o_x, o_y, 0) in the arm's plane) or 3 components. Action u = joint torques (
 """
 from __future__ import annotations
 
+import argparse
 import math
+import time
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
+
+from dgps.lqg import QuadraticCost
 
 __all__ = [
     "CostConfig",
@@ -348,7 +352,6 @@ class ReachingCost:
         c = c.reshape(M, N, T)
         if per_sample:
             return CostExpansion(L, lv, c)
-        from dgps.lqg import QuadraticCost
 
         return QuadraticCost(L, lv, c.mean(1))
 
@@ -401,9 +404,6 @@ class ReachingCost:
 
 def _bench() -> None:
     """`python -m dgps.cost [--device cuda]`: expansion and distance timings at the paper's size."""
-    import argparse
-    import time
-
     ap = argparse.ArgumentParser(description=_bench.__doc__)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeat", type=int, default=5)

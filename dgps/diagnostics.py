@@ -19,9 +19,15 @@ RESULTS.md ("Learning") quotes these numbers. Shapes: M conditions, N samples, T
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import torch
+
+from dgps import mdgps
+from dgps.config import ConfigError, to_typed
+from dgps.lqg.forward import state_marginals
+from dgps.policy import GlobalPolicy, make_optimizer, supervised_step, supervised_targets
 
 TIMES = (1, 50, 150, 300, 450)
 
@@ -32,8 +38,6 @@ def model_check(policy, dynamics, samples, n_joints: int, times=TIMES) -> dict:
 
     policy: the LinearGaussianPolicy that drew `samples` [M, N, T, ...]; dynamics: fitted to them.
     Returns {"t": [...], "pred_var": [...], "sample_var": [...], "mean_err": [...]} (floats)."""
-    from dgps.lqg.forward import state_marginals
-
     mu_x, S_x = state_marginals(policy.K, policy.k, policy.cov, dynamics)
     x = samples.x.to(torch.float64)
     q = slice(0, n_joints)
@@ -65,8 +69,6 @@ def controller_check(policy, samples, torque_limit: torch.Tensor) -> dict:
 def imitation_check(network, samples, policy, torque_limit=None) -> dict:
     """rms over sample states of |mu_theta(x) - target| and of |target| (N m), targets as in the
     supervised step (`dgps.policy.supervised_targets`)."""
-    from dgps.policy import supervised_targets
-
     x, mu, _ = supervised_targets(samples, policy, action_limit=torque_limit)
     with torch.no_grad():
         err = network(x).to(torch.float64) - mu
@@ -86,13 +88,9 @@ def main(argv=None) -> int:
     if args.iterations < 1:
         ap.error(f"iterations: expected >= 1, got {args.iterations}")
 
-    import os
 
     from hydra import compose, initialize_config_dir
 
-    from dgps import mdgps
-    from dgps.config import ConfigError, to_typed
-    from dgps.policy import GlobalPolicy, make_optimizer, supervised_step, supervised_targets
 
     conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
     fixed = ["record=false", "figures=false", "progress=false", "pipeline=false", f"iterations={args.iterations}"]

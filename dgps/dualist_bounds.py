@@ -34,7 +34,9 @@ from dataclasses import dataclass
 import torch
 
 from dgps.lqg import LinearGaussianDynamics, LinearGaussianPolicy
-from dgps.lqg.kl import kl_divergence
+from dgps.lqg.forward import state_marginals
+from dgps.lqg.kl import kl_divergence, kl_pieces
+from dgps.step_size import adapted_dualist_bounds
 
 __all__ = ["SCHEMES", "BoundState", "dualist_bounds", "adapt_relative_bounds", "constraint_activity",
            "constraint_scales"]
@@ -108,8 +110,6 @@ def dualist_bounds(scheme: str, *, T: int, chi: float, xi: float, reference: Lin
     measure from (the plain MDGPS step's solution). chi_rel, xi_rel (float or [M]): their
     factors. step_mult, cost_bad, cost_current [M]: the authors' scaling.
     """
-    from dgps.step_size import adapted_dualist_bounds
-
     if scheme not in SCHEMES:
         raise ValueError(f"algo.dualist_bounds: expected one of {SCHEMES}, got {scheme!r}")
     M = reference.M
@@ -167,9 +167,6 @@ def constraint_scales(local: LinearGaussianPolicy, q: LinearGaussianPolicy,
     difference of the means at p's mean state; "feedback" 0.5 tr(C_q^-1 dK S_x dK') from p's
     state spread; and "total".
     """
-    from dgps.lqg.forward import state_marginals
-    from dgps.lqg.kl import kl_pieces
-
     mu_x, S_x = state_marginals(local.K, local.k, local.cov, dynamics)
     p = kl_pieces(local.K, local.k, local.cov, local.logdet, mu_x, S_x, q)
     parts = {"covariance": 0.5 * (p["tr_cov"] - local.dU + p["logdet_q"] - local.logdet).sum(-1),

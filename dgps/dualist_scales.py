@@ -13,16 +13,18 @@ import sys
 
 import torch
 
+from dgps.config import to_typed
+from dgps.config_keys import CONF_DIR
+from dgps.dualist_bounds import constraint_scales
+from dgps.good_bad import fit_good_bad, recentred_local, select_good_bad
+from dgps.lqg import dualist_update
+from dgps.mdgps import PhaseTimer, build, collect, initial_state
+
 __all__ = ["scales", "main"]
 
 
 def scales(cfg) -> tuple[list[tuple[str, dict[str, float]]], dict[str, float]]:
     """[(label, {covariance, mean, feedback, total})], {chi_T, xi_T, eps} for the config `cfg`."""
-    from dgps.dualist_bounds import constraint_scales
-    from dgps.good_bad import fit_good_bad, recentred_local, select_good_bad
-    from dgps.lqg import dualist_update
-    from dgps.mdgps import PhaseTimer, build, collect, initial_state
-
     comp = build(cfg)
     st = initial_state(comp)
     samples, _, dyn, cost = collect(comp, st.local, 0, PhaseTimer())
@@ -47,8 +49,6 @@ def scales(cfg) -> tuple[list[tuple[str, dict[str, float]]], dict[str, float]]:
 def main(argv: list[str] | None = None) -> int:
     from hydra import compose, initialize_config_dir
 
-    from dgps.config import to_typed
-    from dgps.config_keys import CONF_DIR
 
     overrides = list(sys.argv[1:] if argv is None else argv)
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):

@@ -27,6 +27,7 @@ Exit status: 0 done; 2 a user error (one line on stderr naming the argument and 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import re
@@ -35,8 +36,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
-from dgps.config import Config, ConfigError
+from dgps.config import Config, ConfigError, compose_dict, to_typed
+from dgps.console import quiet_warp
+from dgps.mdgps import _arm_points, build, final_distance, noisy_policy_rollouts, sample_global
+from dgps.recording import RolloutRecorder
+from dgps.run_io import RESOLVED_CONFIG_NAME, atomic_write_bytes
+from dgps.sampling import Rollouts
 
 SPLITS = ("train", "test")
 # the `iteration` index of the evaluation's noise in `noise_seed(seed, iteration, condition,
@@ -129,8 +136,6 @@ def saved_iterations(run_dir: Path) -> dict[int, Path]:
 
 def check_run_dir(run_dir: Path) -> None:
     """A directory written by dgps.train: config_resolved.yaml present (EvalError otherwise)."""
-    from dgps.run_io import RESOLVED_CONFIG_NAME
-
     if not run_dir.is_dir():
         _fail("run dir", str(run_dir), "not a directory (give a run directory written by dgps.train)")
     if not (run_dir / RESOLVED_CONFIG_NAME).is_file():
@@ -154,11 +159,6 @@ def policy_file(run_dir: Path, iteration: int | None) -> tuple[int, Path]:
 def load_run_config(run_dir: Path) -> Config:
     """The run's typed config from config_resolved.yaml (validated as at start-up: ConfigError).
     A field the run predates takes conf/'s value."""
-    from omegaconf import OmegaConf
-
-    from dgps.config import compose_dict, to_typed
-    from dgps.run_io import RESOLVED_CONFIG_NAME
-
     return to_typed(OmegaConf.merge(compose_dict(), OmegaConf.load(run_dir / RESOLVED_CONFIG_NAME)))
 
 
@@ -178,8 +178,6 @@ def build_for_eval(cfg: Config, policy_state: dict):
 
     Built without the loop's pipeline and supervised worker (run-control fields: they change no
     number), so no child process starts for an evaluation."""
-    from dgps.mdgps import build
-
     comp = build(replace(cfg, pipeline=False, supervised_worker=False))
     comp.policy.load_state_dict(policy_state)
     comp.policy.eval()
@@ -212,8 +210,6 @@ def select_conditions(comp, splits: tuple[str, ...]) -> list[Condition]:
 
 def _select_rollouts(ro, idx: torch.Tensor):
     """Rollouts restricted to batch rows idx [B']."""
-    from dgps.sampling import Rollouts
-
     idx = idx.to(ro.x.device)
     return Rollouts(ro.x[idx], ro.u[idx], ro.q[idx], ro.qd[idx], ro.finite[idx],
                     None if ro.fail_step is None else ro.fail_step[idx])
@@ -222,8 +218,6 @@ def _select_rollouts(ro, idx: torch.Tensor):
 def noise_free_rollouts(comp, ids: torch.Tensor):
     """`sample_global`'s rollouts and final distances [B] of conditions ids [B]: sample_global
     itself (every condition) restricted to ids, so the numbers are exactly the loop's."""
-    from dgps.mdgps import sample_global
-
     ro, dist = sample_global(comp)
     return _select_rollouts(ro, ids), dist[ids.to(dist.device)]
 
@@ -234,8 +228,6 @@ def noisy_rollouts(comp, ids: torch.Tensor, n: int, seed: int):
     chol(Sigma_theta) n_t, rows ordered condition-major [C * n]. The noise of (condition, sample)
     depends only on seed, the condition's index in task.conditions and the sample index (the same
     whatever other conditions are evaluated). Returns the rollouts and their final distances [C * n]."""
-    from dgps.mdgps import final_distance, noisy_policy_rollouts
-
     ro = noisy_policy_rollouts(comp, ids, n, seed, EVAL_NOISE_STREAM)
     return ro, final_distance(comp, ro, ids.repeat_interleave(n))
 
@@ -376,11 +368,8 @@ def to_json(ev: Evaluation) -> dict:
 
 def write_outputs(ev: Evaluation, out: Path) -> list[Path]:
     """eval.json and eval.csv (one row per rollout; empty cell for NaN / None) in out."""
-    from dgps.run_io import atomic_write_bytes
-
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "eval.json", (json.dumps(to_json(ev), indent=2) + "\n").encode())
-    import io
 
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=ROW_FIELDS)
@@ -394,9 +383,6 @@ def write_outputs(ev: Evaluation, out: Path) -> list[Path]:
 def write_recording(ev: Evaluation, cfg: Config, out: Path) -> Path:
     """eval.rrd: the scene and every rollout's arm on the `iteration` (= the evaluated one) and
     `sim_time` timelines, through the training loop's `RolloutRecorder`."""
-    from dgps.mdgps import _arm_points
-    from dgps.recording import RolloutRecorder
-
     comp, path = ev.comp, out / "eval.rrd"
     names = [c.name for c in ev.conditions]
     conds = [comp.task.conditions[c.cid] for c in ev.conditions]
@@ -449,8 +435,6 @@ def format_table(ev: Evaluation) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (0, or 2 after one line on stderr)."""
-    from dgps.console import quiet_warp
-
     quiet_warp()
     try:
         args = parse_args(sys.argv[1:] if argv is None else list(argv))

@@ -25,8 +25,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import LogFormatter, MaxNLocator  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
 
-from dgps.run_io import read_metrics  # noqa: E402
+from dgps.run_io import RESOLVED_CONFIG_NAME, read_metrics  # noqa: E402
 
 LOG_SPAN = 20.0  # max / min above which a positive axis goes logarithmic
 LEGEND_SIZE = 9
@@ -240,10 +241,6 @@ def run_title(run_dir: Path) -> str:
     """"<task> <algo> seed <seed>" from the run's config_resolved.yaml, else the directory name."""
     run_dir = Path(run_dir)
     try:
-        from omegaconf import OmegaConf
-
-        from dgps.run_io import RESOLVED_CONFIG_NAME
-
         c = OmegaConf.load(run_dir / RESOLVED_CONFIG_NAME)
         return f"{c.task.name} {c.algo.name} seed {c.seed}"
     except Exception:  # no config or another layout: the directory names the run

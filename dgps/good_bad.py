@@ -11,6 +11,7 @@ from typing import Literal
 
 import torch
 
+from dgps.linearize_policy import fit_linear_gaussian
 from dgps.lqg import LinearGaussianPolicy
 from dgps.samples import SampleBatch
 
@@ -103,8 +104,6 @@ def fit_trajectory_distribution(samples: SampleBatch, idx: torch.Tensor, cov: fl
     "floor" raises the fitted residual covariance's eigenvalues to at least those of c I
     (a float c is required there). Returns float64 K [M, T, dU, dX], k [M, T, dU], cov [M, T, dU, dU].
     """
-    from dgps.linearize_policy import fit_linear_gaussian  # local: linearize_policy imports nothing from here
-
     if cov_mode not in ("fixed", "floor"):
         raise ValueError(f"cov_mode: expected 'fixed' or 'floor', got {cov_mode!r}")
     sub = samples.select(idx)

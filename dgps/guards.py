@@ -14,6 +14,8 @@ from typing import Any
 
 import torch
 
+from dgps.lqg import QuadraticCost
+
 class NonFiniteError(RuntimeError):
     """A NaN or Inf was about to reach the network, a checkpoint or the metrics."""
 
@@ -69,8 +71,6 @@ def mean_expansion_over_usable(cost_model: Any, samples: Any):
     condition with no usable sample gets the plain mean (its update is then meaningless anyway and
     the dynamics fit refuses it).
     """
-    from dgps.lqg import QuadraticCost
-
     ok = samples.usable()  # [M, N]
     if bool(ok.all()):
         return cost_model.expand(samples.x, samples.u)

@@ -19,8 +19,11 @@ iteration's checkpoint, a second raises KeyboardInterrupt). Around it, `dgps.tra
 from __future__ import annotations
 
 import os
+import shlex
 import signal
 from pathlib import Path
+
+from dgps.run_io import load_checkpoint
 
 __all__ = ["EXIT_INTERRUPTED", "install", "pressed", "raise_from_now_on", "leave_on_next", "message"]
 
@@ -60,10 +63,6 @@ def leave_on_next() -> None:
 def message(run_dir: Path) -> str:
     """'interrupted at iteration k; checkpoint in <dir>/checkpoints/last.pt; resume with: ...',
     k the iteration the checkpoint resumes at (iterations 0..k-1 are in it)."""
-    import shlex
-
-    from dgps.run_io import load_checkpoint
-
     last = Path(run_dir) / "checkpoints" / "last.pt"
     if not last.is_file():
         return f"interrupted before the first checkpoint; nothing to resume in {run_dir} (start the run again)"

@@ -30,17 +30,26 @@ from dataclasses import dataclass, field
 
 import torch
 
+from dgps import good_bad
 from dgps.config import Config
-from dgps.guards import mean_expansion_over_usable
-from dgps.interfaces import DynamicsModel, Task, WarpSimulator
-from dgps.lqg import LinearGaussianPolicy, dualist_update
-from dgps.noise import exploration_noise
-from dgps.samples import SampleBatch
-from dgps.sampling import (Rollouts, linear_gaussian_offset, simulate_features, simulate_linear_gaussian,
-                           simulate_mlp)
 from dgps.dualist_bounds import BoundState, adapt_relative_bounds, dualist_bounds
+from dgps.dynamics_analytic import AnalyticDynamics
+from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+from dgps.dynamics_lift import JointSpaceFittedDynamics
+from dgps.dynamics_numdiff import NumDiffDynamics
+from dgps.guards import mean_expansion_over_usable
+from dgps.init_controller import init_pd_policy
+from dgps.interfaces import DynamicsModel, Task, WarpSimulator
+from dgps.linearize_policy import linearize_policy
+from dgps.lqg import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost, dualist_update, fused
+from dgps.lqg.forward import expected_cost_batched, policy_expected_cost, state_marginals
 from dgps.metrics import iteration_metrics
+from dgps.noise import exploration_noise
+from dgps.policy import GlobalPolicy, closed_form_covariance, supervised_step, supervised_targets
+from dgps.samples import SampleBatch
+from dgps.sampling import Rollouts, linear_gaussian_offset, simulate_features, simulate_linear_gaussian, simulate_mlp
 from dgps.step_size import update_step_mult
+from dgps.task import ReachingTask
 
 log = logging.getLogger(__name__)
 
@@ -88,11 +97,6 @@ class Components:
 
 
 def build(cfg: Config) -> Components:
-    from dgps.dynamics_analytic import AnalyticDynamics
-    from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
-    from dgps.dynamics_numdiff import NumDiffDynamics
-    from dgps.policy import GlobalPolicy
-    from dgps.task import ReachingTask
     from physics import ArmDynamics
     from robots import load_robot
 
@@ -111,7 +115,6 @@ def build(cfg: Config) -> Components:
             n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_samples,
             em_iters=d.em_iters, strength=d.prior_strength, reg=d.cov_floor, seed=cfg.seed))
         if d.fit_state == "joint":  # the task rows from the kinematics (dgps.dynamics_lift)
-            from dgps.dynamics_lift import JointSpaceFittedDynamics
             model = JointSpaceFittedDynamics(model, lambda q, qd, c: task.state_jacobian(q, qd, c), n,
                                              train_ids, task_floor=d.cov_floor)
     elif d.kind == "numdiff":
@@ -251,12 +254,8 @@ def laplace_costs(*triples, block: int = 64, backend: str = "auto") -> list[torc
     pass per block (its Python loop over t paid once per block; the state marginals alone are
     ~3 MB per condition, the joint [x; u] covariance is never formed).
     """
-    from dgps.lqg import LinearGaussianDynamics, QuadraticCost
-    from dgps.lqg.forward import expected_cost_batched, policy_expected_cost, state_marginals
-    from dgps.lqg.fused import available
-
     dev = triples[0][0].K.device
-    if backend == "warp" or (backend == "auto" and available(dev, triples[0][0].K.dtype)):
+    if backend == "warp" or (backend == "auto" and fused.available(dev, triples[0][0].K.dtype)):
         return [policy_expected_cost(pol.K, pol.k, pol.cov, dyn, cost, backend="warp").cpu()
                 for pol, dyn, cost in triples]
     pieces = [(i, m0, min(m0 + block, pol.M)) for i, (pol, _, _) in enumerate(triples)
@@ -283,8 +282,6 @@ def laplace_costs(*triples, block: int = 64, backend: str = "auto") -> list[torc
 
 
 def initial_state(comp: Components) -> AlgoState:
-    from dgps.init_controller import init_pd_policy
-
     cfg, task = comp.cfg, comp.task
     q0 = torch.stack([task.conditions[i].q0 for i in comp.train_ids.tolist()]).to(torch.float64)
     hold = comp.sim.bias(q0.to(comp.device), torch.zeros_like(q0).to(comp.device)).cpu()  # gravity at q0
@@ -303,8 +300,6 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
                       optimizer: torch.optim.Optimizer, generator: torch.Generator, worker=None) -> float:
     """Step 9 (eq. 13): fit pi_theta to the local controllers at every kept sample state
     (the Adam loop in `worker`'s process if given: same numbers)."""
-    from dgps.policy import closed_form_covariance, supervised_step, supervised_targets
-
     pc = comp.cfg.task.policy
     limit = comp.robot.torque_limit if comp.cfg.algo.clip_targets else None
     x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst, action_limit=limit)
@@ -410,8 +405,6 @@ def collected_ahead(st: AlgoState, timer: PhaseTimer):
 def fit_pbar(comp: Components, st: AlgoState, samples: SampleBatch) -> LinearGaussianPolicy:
     """Step 5: pbar_i, the global policy linearized at the samples [M, T, ...] (section 3.9); with
     algo.kl_reference=previous (trajectory optimization) the trust region's centre is p_i itself."""
-    from dgps.linearize_policy import linearize_policy
-
     a = comp.cfg.algo
     return linearize_policy(comp.policy, samples, method=a.pbar_method) if a.kl_reference == "pbar" else st.local
 
@@ -419,13 +412,11 @@ def fit_pbar(comp: Components, st: AlgoState, samples: SampleBatch) -> LinearGau
 def fit_good_bad(comp: Components, st: AlgoState, samples: SampleBatch) -> GoodBad:
     """Step 6: g_i and b_i fitted to each condition's n_good best / n_bad worst usable samples
     (section 3.10), only for the variants that use them."""
-    from dgps.good_bad import fit_good_bad as fit, select_good_bad
-
     a = comp.cfg.algo
     if not (a.use_good or a.use_bad):
         return GoodBad()
-    good_idx, bad_idx = select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
-    fit_one = lambda idx: fit(samples, idx, a.good_bad_model, a.good_bad_cov, st.local)  # noqa: E731
+    good_idx, bad_idx = good_bad.select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
+    fit_one = lambda idx: good_bad.fit_good_bad(samples, idx, a.good_bad_model, a.good_bad_cov, st.local)  # noqa: E731
     return GoodBad(fit_one(good_idx) if a.use_good else None, fit_one(bad_idx) if a.use_bad else None,
                    good_idx, bad_idx)
 
@@ -466,8 +457,6 @@ def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
     adaptive) the plain MDGPS step is solved first: chi / xi are relative to where it ends (and
     with algo.good_bad_model=local g and b are re-centred on it). A condition whose update failed
     keeps its previous controller and its last multipliers (section 7.2)."""
-    from dgps.good_bad import recentred_local
-
     a, T, M = comp.cfg.algo, comp.cfg.horizon, comp.task.n_train
     reference = st.local
     if a.dualist_bounds in ("relative", "adaptive") and gb.used:
@@ -475,8 +464,8 @@ def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
         plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback)
         reference = _keep_failed(plain.policy, st.local, plain.ok if plain.ok is not None else ok_all(M))
         if a.good_bad_model == "local":  # g and b re-centred on that step instead of on p_i
-            gb = GoodBad(None if gb.good is None else recentred_local(samples, gb.good_idx, reference),
-                         None if gb.bad is None else recentred_local(samples, gb.bad_idx, reference),
+            gb = GoodBad(None if gb.good is None else good_bad.recentred_local(samples, gb.good_idx, reference),
+                         None if gb.bad is None else good_bad.recentred_local(samples, gb.bad_idx, reference),
                          gb.good_idx, gb.bad_idx)
     bounds = step.bounds
     chi, xi = dualist_bounds(
@@ -603,7 +592,7 @@ def supervised_worker(threads: int):
     """The process-wide `SupervisedWorker` (started on first use, or early by `build`; replaced
     if the thread count changes; closed when this process exits)."""
     global _WORKER
-    from dgps.supervised_worker import SupervisedWorker
+    from dgps.supervised_worker import SupervisedWorker  # local: only with the pipeline; its name is this function's
 
     if _WORKER is None or _WORKER.threads != threads:
         if _WORKER is not None:
@@ -632,7 +621,7 @@ _RUNNER_NAMES = frozenset({
 
 def __getattr__(name: str):
     if name in _RUNNER_NAMES:
-        import dgps.runner
+        import dgps.runner  # local: dgps.runner imports this module (cycle)
 
         return getattr(dgps.runner, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

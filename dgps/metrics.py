@@ -19,7 +19,7 @@ def iteration_metrics(comp, k: int, samples, ro, step, sol, sl_loss: float, dist
     `LocalSolve` of step 8 (per-condition tensors [M]); sl_loss the supervised loss and dist the
     final end-effector distances [C] of step 10's evaluation (train then test conditions; None
     without a global policy)."""
-    from dgps.mdgps import final_distance
+    from dgps.mdgps import final_distance  # local: dgps.mdgps imports this module (cycle)
 
     cfg, task = comp.cfg, comp.task
     M = task.n_train

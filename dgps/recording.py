@@ -249,7 +249,7 @@ class RolloutRecorder:
         rows.add(np.asarray(iteration), sim_time, **fields)
 
     def _link_poses(self, q, steps: np.ndarray) -> np.ndarray:
-        import torch
+        import torch  # local: the recorder module itself loads without torch
 
         qs = torch.as_tensor(q).detach()[:, :, torch.as_tensor(steps, device=torch.as_tensor(q).device)]
         with torch.no_grad():

@@ -15,6 +15,7 @@ them against the torch functions, including rotations at and near pi.
 Do not add `from __future__ import annotations` here: Warp reads the annotation objects.
 """
 import functools
+import hashlib
 import math
 from types import SimpleNamespace
 
@@ -27,7 +28,6 @@ def _yaw_tag(yaw_line) -> str:
     """Module-name suffix of the planar yaw features: '' (wrapped) or a hash of the yaw line."""
     if yaw_line is None:
         return ""
-    import hashlib
 
     return "_yawu" + hashlib.sha1(repr(tuple(float(v) for v in yaw_line)).encode()).hexdigest()[:8]
 

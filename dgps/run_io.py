@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import errno
 import fcntl
+import io
 import math
 import os
 import secrets
@@ -79,8 +80,7 @@ def remove_stale_temporaries(folder: Path) -> list[Path]:
 
 def save_checkpoint(path: Path, state: dict[str, Any], before_replace: Callable[[], None] | None = None) -> None:
     """torch.save(state) atomically; refuses (NonFiniteError) a state holding NaN/Inf."""
-    import io
-
+    # local: dgps.train imports this module at start-up (run-directory lock), before torch is needed
     from dgps.guards import assert_finite
 
     assert_finite(state, f"checkpoint {Path(path).name}")
@@ -93,7 +93,7 @@ def save_checkpoint(path: Path, state: dict[str, Any], before_replace: Callable[
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    import torch
+    import torch  # local: as in save_checkpoint
 
     return torch.load(path, map_location="cpu", weights_only=False)
 
@@ -123,7 +123,6 @@ class MetricsTable:
         header: list[str] = []
         for r in self.rows:
             header += [k for k in r if k not in header]
-        import io
 
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=header)
@@ -154,7 +153,7 @@ def read_metrics(path: Path) -> list[dict[str, float | str]]:
 def write_resolved_config(run_dir: Path, cfg) -> Path:
     """<run dir>/config_resolved.yaml: the typed config (a `dgps.config.Config`) as YAML, the file
     `dgps.eval` and `dgps.plots` read a run's settings from."""
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf  # local: as in save_checkpoint
 
     path = Path(run_dir) / RESOLVED_CONFIG_NAME
     path.write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))

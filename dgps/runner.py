@@ -10,20 +10,28 @@ tests/crash_entry.py). `dgps.mdgps` re-exports these names (`from dgps.mdgps imp
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
+import random
+import signal
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+import dgps.lqg as lqg
 from dgps import mdgps
-from dgps.config import Config
+from dgps.config import INERT_WHEN_ABSENT, RUN_CONTROL_FIELDS, Config, ConfigError, flatten
 from dgps.console import folded_warnings
 from dgps.dualist_bounds import BoundState
+from dgps.guards import NonFiniteError, clean_metrics, find_nonfinite
 from dgps.mdgps import AlgoState, Components, PhaseTimer
 from dgps.policy import make_optimizer
+from dgps.recording import RolloutRecorder
+from dgps.run_io import MetricsTable, load_checkpoint, remove_stale_temporaries, save_checkpoint
+from dgps.sampling import observe_steps
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +53,6 @@ def _lg_obj(d: dict | None, device):
     """Inverse of `_lg_dict`, on `device`."""
     if d is None:
         return None
-    import dgps.lqg as lqg
 
     cls = getattr(lqg, d["type"])
     obj = object.__new__(cls)
@@ -64,8 +71,6 @@ CHECKPOINT_FORMAT = 2
 
 
 def _config_dict(cfg: Config) -> dict:
-    from dataclasses import asdict
-
     return asdict(cfg)
 
 
@@ -77,8 +82,6 @@ def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows
     the eta, omega and nu warm starts, last iteration's pbar/p_i/dynamics/cost for the step rule, the dynamics
     model's state (sample buffer and GMM warm start).
     """
-    import random
-
     prev = None if st.prev is None else {k: _lg_dict(v) for k, v in st.prev.items()}
     ck = {
         "format": CHECKPOINT_FORMAT, "config": _config_dict(comp.cfg),
@@ -99,8 +102,6 @@ def checkpoint_state(comp: Components, st: AlgoState, optimizer, generator, rows
 
 def restore_state(comp: Components, ck: dict, optimizer, generator) -> AlgoState:
     """Inverse of `checkpoint_state`: loads learners and RNGs in place, returns the AlgoState."""
-    import random
-
     comp.policy.load_state_dict(ck["policy"])
     optimizer.load_state_dict(ck["optimizer"])  # moves the state to the parameters' device
     generator.set_state(ck["generator"])
@@ -130,8 +131,6 @@ def _to(obj, device):
 
 def _check_resumable(cfg: Config, ck: dict, path: Path) -> None:
     """A checkpoint continues only the run it came from: every field outside RUN_CONTROL_FIELDS must match."""
-    from dgps.config import INERT_WHEN_ABSENT, RUN_CONTROL_FIELDS, ConfigError, flatten
-
     if "config" not in ck:
         return
     old, new = flatten(ck["config"]), flatten(_config_dict(cfg))
@@ -145,9 +144,6 @@ def _check_resumable(cfg: Config, ck: dict, path: Path) -> None:
 
 
 def _load_for_resume(path: Path) -> dict:
-    from dgps.config import ConfigError
-    from dgps.run_io import load_checkpoint
-
     try:
         ck = load_checkpoint(path)
     except Exception as e:  # noqa: BLE001 - any unpickling problem is a bad file
@@ -247,13 +243,6 @@ def run(cfg: Config, run_dir: Path, observer: RunObserver | None = None) -> RunR
     (refused) or metrics.csv (empty cell, counted in n_nonfinite_metrics). `observer` (a
     `RunObserver`) is told of each phase, rollout step, metrics write and checkpoint.
     """
-    import copy
-
-    from dgps.guards import NonFiniteError, clean_metrics, find_nonfinite
-    from dgps.recording import RolloutRecorder
-    from dgps.run_io import MetricsTable, remove_stale_temporaries, save_checkpoint
-    from dgps.sampling import observe_steps
-
     run_dir = Path(run_dir)
     ck_dir = run_dir / "checkpoints"
     ck_dir.mkdir(parents=True, exist_ok=True)
@@ -351,7 +340,7 @@ def run(cfg: Config, run_dir: Path, observer: RunObserver | None = None) -> RunR
         log.warning("%d warning(s) during the run, counted as warn= on the bar: see %s", warned.count,
                     run_dir / "train.log")
     if cfg.figures and rows:
-        from dgps.figures import plot_run
+        from dgps.figures import plot_run  # local: matplotlib only when figures=true
 
         plot_run(run_dir, title=f"{cfg.task.name} {cfg.algo.name} {cfg.dynamics.kind} seed {cfg.seed}")
     result = RunRows(rows)
@@ -377,8 +366,6 @@ class _StopFlag:
     """SIGINT/SIGTERM ask the loop to stop after the current iteration's checkpoint; a second one stops now."""
 
     def __init__(self):
-        import signal
-
         self.requested = False
         self.signum: int | None = None
         self._old = {}
@@ -396,7 +383,5 @@ class _StopFlag:
         log.warning("signal %d: finishing this iteration and its checkpoint, then stopping", signum)
 
     def restore(self):
-        import signal
-
         for sig, h in self._old.items():
             signal.signal(sig, h)

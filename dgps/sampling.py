@@ -204,7 +204,7 @@ def _whole_horizon_buffers(q0, qd0, T: int, dX: int):
 
 
 def _kernels(sim, frames: dict):
-    from dgps.rollout_kernels import build
+    from dgps.rollout_kernels import build  # local: imports warp
 
     return build(sim.n, sim.warp_scalar, bool(frames["planar"]), frames.get("yaw_line"))
 

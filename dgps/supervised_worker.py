@@ -117,7 +117,7 @@ class SupervisedWorker:
 
 
 def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
-    import torch
+    import torch  # local: the child starts on this module alone; torch loads while the parent samples
 
     from dgps.packed_adam import packed_adam_loop
 

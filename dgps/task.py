@@ -22,6 +22,7 @@ mapping/object with the same fields (`dgps.config.TaskConfig` works as is). `pla
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional
@@ -355,7 +356,7 @@ class ReachingTask:
         if cost_cfg is None:
             cost_cfg = planar3_cost_config() if planar else arm7_cost_config()
         elif not isinstance(cost_cfg, CostConfig):
-            try:
+            try:  # local: dgps.task works without omegaconf (a plain dict or dataclass config)
                 from omegaconf import OmegaConf
 
                 if OmegaConf.is_config(cost_cfg):
@@ -460,7 +461,6 @@ class ReachingTask:
         forward kinematics, e.g. `physics.ArmDynamics.ee_pose`: one Warp launch per rollout step
         instead of pytorch-kinematics' per-link torch ops (both agree to 1e-12,
         tests/test_robots.py)."""
-        import dataclasses
         return dataclasses.replace(self, fk=fn, fk_device=torch.device(device))
 
     @property

@@ -29,6 +29,11 @@ traceback (`dgps.interrupt`).
 """
 from __future__ import annotations
 
+# The imports of dgps, torch and Hydra's internals stay inside the functions: `--help`, shell
+# completion and a mistyped key answer without loading torch, and a parallel job's Warp cache
+# path (`_isolate_warp_cache`) is set before anything imports warp.
+import contextlib
+import io
 import logging
 import os
 import sys
@@ -146,9 +151,6 @@ def _overrides_to_check(argv: list[str]) -> list[str] | None:
     `check_overrides` to check, and Hydra answers as it always has: shell completion (partial words),
     --experimental-rerun (a pickled config), --version or a flag Hydra refuses, or another config
     search path (--config-path, --config-dir, hydra.searchpath), whose groups conf/ does not list."""
-    import contextlib
-    import io
-
     # the parser hydra.main itself uses, so flags and overrides split exactly as Hydra splits them
     from hydra._internal.utils import get_args_parser
 
@@ -177,9 +179,6 @@ def _resume_in_place(argv: list[str]) -> list[str]:
     refuses as before and the start removes the directory Hydra made for it. A path Hydra's
     override grammar cannot quote (both quote characters, or `${`, which it would interpolate)
     keeps Hydra's directory too."""
-    import contextlib
-    import io
-
     from hydra._internal.utils import get_args_parser
     from hydra.core.override_parser.overrides_parser import OverridesParser
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import sys
 from pathlib import Path
 
 __all__ = ["seed_cache", "warp_cache_in_use"]
@@ -30,8 +31,6 @@ def warp_cache_in_use() -> str | None:
     """The kernel cache folder of this process's Warp, None while Warp has not started (it reads
     WARP_CACHE_PATH once, at start: a launcher's worker process that ran a job before keeps that
     job's cache, and seeding another would fill a folder nobody reads)."""
-    import sys
-
     warp = sys.modules.get("warp")
     return None if warp is None else getattr(warp.config, "kernel_cache_dir", None)
 

@@ -70,6 +70,7 @@ import torch
 
 from dgps.lqg.backward import BatchedPolicy, backward_pass_batched, stack_terms
 from dgps.lqg.forward import _check_pair, expected_cost_batched, state_marginals
+from dgps.lqg.fused import FusedSweep, available
 from dgps.lqg.kl import kl_terms, policy_log_density_quadratic
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
@@ -128,7 +129,6 @@ class _Problem:
         self._ref_cols = {"good": 1 if good is not None else None,
                           "bad": (2 if good is not None else 1) if bad is not None else None}
         if backend == "warp":
-            from dgps.lqg.fused import FusedSweep
             self._fused = FusedSweep(dyn, cost, refs)
 
     def select(self, idx: torch.Tensor, drop_bad: bool = False) -> "_Problem":
@@ -589,7 +589,6 @@ def _box_kkt(pt, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torc
 def _resolve_backend(backend: str, like: torch.Tensor) -> str:
     if backend not in ("auto", "warp", "torch"):
         raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
-    from dgps.lqg.fused import available
     ok = available(like.device, like.dtype)
     if backend == "warp" and not ok:
         raise ValueError(f"backend: 'warp' needs float64 on cpu or cuda, got {like.dtype} on "

@@ -11,6 +11,7 @@ import contextlib
 
 import torch
 
+from dgps.lqg.fused import available
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["forward_pass", "expected_cost", "state_marginals", "expected_cost_batched",
@@ -113,8 +114,6 @@ def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
     where available. Both give the same numbers to rounding; non-finite inputs give non-finite
     costs on both.
     """
-    from dgps.lqg.fused import available
-
     if backend not in ("auto", "warp", "torch"):
         raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
     use_warp = backend == "warp" or (backend == "auto" and available(K.device, K.dtype))
