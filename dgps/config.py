@@ -203,6 +203,20 @@ def compose_dict(overrides: Iterable[str] = (), config_name: str = "config") -> 
         return hydra_compose(config_name=config_name, overrides=list(overrides))
 
 
+@functools.lru_cache(maxsize=None)
+def _composed_container(overrides: tuple[str, ...]) -> dict:
+    return OmegaConf.to_container(compose_dict(overrides), resolve=True)  # type: ignore[return-value]
+
+
+def composed_values(overrides: Iterable[str] = ()) -> dict:
+    """conf/ composed with `overrides` as plain dicts and lists, untyped and unvalidated (a fresh
+    copy each call; the composition is cached): the values library code builds its defaults from
+    (`dgps.task.planar3_task_config`, `dgps.cost.planar3_cost_config`, ...)."""
+    import copy
+
+    return copy.deepcopy(_composed_container(tuple(overrides)))
+
+
 def compose(overrides: Iterable[str] = (), check_task: bool = True) -> Config:
     """The typed, validated config conf/ composes with `overrides`: what `python -m dgps.train
     <overrides>` would run with, for tests and tools that build components without a Hydra app."""

@@ -34,6 +34,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
+from dgps.config import composed_values
 from dgps.lqg import QuadraticCost
 
 __all__ = [
@@ -52,7 +53,8 @@ _BACKENDS = ("analytic", "fcl")
 
 @dataclass
 class CostConfig:
-    """Weights of eq. 14 (defaults: the paper's planar values). Hydra fills this from `conf/task`.
+    """Weights of eq. 14. Hydra fills this from `conf/task`; `from_dict` takes any subset and the
+    rest from the paper's planar cost (`planar3_cost_config`, conf/task/planar3.yaml with preset=paper).
 
     kind: "sqrt" | "lorentzian" (log instead of sqrt in the w1 and w4 terms).
     w7_final: control weight at the final step (the paper has none: 0).
@@ -65,22 +67,22 @@ class CostConfig:
     distance: "analytic" (torch) or "fcl" (python-fcl through `physics.distance`).
     """
 
-    kind: str = "sqrt"
-    w1: float = 1.0e4
-    w2: float = 50.0
-    w3: float = 2.0e6
-    w4: float = 10.0
-    w5: float = 5.0e-2
-    w6: float = 2.0e3
-    w7: float = 1.0e-6
-    gamma1: float = 1.0e-10
-    gamma2: float = 1.0e-10
-    d_safe: float = 0.15
-    w7_final: float = 0.0
-    g_weights: Optional[list] = None
-    hinge_length: Optional[float] = None
-    curvature: str = "auto"
-    distance: str = "analytic"
+    kind: str
+    w1: float
+    w2: float
+    w3: float
+    w4: float
+    w5: float
+    w6: float
+    w7: float
+    gamma1: float
+    gamma2: float
+    d_safe: float
+    w7_final: float
+    g_weights: Optional[list]
+    hinge_length: Optional[float]
+    curvature: str
+    distance: str
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
@@ -113,7 +115,7 @@ class CostConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"CostConfig: unknown fields {sorted(unknown)}; expected a subset of {sorted(known)}")
-        kw = dict(d)
+        kw = {**_yaml_cost(PAPER_PLANAR3_COST), **d} if known - set(d) else dict(d)
         if kw.get("g_weights") is not None:
             kw["g_weights"] = list(kw["g_weights"])
         return cls(**kw)
@@ -122,17 +124,24 @@ class CostConfig:
         return asdict(self)
 
 
+# the conf/ compositions whose task.cost the builders below return (conf/ holds the values)
+PAPER_PLANAR3_COST = ("task=planar3", "preset=paper")
+ARM7_COST = ("task=arm7",)
+
+
+def _yaml_cost(overrides: tuple[str, ...]) -> dict:
+    return composed_values(overrides)["task"]["cost"]
+
+
 def planar3_cost_config(**overrides: Any) -> CostConfig:
-    """The paper's planar cost (section V-A, docs/design.md section 4.4)."""
-    return CostConfig(**overrides)
+    """The paper's planar cost (section V-A, docs/design.md section 4.4): conf/task/planar3.yaml's
+    with preset=paper (w4 = 10, unit |g|^2 weights)."""
+    return CostConfig.from_dict({**_yaml_cost(PAPER_PLANAR3_COST), **overrides})
 
 
 def arm7_cost_config(**overrides: Any) -> CostConfig:
-    """The paper's second experiment (Lorentzian rho, section V-B)."""
-    kw = dict(kind="lorentzian", w1=300.0, w2=300.0, w3=500.0, w4=30.0, w5=30.0, w6=50.0, w7=0.1,
-              gamma1=1e-5, gamma2=1e-5, d_safe=0.217)
-    kw.update(overrides)
-    return CostConfig(**kw)
+    """The paper's second experiment (Lorentzian rho, section V-B): conf/task/arm7.yaml's cost."""
+    return CostConfig.from_dict({**_yaml_cost(ARM7_COST), **overrides})
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from typing import Any, Mapping, Optional
 
 import torch
 
+from dgps.config import composed_values
 from dgps.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
 
 __all__ = [
@@ -173,62 +174,59 @@ class ConditionConfig:
     obstacle: list = field(default_factory=list)
 
 
-_PLANAR_Q0 = [-90.0, 20.0, 2.0]
-_PLANAR_TRAIN = [([0.369, 0.651, 83.9], [0.655, -0.058]), ([0.391, 0.655, 81.4], [0.696, -0.062]),
-                 ([0.330, 0.686, 85.3], [0.693, -0.093]), ([0.643, 0.449, 51.5], [0.678, -0.013])]
-_PLANAR_TEST = [([0.199, 0.717, 97.9], [0.678, -0.088])]
-
-
 @dataclass
 class TaskConfig:
-    """The reaching task (defaults: planar3, docs/design.md section 4)."""
+    """The reaching task (docs/design.md section 4); `planar3_task_config` / `arm7_task_config`
+    fill it from conf/task/*.yaml, the one place its values live."""
 
-    robot: str = "planar3"
-    obstacle_radius: float = 0.05
-    obstacle_height: float = 0.4
-    train: list = field(default_factory=lambda: [ConditionConfig(list(_PLANAR_Q0), t, o) for t, o in _PLANAR_TRAIN])
-    test: list = field(default_factory=lambda: [ConditionConfig(list(_PLANAR_Q0), t, o) for t, o in _PLANAR_TEST])
-    cost: CostConfig = field(default_factory=planar3_cost_config)
-    yaw: str = "unwrapped"
-    planar: Optional[bool] = None  # planar (x, y, yaw) or spatial features; None: from the robot
+    robot: str
+    obstacle_radius: float
+    obstacle_height: float
+    train: list
+    test: list
+    cost: CostConfig
+    yaw: str
+    planar: Optional[bool]  # planar (x, y, yaw) or spatial features; None: from the robot
 
 
-# planar3's stage distance weight (conf/task/planar3.yaml): w1 / w4 = 10 as in the paper's arm7 cost;
-# the paper's planar value is planar3_cost_config()'s 10 (RESULTS.md, "differences")
-PLANAR3_STAGE_WEIGHT = 1000.0
+def yaml_task_config(task: str, overrides: tuple = ()) -> TaskConfig:
+    """conf/task/<task>.yaml (with `overrides`, e.g. ('preset=paper',)) as a `TaskConfig`."""
+    t = composed_values((f"task={task}", *overrides))["task"]
+    conds = lambda cs: [ConditionConfig(list(c["q0"]), list(c["target"]), list(c["obstacle"])) for c in cs]  # noqa: E731
+    return TaskConfig(robot=t["robot"], obstacle_radius=t["obstacle_radius"], obstacle_height=t["obstacle_height"],
+                      train=conds(t["train"]), test=conds(t["test"]), cost=CostConfig.from_dict(t["cost"]),
+                      yaw=t["yaw"], planar=t["planar"])
 
 
 def planar3_task_config() -> TaskConfig:
     """The planar task with the project's defaults (conf/task/planar3.yaml)."""
-    return TaskConfig(cost=planar3_cost_config(w4=PLANAR3_STAGE_WEIGHT))
+    return yaml_task_config("planar3")
 
 
-# arm7 conditions, designed against robots/urdf/arm7.urdf (base = right shoulder, x forward,
-# y left, z up; hand at q0 about (0.425, -0.170, -0.289)). Each target pose is the hand pose
-# (position m, URDF rpy deg, rounded) of a joint configuration inside the limits; the hand moves
-# 0.40-0.54 m towards the robot's left/front. The obstacle (vertical cylinder r 0.06 m, height
-# 0.6 m, centre given) sits at the midpoint of the initial and target hand positions; the arm's
-# links clear it by >= 0.045 m at q0 and >= 0.025 m at the target configuration. Target
+# arm7's conditions (conf/task/arm7.yaml) were designed against robots/urdf/arm7.urdf (base = right
+# shoulder, x forward, y left, z up; hand at q0 about (0.425, -0.170, -0.289)). Each target pose is
+# the hand pose (position m, URDF rpy deg, rounded) of a joint configuration inside the limits; the
+# hand moves 0.40-0.54 m towards the robot's left/front. The obstacle (vertical cylinder r 0.06 m,
+# height 0.6 m, centre given) sits at the midpoint of the initial and target hand positions; the
+# arm's links clear it by >= 0.045 m at q0 and >= 0.025 m at the target configuration. Target
 # configurations (rad), for reference: [0.65, -0.26, 0.15, 1.13, -1.56, -0.20, 0.02],
 # [0.75, -0.04, 0.47, 1.95, -0.24, 0.22, -0.02], [1.57, -0.29, -1.07, 0.37, 0.70, 0.51, -0.01],
 # [0.53, -0.02, 1.11, 1.42, -0.49, 0.22, 0.17], [0.58, -0.22, 0.63, 1.63, 1.65, 0.05, 0.16].
-_ARM7_Q0: list = [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0]
-_ARM7_TRAIN: list = [
-    ([0.525, 0.187, -0.136, 106.0, 3.0, -63.1], [0.475, 0.008, -0.213]),
-    ([0.318, 0.155, 0.112, -171.0, -17.8, -149.1], [0.372, -0.008, -0.089]),
-    ([0.640, 0.052, 0.107, 146.6, -45.1, -153.5], [0.533, -0.059, -0.091]),
-    ([0.304, 0.345, -0.196, -174.8, -71.1, -112.2], [0.365, 0.088, -0.243]),
-]
-_ARM7_TEST: list = [([0.384, 0.285, -0.032, -118.2, 15.4, 126.3], [0.405, 0.058, -0.161])]
-
-
 def arm7_task_config() -> TaskConfig:
-    """The 7-DoF arm task: 4 training + 1 test conditions, Lorentzian cost (paper V-B)."""
-    return TaskConfig(
-        robot="arm7", obstacle_radius=0.06, obstacle_height=0.6,
-        train=[ConditionConfig(list(_ARM7_Q0), list(t), list(o)) for t, o in _ARM7_TRAIN],
-        test=[ConditionConfig(list(_ARM7_Q0), list(t), list(o)) for t, o in _ARM7_TEST],
-        cost=arm7_cost_config())
+    """The 7-DoF arm task: 4 training + 1 test conditions, Lorentzian cost (paper V-B; conf/task/arm7.yaml)."""
+    return yaml_task_config("arm7")
+
+
+def _lazy_planar3_values(cfg: Any):
+    """name -> conf/task/planar3.yaml's task.<name>, composed only when `cfg` lacks a field."""
+    _missing = object()
+
+    def value(name: str) -> Any:
+        if _get(cfg, name, _missing) is not _missing:
+            return None  # unused: cfg has it
+        return composed_values(("task=planar3",))["task"][name]
+
+    return value
 
 
 def _get(cfg: Any, name: str, default: Any = None) -> Any:
@@ -343,15 +341,17 @@ class ReachingTask:
     def from_config(cls, cfg: Any, robot: Any = None) -> "ReachingTask":
         """From a `TaskConfig`, `dgps.config.TaskConfig`, DictConfig or dict (extra fields ignored).
         `robot` defaults to `robots.load_robot(cfg.robot)`."""
-        rname = str(_get(cfg, "robot", "planar3"))
+        # a field `cfg` lacks takes conf/task/planar3.yaml's value
+        base = _lazy_planar3_values(cfg)
+        rname = str(_get(cfg, "robot", base("robot")))
         if robot is None:
             from robots import load_robot
 
             robot = load_robot(rname)
         planar = _resolve_planar(_get(cfg, "planar"), robot)
         n = robot.n_joints
-        radius = float(_get(cfg, "obstacle_radius", 0.05))
-        height = float(_get(cfg, "obstacle_height", 0.4))
+        radius = float(_get(cfg, "obstacle_radius", base("obstacle_radius")))
+        height = float(_get(cfg, "obstacle_height", base("obstacle_height")))
         cost_cfg = _get(cfg, "cost")
         if cost_cfg is None:
             cost_cfg = planar3_cost_config() if planar else arm7_cost_config()
@@ -375,7 +375,7 @@ class ReachingTask:
         test = tuple(_condition_from_config(c, f"test[{i}]", n, planar, plane_z)
                      for i, c in enumerate(_get(cfg, "test", []) or []))
         return cls(robot, train, test, radius, height, cost_cfg, planar,
-                   name=str(_get(cfg, "name", rname) or rname), yaw=str(_get(cfg, "yaw", "unwrapped")))
+                   name=str(_get(cfg, "name", rname) or rname), yaw=str(_get(cfg, "yaw", base("yaw"))))
 
     # ---------------------------------------------------------------- sizes
     @property

@@ -65,6 +65,12 @@ def test_every_schema_leaf_is_missing_and_every_section_is_a_schema_class():
     assert _leaf_defaults() == {}
     for cls in _section_classes():
         assert cls.__module__ == "dgps.config", cls
+    # the task and cost modules' own config types hold no values either (they come from conf/)
+    from dgps.cost import CostConfig as RuntimeCostConfig
+    from dgps.task import TaskConfig as RuntimeTaskConfig
+
+    for cls in (RuntimeCostConfig, RuntimeTaskConfig):
+        assert _leaf_defaults(cls) == {}, cls
 
 
 @pytest.mark.parametrize("overrides", [

@@ -292,9 +292,9 @@ def test_bad_input_raises_value_error():
     with pytest.raises(ValueError, match="non-finite"):
         cost.evaluate(bad, u)
     with pytest.raises(ValueError, match="kind"):
-        CostConfig(kind="huber")
+        CostConfig.from_dict({"kind": "huber"})
     with pytest.raises(ValueError, match="w6"):
-        CostConfig(w6=-1.0)
+        CostConfig.from_dict({"w6": -1.0})
     with pytest.raises(ValueError, match="g_weights"):
         _cost(PLANAR, g_weights=[1.0, 1.0])
     with pytest.raises(ValueError, match="unknown"):

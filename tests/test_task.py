@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dgps.numdiff import central_jacobian
-from dgps.task import (ConditionConfig, ReachingTask, TaskConfig, arm7_task, planar3_task, planar3_task_config,
+from dgps.task import (ConditionConfig, ReachingTask, arm7_task, planar3_task, planar3_task_config,
                        rotation_log,
                        rpy_matrix, so3_left_jacobian_inv, wrap_angle)
 
@@ -291,14 +291,14 @@ def test_config_from_plain_dict_and_errors(planar):
     sc = replace(schema.compose().task,
                  train=[schema.ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
     assert ReachingTask.from_config(sc, robot=planar.robot).n_train == 1
-    bad = TaskConfig(train=[ConditionConfig([-90.0, 20.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
+    bad = replace(planar3_task_config(), train=[ConditionConfig([-90.0, 20.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
     with pytest.raises(ValueError, match=r"train\[0\]\.q0"):
         ReachingTask.from_config(bad, robot=planar.robot)
-    bad = TaskConfig(train=[ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6], [0.6, 0.0])])
+    bad = replace(planar3_task_config(), train=[ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6], [0.6, 0.0])])
     with pytest.raises(ValueError, match=r"train\[0\]\.target"):
         ReachingTask.from_config(bad, robot=planar.robot)
     with pytest.raises(ValueError, match="train"):
-        ReachingTask.from_config(TaskConfig(train=[]), robot=planar.robot)
+        ReachingTask.from_config(replace(planar3_task_config(), train=[]), robot=planar.robot)
     q = torch.zeros(2, 3, dtype=F64)
     with pytest.raises(ValueError, match="condition"):
         planar.state(q, q, 7)
