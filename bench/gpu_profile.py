@@ -27,18 +27,14 @@ def main(argv=None) -> int:
     if not torch.cuda.is_available():
         print("(skipped: CUDA not available)")
         return 0
-    from hydra import compose, initialize_config_dir
     from torch.profiler import ProfilerActivity, profile
 
     from bench.iteration import _replicated
-    from dgps.config import to_typed
+    from dgps.config import compose
     from dgps.mdgps import PhaseTimer, build, initial_state, iteration
     from dgps.policy import make_optimizer
-    from dgps.train import CONF_DIR
 
-    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-        cfg = to_typed(compose(config_name="config", overrides=[
-            f"task={a.task}", f"algo={a.algo}", "device=cuda", "progress=false", "record=false"]))
+    cfg = compose([f"task={a.task}", f"algo={a.algo}", "device=cuda", "progress=false", "record=false"])
     comp = build(_replicated(cfg, a.conditions))
     opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     gen = torch.Generator().manual_seed(0)

@@ -69,16 +69,11 @@ def main(argv=None) -> int:
 
 def _config(args):
     """The typed run config of the benchmark's arguments."""
-    from hydra import compose, initialize_config_dir
+    from dgps.config import compose
 
-    from dgps.config import to_typed
-    from dgps.train import CONF_DIR
-
-    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-        return to_typed(compose(config_name="config", overrides=[
-            f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}",
-            f"device={args.device}", f"horizon={args.horizon}", "progress=false", "record=false",
-            *args.overrides]))
+    return compose([f"task={args.task}", f"algo={args.algo}", f"dynamics={args.dynamics}",
+                    f"device={args.device}", f"horizon={args.horizon}", "progress=false", "record=false",
+                    *args.overrides])
 
 
 def _phase_seconds(cfg, iterations: int, device: str):

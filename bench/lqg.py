@@ -58,16 +58,11 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
     """The dual solve's inputs at iteration `iterations` of a real D-MDGPS run (seed 0, paper
     settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options); the
     loop's warm pair (omega_init, nu_init) is left out of options, see `loop_table`."""
-    from hydra import compose, initialize_config_dir
-
     import dgps.mdgps as mdgps
+    from dgps.config import compose
     from dgps.policy import make_optimizer
-    from dgps.config import to_typed
-    from dgps.train import CONF_DIR
 
-    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-        cfg = to_typed(compose(config_name="config", overrides=[
-            f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"]))
+    cfg = compose([f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"])
     comp = mdgps.build(cfg)
     opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     gen = torch.Generator().manual_seed(0)

@@ -19,13 +19,12 @@ RESULTS.md ("Learning") quotes these numbers. Shapes: M conditions, N samples, T
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import torch
 
 from dgps import mdgps
-from dgps.config import ConfigError, to_typed
+from dgps.config import ConfigError, compose
 from dgps.lqg.forward import state_marginals
 from dgps.policy import GlobalPolicy, make_optimizer, supervised_step, supervised_targets
 
@@ -87,16 +86,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.iterations < 1:
         ap.error(f"iterations: expected >= 1, got {args.iterations}")
-
-
-    from hydra import compose, initialize_config_dir
-
-
-    conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
     fixed = ["record=false", "figures=false", "progress=false", "pipeline=false", f"iterations={args.iterations}"]
     try:
-        with initialize_config_dir(config_dir=conf, version_base=None):
-            cfg = to_typed(compose(config_name="config", overrides=[*args.overrides, *fixed]))
+        cfg = compose([*args.overrides, *fixed])
     except ConfigError as e:
         print(str(e), file=sys.stderr)
         return 2

@@ -13,8 +13,7 @@ import sys
 
 import torch
 
-from dgps.config import to_typed
-from dgps.config_keys import CONF_DIR
+from dgps.config import compose
 from dgps.dualist_bounds import constraint_scales
 from dgps.good_bad import fit_good_bad, recentred_local, select_good_bad
 from dgps.lqg import dualist_update
@@ -47,13 +46,8 @@ def scales(cfg) -> tuple[list[tuple[str, dict[str, float]]], dict[str, float]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hydra import compose, initialize_config_dir
-
-
     overrides = list(sys.argv[1:] if argv is None else argv)
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
-        cfg = to_typed(compose(config_name="config", overrides=["record=false", "figures=false",
-                                                              "progress=false", *overrides]))
+    cfg = compose(["record=false", "figures=false", "progress=false", *overrides])
     torch.set_num_threads(max(1, int(cfg.threads)))
     rows, b = scales(cfg)
     print(f"# {cfg.task.name}, T = {cfg.horizon}, {cfg.samples} samples, first update; means over "

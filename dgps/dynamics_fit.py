@@ -15,10 +15,12 @@ forward pass).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import torch
 
+from dgps.config import composed_values
 from dgps.gmm import GMM, fit_gmm, moment_match, safe_cholesky
 from dgps.lqg import LinearGaussianDynamics
 from dgps.samples import SampleBatch
@@ -26,7 +28,7 @@ from dgps.samples import SampleBatch
 # elements of one [m, S, D, D] temporary of the posterior (64 MB in float64): conditions per block
 _POSTERIOR_BLOCK_ELEMS = 1 << 23
 
-__all__ = ["FittedDynamicsConfig", "FittedDynamics", "condition_gaussian", "niw_joint_posterior",
+__all__ = ["FittedDynamicsConfig", "fitted_config", "FittedDynamics", "condition_gaussian", "niw_joint_posterior",
            "fit_initial_state", "transition_tuples"]
 
 
@@ -45,13 +47,15 @@ class FittedDynamicsConfig:
     (batched) instead of one shared by all; seed: k-means++ seeding; dtype: fit precision.
     """
 
-    n_clusters: int = 20
-    max_buffer_samples: int = 20
-    em_iters: int = 100
+    # conf/'s dynamics.{n_clusters, max_buffer_samples, em_iters, prior_strength, cov_floor}: no
+    # defaults here (`fitted_config` takes them from a DynamicsConfig or conf/)
+    n_clusters: int
+    max_buffer_samples: int
+    em_iters: int
+    strength: float
+    reg: float
     em_tol: float = 1e-4
     min_samples_per_cluster: int = 40
-    strength: float = 1.0
-    reg: float = 1e-6
     gmm_reg: float = 1e-6
     x0_var_floor: float = 1e-6
     max_gmm_points: int | None = 10000
@@ -74,6 +78,15 @@ class FittedDynamicsConfig:
     @property
     def torch_dtype(self) -> torch.dtype:
         return getattr(torch, self.dtype)
+
+
+def fitted_config(dynamics: Any = None, seed: int = 0, **overrides: Any) -> FittedDynamicsConfig:
+    """The fitted model's hyperparameters from a `dgps.config.DynamicsConfig` (None: conf/'s
+    dynamics section), with `overrides` (any `FittedDynamicsConfig` field) on top."""
+    d = dynamics if dynamics is not None else SimpleNamespace(**composed_values()["dynamics"])
+    kw = dict(n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_samples, em_iters=d.em_iters,
+              strength=d.prior_strength, reg=d.cov_floor, seed=seed)
+    return FittedDynamicsConfig(**{**kw, **overrides})
 
 
 def transition_tuples(samples: SampleBatch, dtype: torch.dtype = torch.float64
@@ -154,7 +167,7 @@ class FittedDynamics:
     """
 
     def __init__(self, config: FittedDynamicsConfig | None = None):
-        self.config = config or FittedDynamicsConfig()
+        self.config = config or fitted_config()
         self._buf_z: list[torch.Tensor] = []  # each [M, N_i, T-1, D]
         self._buf_ok: list[torch.Tensor] = []  # each [M, N_i]
         self.gmm: GMM | None = None

@@ -34,7 +34,7 @@ from dgps import good_bad
 from dgps.config import Config
 from dgps.dualist_bounds import BoundState, adapt_relative_bounds, dualist_bounds
 from dgps.dynamics_analytic import AnalyticDynamics
-from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+from dgps.dynamics_fit import FittedDynamics, fitted_config
 from dgps.dynamics_lift import JointSpaceFittedDynamics
 from dgps.dynamics_numdiff import NumDiffDynamics
 from dgps.guards import mean_expansion_over_usable
@@ -111,9 +111,7 @@ def build(cfg: Config) -> Components:
     test_ids = torch.arange(M, len(task.conditions))
     d = cfg.dynamics
     if d.kind == "fitted":
-        model = FittedDynamics(FittedDynamicsConfig(
-            n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_samples,
-            em_iters=d.em_iters, strength=d.prior_strength, reg=d.cov_floor, seed=cfg.seed))
+        model = FittedDynamics(fitted_config(d, seed=cfg.seed))
         if d.fit_state == "joint":  # the task rows from the kinematics (dgps.dynamics_lift)
             model = JointSpaceFittedDynamics(model, lambda q, qd, c: task.state_jacobian(q, qd, c), n,
                                              train_ids, task_floor=d.cov_floor)

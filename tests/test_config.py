@@ -5,19 +5,14 @@ import subprocess
 import sys
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import MISSING, OmegaConf, open_dict
 
 from dgps import config as schema
 from dgps.config import Config, ConfigError, compose_dict, flatten, to_typed
 from dgps.config_keys import config_groups
 
-CONF = os.path.join(os.path.dirname(__file__), "..", "conf")
-
-
 def compose_cfg(overrides):
-    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base=None):
-        return compose(config_name="config", overrides=overrides)
+    return compose_dict(overrides)
 
 
 @pytest.mark.parametrize("algo", ["mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst"])
@@ -71,6 +66,10 @@ def test_every_schema_leaf_is_missing_and_every_section_is_a_schema_class():
 
     for cls in (RuntimeCostConfig, RuntimeTaskConfig):
         assert _leaf_defaults(cls) == {}, cls
+    # the fitted model's own hyperparameters: those conf/ sets have no default there
+    from dgps.dynamics_fit import FittedDynamicsConfig
+
+    assert not {"n_clusters", "max_buffer_samples", "em_iters", "strength", "reg"} & set(_leaf_defaults(FittedDynamicsConfig))
 
 
 @pytest.mark.parametrize("overrides", [

@@ -6,14 +6,12 @@ import sys
 from dataclasses import asdict
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from dgps.config import Config, ConfigError, flatten
+from dgps.config import Config, ConfigError, compose_dict, flatten
 from dgps.config_keys import check_overrides, config_groups, find_unknown_key, suggest_keys, suggest_options
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-CONF = os.path.join(ROOT, "conf")
 
 
 @pytest.mark.parametrize("typo,expected", [
@@ -63,8 +61,7 @@ def test_every_schema_field_is_known():
 @pytest.mark.parametrize("task", ["planar3", "arm7", "planar3_heldout"])
 def test_every_key_of_the_composed_config_is_known(task):
     """The check never refuses a key that Hydra's composed config has."""
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        cfg = compose(config_name="config", overrides=[f"task={task}", "preset=paper"])
+    cfg = compose_dict([f"task={task}", "preset=paper"])
     for key in flatten(OmegaConf.to_container(cfg)):
         assert find_unknown_key(key) is None, key
 

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from dgps.config import ConfigError, to_typed
+from dgps.config import ConfigError, compose
 from dgps.task import ReachingTask, moves_in_horizontal_plane
 from robots import load_robot
 
@@ -50,8 +49,7 @@ def _task_yaml(conf_dir: Path, urdf: Path) -> None:
 
 
 def _compose(overrides):
-    with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        return to_typed(compose(config_name="config", overrides=overrides))
+    return compose(overrides)
 
 
 def test_planar_robot_and_task_from_files_builds_and_trains(tmp_path):

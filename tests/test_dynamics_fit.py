@@ -2,8 +2,8 @@
 import pytest
 import torch
 
-from dgps.dynamics_fit import (FittedDynamics, FittedDynamicsConfig, condition_gaussian,
-                               fit_initial_state, niw_joint_posterior)
+from dgps.dynamics_fit import (FittedDynamics, condition_gaussian, fit_initial_state, fitted_config,
+                               niw_joint_posterior)
 from dgps.samples import SampleBatch
 
 DT = torch.float64
@@ -42,7 +42,7 @@ def test_converges_to_true_system_as_n_grows():
     F, f, W = _system()
     errs = []
     for N in (30, 3000):
-        dyn = FittedDynamics(FittedDynamicsConfig(**CFG)).update(_rollouts(F, f, W, N, seed=N))
+        dyn = FittedDynamics(fitted_config(**CFG)).update(_rollouts(F, f, W, N, seed=N))
         errs.append(((dyn.F[:, :-1] - F[:, :-1]).abs().max(), (dyn.f[:, :-1] - f[:, :-1]).abs().max(),
                      (dyn.cov[:, :-1] - W).abs().max()))
     (eF0, ef0, eW0), (eF1, ef1, eW1) = errs
@@ -53,7 +53,7 @@ def test_converges_to_true_system_as_n_grows():
 
 def test_well_posed_with_two_samples():
     F, f, W = _system(1)
-    fd = FittedDynamics(FittedDynamicsConfig(**CFG))
+    fd = FittedDynamics(fitted_config(**CFG))
     for it in range(3):  # builds a buffer of a few iterations, as in the algorithm
         dyn = fd.update(_rollouts(F, f, W, 2, seed=10 + it))
     for t in (dyn.F, dyn.f, dyn.cov, dyn.x0_mean, dyn.x0_cov):
@@ -119,7 +119,7 @@ def test_invalid_samples_are_excluded():
     u = torch.cat([s.u, torch.zeros(M, 1, T, dU, dtype=DT)], 1)
     valid = torch.cat([torch.ones(M, 20, dtype=torch.bool), torch.zeros(M, 1, dtype=torch.bool)], 1)
     bad = SampleBatch(x, u, torch.zeros(M, 21, T, dtype=DT), valid)
-    cfg = FittedDynamicsConfig(**CFG, strength=0.0)  # no prior: the fit must equal the clean one
+    cfg = fitted_config(**CFG, strength=0.0)  # no prior: the fit must equal the clean one
     ref = FittedDynamics(cfg).update(s)
     out = FittedDynamics(cfg).update(bad)
     assert torch.isfinite(out.F).all()
@@ -129,9 +129,9 @@ def test_invalid_samples_are_excluded():
 
 def test_state_dict_round_trip_reproduces_next_fit():
     F, f, W = _system(6)
-    a = FittedDynamics(FittedDynamicsConfig(**CFG))
+    a = FittedDynamics(fitted_config(**CFG))
     a.update(_rollouts(F, f, W, 3, seed=1))
-    b = FittedDynamics(FittedDynamicsConfig(**CFG))
+    b = FittedDynamics(fitted_config(**CFG))
     b.load_state_dict(a.state_dict())
     nxt = _rollouts(F, f, W, 3, seed=2)
     da, db = a.update(nxt), b.update(nxt)
@@ -140,7 +140,7 @@ def test_state_dict_round_trip_reproduces_next_fit():
 
 def test_bad_config_and_input_raise():
     with pytest.raises(ValueError, match="n_clusters"):
-        FittedDynamicsConfig(n_clusters=0)
+        fitted_config(n_clusters=0)
     F, f, W = _system(7)
     s = _rollouts(F, f, W, 2, seed=0)
     short = SampleBatch(s.x[:, :, :1], s.u[:, :, :1], s.cost[:, :, :1])
@@ -150,7 +150,7 @@ def test_bad_config_and_input_raise():
 
 def test_per_condition_prior_fits_one_mixture_per_condition():
     F, f, W = _system(8)
-    fd = FittedDynamics(FittedDynamicsConfig(**CFG, per_condition_prior=True))
+    fd = FittedDynamics(fitted_config(**CFG, per_condition_prior=True))
     dyn = fd.update(_rollouts(F, f, W, 3, seed=8))
     assert fd.gmm.B == M and torch.isfinite(dyn.F).all()
     assert (torch.linalg.eigvalsh(dyn.cov) > 0).all()
@@ -161,8 +161,8 @@ def test_per_condition_prior_fits_one_mixture_per_condition():
 def test_cuda_matches_cpu():
     F, f, W = _system(9)
     s = _rollouts(F, f, W, 6, seed=9)
-    ref = FittedDynamics(FittedDynamicsConfig(**CFG)).update(s)
-    out = FittedDynamics(FittedDynamicsConfig(**CFG)).update(s.to("cuda"))
+    ref = FittedDynamics(fitted_config(**CFG)).update(s)
+    out = FittedDynamics(fitted_config(**CFG)).update(s.to("cuda"))
     assert out.F.device.type == "cuda"
     assert torch.allclose(out.F.cpu(), ref.F, atol=1e-6) and torch.allclose(out.cov.cpu(), ref.cov, atol=1e-6)
 
@@ -200,7 +200,7 @@ def test_posterior_in_blocks_of_conditions_equals_one_block(monkeypatch, per_con
     fits = []
     for elems in (dfit._POSTERIOR_BLOCK_ELEMS, 1):
         monkeypatch.setattr(dfit, "_POSTERIOR_BLOCK_ELEMS", elems)
-        fd = FittedDynamics(FittedDynamicsConfig(**CFG, per_condition_prior=per_condition))
+        fd = FittedDynamics(fitted_config(**CFG, per_condition_prior=per_condition))
         fits.append(fd.update(samples))
     for name in ("F", "f", "cov", "x0_mean", "x0_cov"):
         assert torch.allclose(getattr(fits[0], name), getattr(fits[1], name), rtol=1e-12, atol=1e-14), name

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+from dgps.dynamics_fit import FittedDynamics, fitted_config
 from dgps.dynamics_lift import JointSpaceFittedDynamics
 from dgps.lqg.forward import state_marginals
 from dgps.mdgps import build, initial_state, sample_local
@@ -19,7 +19,7 @@ def _setup(*overrides):
 
 
 def _lifted(comp, cfg=None):
-    inner = FittedDynamics(cfg or FittedDynamicsConfig(n_clusters=4, em_iters=20))
+    inner = FittedDynamics(cfg or fitted_config(n_clusters=4, em_iters=20))
     return JointSpaceFittedDynamics(inner, lambda q, qd, c: comp.task.state_jacobian(q, qd, c),
                                     comp.robot.n_joints, comp.train_ids)
 
@@ -37,7 +37,7 @@ def test_joint_rows_are_the_joint_fit_and_task_rows_follow_the_kinematics(task):
     j = 2 * n
     dyn = _lifted(comp).update(samples)
     # the same fit of [q, qd] alone, done independently
-    ref = FittedDynamics(FittedDynamicsConfig(n_clusters=4, em_iters=20)).update(
+    ref = FittedDynamics(fitted_config(n_clusters=4, em_iters=20)).update(
         SampleBatch(samples.x[..., :j], samples.u, samples.cost, samples.valid))
     assert torch.allclose(dyn.F[..., :j, :j], ref.F[..., :j], rtol=0, atol=1e-12)
     assert torch.allclose(dyn.F[..., :j, dX:], ref.F[..., j:], rtol=0, atol=1e-12)
@@ -80,7 +80,7 @@ def test_forward_pass_keeps_the_constant_offset_of_target_and_obstacle_terms():
         return (D.T @ S @ D).diagonal(dim1=-2, dim2=-1).sum(-1)  # [M, T]
 
     lifted = offset_variance(_lifted(comp).update(samples))
-    whole = offset_variance(FittedDynamics(FittedDynamicsConfig(n_clusters=4, em_iters=20)).update(samples))
+    whole = offset_variance(FittedDynamics(fitted_config(n_clusters=4, em_iters=20)).update(samples))
     assert float(lifted.max()) < 1e-4
     assert float(whole[:, -2].mean()) > 10 * float(lifted[:, -2].max())
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from dgps.dynamics_analytic import AnalyticDynamics
-from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+from dgps.dynamics_fit import FittedDynamics, fitted_config
 from dgps.dynamics_lift import JointSpaceFittedDynamics
 from dgps.dynamics_numdiff import NumDiffDynamics
 from dgps.interfaces import DynamicsModel, Simulator, Task, WarpSimulator, missing_members, protocol_members
@@ -25,7 +25,7 @@ def test_components_satisfy_the_protocols(comp):
 def test_every_dynamics_model_satisfies_the_protocol(comp):
     jac = lambda q, qd, c: comp.task.state_jacobian(q, qd, c)  # noqa: E731
     n, ids = comp.robot.n_joints, comp.train_ids
-    fitted = FittedDynamics(FittedDynamicsConfig(n_clusters=2, em_iters=2))
+    fitted = FittedDynamics(fitted_config(n_clusters=2, em_iters=2))
     models = [fitted, JointSpaceFittedDynamics(fitted, jac, n, ids), AnalyticDynamics(comp.sim, jac, n, ids),
               NumDiffDynamics(comp.sim, jac, n, ids)]
     for m in models:

@@ -8,17 +8,13 @@ import sys
 import pytest
 import torch
 
-from dgps.config import ConfigError, resume_config, to_typed
-from tests.loop_helpers import CONF
+from dgps.config import ConfigError, compose_dict, resume_config, to_typed
 
 GOOD_COND = "{q0:[-90.0,20.0,2.0],target:[0.369,0.651,83.9],obstacle:[0.655,-0.058]}"
 
 
 def compose_cfg(overrides):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        return compose(config_name="config", overrides=overrides)
+    return compose_dict(overrides)
 
 
 def cfg(*overrides):
