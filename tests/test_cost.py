@@ -246,12 +246,9 @@ def test_distance_closed_forms_and_gradient():
     want = torch.tensor([0.45, 0.3, math.hypot(0.45, 0.3), -0.04, -0.01], dtype=F64)
     torch.testing.assert_close(d, want, rtol=1e-13, atol=1e-15)
     torch.testing.assert_close(g.norm(dim=-1), torch.ones(5, dtype=F64))
-    eps = 1e-7
+    fd = central_jacobian(lambda pv: cost.distance(_arm_x(pv)), p, 1e-7)
     for k in range(3):
-        e = torch.zeros(3, dtype=F64)
-        e[k] = eps
-        fd = (cost.distance(_arm_x(p + e)) - cost.distance(_arm_x(p - e))) / (2 * eps)
-        torch.testing.assert_close(g[:, k], fd, rtol=0, atol=1e-6)
+        torch.testing.assert_close(g[:, k], fd[:, k], rtol=0, atol=1e-6)
     # planar: the EE point lies in the cylinder's mid-plane, d = |o_xy| - r
     xp = torch.zeros(3, 12, dtype=F64)
     xp[:, 9:11] = torch.tensor([[0.3, 0.4], [0.0, 0.02], [-0.1, 0.0]], dtype=F64)

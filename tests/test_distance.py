@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from dgps.numdiff import central_jacobian
 from physics.distance import CylinderObstacle, cylinder_signed_distance, signed_distance, signed_distance_links
 
 F64 = torch.float64
@@ -70,8 +71,7 @@ def test_analytic_gradient_matches_finite_differences():
     P = P[smooth_mask(P)]
     _, g = cylinder_signed_distance(P, OB)
     h = 1e-6
-    fd = torch.stack([(cylinder_signed_distance(P + h * e, OB)[0] - cylinder_signed_distance(P - h * e, OB)[0]) / (2 * h)
-                      for e in torch.eye(3, dtype=F64)], dim=1)
+    fd = central_jacobian(lambda p: cylinder_signed_distance(p, OB)[0], P, h)
     torch.testing.assert_close(g, fd, atol=1e-6, rtol=0)
     torch.testing.assert_close(g.norm(dim=1), torch.ones(len(P), dtype=F64), atol=1e-12, rtol=0)
 
@@ -108,8 +108,7 @@ def test_fcl_gradient_matches_finite_differences_outside():
     P = P[cylinder_signed_distance(P, OB)[0] > 1e-3]
     _, g = signed_distance(P, OB)
     h = 1e-6
-    fd = torch.stack([(signed_distance(P + h * e, OB)[0] - signed_distance(P - h * e, OB)[0]) / (2 * h)
-                      for e in torch.eye(3, dtype=F64)], dim=1)
+    fd = central_jacobian(lambda p: signed_distance(p, OB)[0], P, h)
     torch.testing.assert_close(g, fd, atol=1e-6, rtol=0)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from dgps.numdiff import central_jacobian
 from physics import ArmDynamics
 from robots import load_robot
 from robots.robot import Robot
@@ -185,14 +186,9 @@ def test_bias_from_lagrange_equations(robot_dyn):
     q = random_q(robot, 3, seed=3)
     qd = torch.randn(3, n, generator=torch.Generator().manual_seed(4), dtype=F64)
     eps = 1e-6
-    dM = torch.zeros(3, n, n, n, dtype=F64)  # [B, i, j, k] = dM_ij / dq_k
-    dV = torch.zeros(3, n, dtype=F64)
     zero = torch.zeros_like(q)
-    for k in range(n):
-        e = torch.zeros(n, dtype=F64)
-        e[k] = eps
-        dM[..., k] = (dyn.mass_matrix(q + e) - dyn.mass_matrix(q - e)) / (2 * eps)
-        dV[:, k] = (dyn.energy(q + e, zero) - dyn.energy(q - e, zero)) / (2 * eps)
+    dM = central_jacobian(dyn.mass_matrix, q, eps)  # [B, i, j, k] = dM_ij / dq_k
+    dV = central_jacobian(lambda qv: dyn.energy(qv, zero), q, eps)
     cor = torch.einsum("bijk,bj,bk->bi", dM, qd, qd) - 0.5 * torch.einsum("bjki,bj,bk->bi", dM, qd, qd)
     torch.testing.assert_close(dyn.bias(q, qd), cor + dV, rtol=1e-6, atol=1e-7)
 
