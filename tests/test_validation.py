@@ -203,3 +203,37 @@ def test_cli_one_line_exit_2(tmp_path, args, field):
     assert p.returncode == 2, p.stderr
     lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and field in lines[0] and "Traceback" not in p.stderr, p.stderr
+
+
+def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path):
+    """A checkpoint's config written before dynamics.numdiff_eps existed (and one lacking a field
+    the schema has no default for) still resumes: the missing field takes conf/'s value and, being
+    inert unless dynamics.kind=numdiff, is not a difference."""
+    from dataclasses import asdict
+
+    from dgps.mdgps import _check_resumable
+
+    new = to_typed(compose_cfg(["iterations=5"]))
+    saved = asdict(to_typed(compose_cfg([])))
+    del saved["dynamics"]["numdiff_eps"]
+    resumed = resume_config(new, saved, ["iterations"])
+    assert resumed.dynamics.numdiff_eps == new.dynamics.numdiff_eps and resumed.iterations == 5
+    _check_resumable(resumed, {"config": saved}, tmp_path / "last.pt")  # no ConfigError
+    # a field that does act still refuses, as before
+    saved_other = asdict(to_typed(compose_cfg(["algo.chi=0.5"])))
+    with pytest.raises(ConfigError, match="algo.chi"):
+        _check_resumable(resumed, {"config": saved_other}, tmp_path / "last.pt")
+
+
+def test_an_old_run_directory_config_still_loads_for_eval(tmp_path):
+    from omegaconf import OmegaConf
+
+    from dgps.eval import load_run_config
+    from dgps.run_io import RESOLVED_CONFIG_NAME, write_resolved_config
+
+    write_resolved_config(tmp_path, to_typed(compose_cfg(["seed=3"])))
+    raw = OmegaConf.load(tmp_path / RESOLVED_CONFIG_NAME)
+    del raw.dynamics["numdiff_eps"]
+    OmegaConf.save(raw, tmp_path / RESOLVED_CONFIG_NAME)
+    c = load_run_config(tmp_path)
+    assert c.seed == 3 and c.dynamics.numdiff_eps == to_typed(compose_cfg([])).dynamics.numdiff_eps
