@@ -193,7 +193,7 @@ def compose_dict(overrides: Iterable[str] = (), config_name: str = "config") -> 
     """conf/ composed by Hydra with `overrides` ('task=arm7', 'samples=3'), untyped; no run
     directory, no logging set-up. Inside a running Hydra app its own (already initialized) search
     path is used."""
-    # local: hydra costs ~0.3 s to import, which the supervised worker child and eval need not pay
+    # local: hydra costs ~0.3 s to import, which importers of the schema alone (the CLI key check) need not pay
     from hydra import compose as hydra_compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
