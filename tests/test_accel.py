@@ -53,18 +53,14 @@ def test_accel_gpu_without_cuda_is_a_config_error():
 
 
 def test_accel_gpu_selects_cuda_and_refuses_the_cpu():
-    from hydra import compose, initialize_config_dir
+    from dgps.config import AccelConfig, _check_accel, compose_dict
 
-    from dgps.config import AccelConfig, Config, _check_accel
-    from tests.loop_helpers import CONF
-
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        cfg = compose(config_name="config", overrides=["accel=gpu"])
+    cfg = compose_dict(["accel=gpu"])  # composed, not validated (no CUDA here)
     assert cfg.device == "cuda" and cfg.accel.name == "gpu" and cfg.accel.sweep == "warp"
     if torch.cuda.is_available():
+        gpu = AccelConfig(name="gpu", sweep="warp", expected_cost="warp", rollouts="kernels", supervised="packed")
         with pytest.raises(ConfigError, match="^config error: accel.name = 'gpu': runs on the GPU: needs device=cuda"):
-            _check_accel(AccelConfig(name="gpu"), "cpu")
-    assert Config().accel == AccelConfig()  # the schema's default is accel=cpu's
+            _check_accel(gpu, "cpu")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dgps.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
+from dgps.numdiff import central_jacobian
 
 F64 = torch.float64
 PLANAR = StateLayout(3, True)
@@ -33,17 +34,8 @@ def _points(layout, M, N, T, seed, o_dist=None):
 
 def _fd_grad(cost, x, u, final, h=1e-6):
     """Central differences of evaluate w.r.t. z = [x, u] at every point: [..., dZ]."""
-    z = torch.cat([x, u], -1)
     dX = x.shape[-1]
-    out = torch.zeros_like(z)
-    for k in range(z.shape[-1]):
-        zp, zm = z.clone(), z.clone()
-        zp[..., k] += h
-        zm[..., k] -= h
-        fp = cost.evaluate(zp[..., :dX], zp[..., dX:], final)
-        fm = cost.evaluate(zm[..., :dX], zm[..., dX:], final)
-        out[..., k] = (fp - fm) / (2 * h)
-    return out
+    return central_jacobian(lambda z: cost.evaluate(z[..., :dX], z[..., dX:], final), torch.cat([x, u], -1), h)
 
 
 def _model(L, l, c, z):
@@ -254,12 +246,9 @@ def test_distance_closed_forms_and_gradient():
     want = torch.tensor([0.45, 0.3, math.hypot(0.45, 0.3), -0.04, -0.01], dtype=F64)
     torch.testing.assert_close(d, want, rtol=1e-13, atol=1e-15)
     torch.testing.assert_close(g.norm(dim=-1), torch.ones(5, dtype=F64))
-    eps = 1e-7
+    fd = central_jacobian(lambda pv: cost.distance(_arm_x(pv)), p, 1e-7)
     for k in range(3):
-        e = torch.zeros(3, dtype=F64)
-        e[k] = eps
-        fd = (cost.distance(_arm_x(p + e)) - cost.distance(_arm_x(p - e))) / (2 * eps)
-        torch.testing.assert_close(g[:, k], fd, rtol=0, atol=1e-6)
+        torch.testing.assert_close(g[:, k], fd[:, k], rtol=0, atol=1e-6)
     # planar: the EE point lies in the cylinder's mid-plane, d = |o_xy| - r
     xp = torch.zeros(3, 12, dtype=F64)
     xp[:, 9:11] = torch.tensor([[0.3, 0.4], [0.0, 0.02], [-0.1, 0.0]], dtype=F64)
@@ -300,9 +289,9 @@ def test_bad_input_raises_value_error():
     with pytest.raises(ValueError, match="non-finite"):
         cost.evaluate(bad, u)
     with pytest.raises(ValueError, match="kind"):
-        CostConfig(kind="huber")
+        CostConfig.from_dict({"kind": "huber"})
     with pytest.raises(ValueError, match="w6"):
-        CostConfig(w6=-1.0)
+        CostConfig.from_dict({"w6": -1.0})
     with pytest.raises(ValueError, match="g_weights"):
         _cost(PLANAR, g_weights=[1.0, 1.0])
     with pytest.raises(ValueError, match="unknown"):

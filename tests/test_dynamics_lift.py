@@ -2,10 +2,11 @@
 import pytest
 import torch
 
-from dgps.dynamics_fit import FittedDynamics, FittedDynamicsConfig
+from dgps.dynamics_fit import FittedDynamics, fitted_config
 from dgps.dynamics_lift import JointSpaceFittedDynamics
 from dgps.lqg.forward import state_marginals
 from dgps.mdgps import build, initial_state, sample_local
+from dgps.numdiff import central_jacobian
 from dgps.samples import SampleBatch
 from tests.loop_helpers import small_config
 
@@ -18,7 +19,7 @@ def _setup(*overrides):
 
 
 def _lifted(comp, cfg=None):
-    inner = FittedDynamics(cfg or FittedDynamicsConfig(n_clusters=4, em_iters=20))
+    inner = FittedDynamics(cfg or fitted_config(n_clusters=4, em_iters=20))
     return JointSpaceFittedDynamics(inner, lambda q, qd, c: comp.task.state_jacobian(q, qd, c),
                                     comp.robot.n_joints, comp.train_ids)
 
@@ -26,15 +27,7 @@ def _lifted(comp, cfg=None):
 def _fd_state_jacobian(comp, s, cond, h=1e-6):
     """d state / d [q, qd] by central differences of `task.state` (float64), [dX, 2n]."""
     n = comp.robot.n_joints
-    cols = []
-    for i in range(2 * n):
-        e = torch.zeros(2 * n, dtype=torch.float64)
-        e[i] = h
-        sp, sm = s + e, s - e
-        xp = comp.task.state(sp[None, :n], sp[None, n:], torch.tensor([cond]))[0]
-        xm = comp.task.state(sm[None, :n], sm[None, n:], torch.tensor([cond]))[0]
-        cols.append((xp - xm) / (2 * h))
-    return torch.stack(cols, -1)
+    return central_jacobian(lambda sv: comp.task.state(sv[None, :n], sv[None, n:], torch.tensor([cond]))[0], s, h)
 
 
 @pytest.mark.parametrize("task", ["planar3", "arm7"])
@@ -44,7 +37,7 @@ def test_joint_rows_are_the_joint_fit_and_task_rows_follow_the_kinematics(task):
     j = 2 * n
     dyn = _lifted(comp).update(samples)
     # the same fit of [q, qd] alone, done independently
-    ref = FittedDynamics(FittedDynamicsConfig(n_clusters=4, em_iters=20)).update(
+    ref = FittedDynamics(fitted_config(n_clusters=4, em_iters=20)).update(
         SampleBatch(samples.x[..., :j], samples.u, samples.cost, samples.valid))
     assert torch.allclose(dyn.F[..., :j, :j], ref.F[..., :j], rtol=0, atol=1e-12)
     assert torch.allclose(dyn.F[..., :j, dX:], ref.F[..., j:], rtol=0, atol=1e-12)
@@ -87,7 +80,7 @@ def test_forward_pass_keeps_the_constant_offset_of_target_and_obstacle_terms():
         return (D.T @ S @ D).diagonal(dim1=-2, dim2=-1).sum(-1)  # [M, T]
 
     lifted = offset_variance(_lifted(comp).update(samples))
-    whole = offset_variance(FittedDynamics(FittedDynamicsConfig(n_clusters=4, em_iters=20)).update(samples))
+    whole = offset_variance(FittedDynamics(fitted_config(n_clusters=4, em_iters=20)).update(samples))
     assert float(lifted.max()) < 1e-4
     assert float(whole[:, -2].mean()) > 10 * float(lifted[:, -2].max())
 
