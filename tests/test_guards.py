@@ -145,9 +145,9 @@ def blowup(monkeypatch):
     (condition 1, sample 1) at step 7 of iteration 1's sampling (a NaN in its controller's
     offset), and the global policy's rollout from condition 0 in iteration 1's evaluation (a
     start velocity of 1e200, which overflows in the first step)."""
-    import dgps.mdgps as mdgps
+    import dgps.rollouts as rollouts  # the loop's rollouts run through accel.rollouts (KernelRollouts)
 
-    orig_local, orig_global = mdgps.simulate_linear_gaussian, mdgps.simulate_mlp
+    orig_local, orig_global = rollouts.simulate_linear_gaussian, rollouts.simulate_mlp
     calls = {0: 0, 1: 0}  # per kind of rollout: the iteration it belongs to
 
     def local(sim, frames, q0, qd0, K, offset):
@@ -166,8 +166,8 @@ def blowup(monkeypatch):
             qd0[0] = 1e200
         return orig_global(sim, frames, q0, qd0, *args)
 
-    monkeypatch.setattr(mdgps, "simulate_linear_gaussian", local)
-    monkeypatch.setattr(mdgps, "simulate_mlp", policy)
+    monkeypatch.setattr(rollouts, "simulate_linear_gaussian", local)
+    monkeypatch.setattr(rollouts, "simulate_mlp", policy)
     return calls
 
 
