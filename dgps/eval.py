@@ -40,7 +40,8 @@ from omegaconf import OmegaConf
 
 from dgps.config import Config, ConfigError, compose_dict, to_typed
 from dgps.console import quiet_warp
-from dgps.mdgps import _arm_points, build, final_distance, noisy_policy_rollouts, sample_global
+from dgps.mdgps import build, final_distance, noisy_policy_rollouts, sample_global
+from dgps.runner import arm_points
 from dgps.recording import RolloutRecorder
 from dgps.run_io import RESOLVED_CONFIG_NAME, atomic_write_bytes
 from dgps.sampling import Rollouts
@@ -392,10 +393,10 @@ def write_recording(ev: Evaluation, cfg: Config, out: Path) -> Path:
         rec.log_scene(torch.stack([c.target_position for c in conds]).numpy(),
                       torch.stack([c.obstacle_position for c in conds]).numpy(),
                       comp.task.obstacle_radius, comp.task.obstacle_height, names)
-        rec.log_rollouts(ev.iteration, names, _arm_points(comp, ev.policy_q), cfg.task.dt, label="policy",
+        rec.log_rollouts(ev.iteration, names, arm_points(comp, ev.policy_q), cfg.task.dt, label="policy",
                          q=ev.policy_q)
         if ev.noisy_q is not None:
-            rec.log_rollouts(ev.iteration, names, _arm_points(comp, ev.noisy_q), cfg.task.dt, label="noisy",
+            rec.log_rollouts(ev.iteration, names, arm_points(comp, ev.noisy_q), cfg.task.dt, label="noisy",
                              q=ev.noisy_q)
     finally:
         rec.close()

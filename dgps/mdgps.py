@@ -607,7 +607,7 @@ def _keep_failed(new: LinearGaussianPolicy, old: LinearGaussianPolicy, ok: torch
 # imports this module, so they resolve on first use
 _RUNNER_NAMES = frozenset({
     "run", "RunRows", "RunObserver", "checkpoint_state", "restore_state", "CHECKPOINT_FORMAT", "_lg_dict", "_lg_obj",
-    "_to", "_arm_points", "_config_dict", "_check_resumable", "_load_for_resume", "_recording_path", "_ObservedTimer",
+    "_to", "arm_points", "_config_dict", "_check_resumable", "load_for_resume", "_recording_path", "_ObservedTimer",
     "_report_exclusions", "_StopFlag", "_progress", "_fmt"})
 
 

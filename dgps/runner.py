@@ -1,7 +1,7 @@
 """The run around Algorithm 1: `run(cfg, run_dir)` (the loop over `dgps.mdgps.iteration`).
 
 Everything that is not the algorithm: the run directory, atomic checkpoints and exact resume
-(`checkpoint_state` / `restore_state`, `_check_resumable`, `_load_for_resume`), rolling back a
+(`checkpoint_state` / `restore_state`, `_check_resumable`, `load_for_resume`), rolling back a
 non-finite supervised step, the NaN guards of the metrics and the checkpoint, metrics.csv, the
 Rerun recording, SIGINT/SIGTERM (`_StopFlag`), the progress bar, and an optional `RunObserver`
 told of each phase, rollout step, metrics write and checkpoint (the crash tests' kill points:
@@ -61,7 +61,7 @@ def _lg_obj(d: dict | None, device):
     return obj
 
 
-def _arm_points(comp: Components, q: torch.Tensor) -> np.ndarray:
+def arm_points(comp: Components, q: torch.Tensor) -> np.ndarray:
     """q [..., n] -> polyline points [..., n + 2, 3] (base, joints, end effector)."""
     with torch.no_grad():
         return comp.robot.link_poses(q.to(torch.float64).cpu())[..., :3, 3].numpy()
@@ -143,7 +143,7 @@ def _check_resumable(cfg: Config, ck: dict, path: Path) -> None:
                           f"{k} = {old.get(k)!r}; resume with the run's own config ({len(diff)} field(s) differ)")
 
 
-def _load_for_resume(path: Path) -> dict:
+def load_for_resume(path: Path) -> dict:
     try:
         ck = load_checkpoint(path)
     except Exception as e:  # noqa: BLE001 - any unpickling problem is a bad file
@@ -256,7 +256,7 @@ def run(cfg: Config, run_dir: Path, observer: RunObserver | None = None) -> RunR
     last = ck_dir / "last.pt"
     resumed = last.exists()
     if resumed:
-        ck = _load_for_resume(last)
+        ck = load_for_resume(last)
         _check_resumable(cfg, ck, last)
         st = restore_state(comp, ck, optimizer, generator)
         rows = list(ck["metrics"])
@@ -298,12 +298,12 @@ def run(cfg: Config, run_dir: Path, observer: RunObserver | None = None) -> RunR
             with timer("logging"):
                 M, N = comp.task.n_train, cfg.samples
                 q = out["rollouts"].q.view(M, N, cfg.horizon + 1, -1)
-                rec.log_rollouts(m["iteration"], names[:M], _arm_points(comp, q), cfg.task.dt,
+                rec.log_rollouts(m["iteration"], names[:M], arm_points(comp, q), cfg.task.dt,
                                  good=None if out["good_idx"] is None else out["good_idx"].cpu().numpy(),
                                  bad=None if out["bad_idx"] is None else out["bad_idx"].cpu().numpy(), q=q)
                 if out["global_rollouts"] is not None:
                     gq = out["global_rollouts"].q
-                    rec.log_rollouts(m["iteration"], names, _arm_points(comp, gq)[:, None], cfg.task.dt,
+                    rec.log_rollouts(m["iteration"], names, arm_points(comp, gq)[:, None], cfg.task.dt,
                                      label="policy", q=gq[:, None])
             for name, sec in timer.seconds.items():
                 m[f"seconds_{name}"] = sec

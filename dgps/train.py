@@ -127,7 +127,7 @@ def prepare(cfg: DictConfig):
     from hydra.core.hydra_config import HydraConfig
 
     from dgps.config import ConfigError, resume_config, to_typed
-    from dgps.mdgps import _load_for_resume
+    from dgps.runner import load_for_resume
 
     typed = to_typed(cfg)
     if typed.resume:
@@ -139,7 +139,7 @@ def prepare(cfg: DictConfig):
         run_dir = Path(HydraConfig.get().runtime.output_dir)
     last = run_dir / "checkpoints" / "last.pt"
     if last.is_file():
-        ck = _load_for_resume(last)
+        ck = load_for_resume(last)
         if "config" in ck:
             typed = resume_config(typed, ck["config"], _explicit_keys())
     return typed, run_dir

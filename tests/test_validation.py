@@ -40,10 +40,10 @@ def resume_changed(tmp):
 
 
 def corrupt_checkpoint(tmp):
-    from dgps.mdgps import _load_for_resume
+    from dgps.runner import load_for_resume
 
     (tmp / "last.pt").write_bytes(b"not a checkpoint")
-    return _load_for_resume(tmp / "last.pt")
+    return load_for_resume(tmp / "last.pt")
 
 
 def checkpoint_of_other_run(tmp):

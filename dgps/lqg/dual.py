@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 import torch
 
 from dgps.lqg.backends import resolve_backend, sweep_backend
-from dgps.lqg.forward import _check_pair
+from dgps.lqg.forward import check_pair
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["dualist_update", "DualistResult", "evaluate_multipliers"]
@@ -566,11 +566,11 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     condition and term at T = 500), so at M = 1024 one piece would hold several GiB; the results
     are the same either way, since conditions do not interact.
     """
-    _check_pair(prior, dynamics)
+    check_pair(prior, dynamics)
     for n, q in (("good", good), ("bad", bad)):
         if q is not None:
             try:
-                _check_pair(q, dynamics)
+                check_pair(q, dynamics)
             except ValueError as e:
                 raise ValueError(f"{n}: {e}") from None
     if (cost.M, cost.T, cost.dZ) != (dynamics.M, dynamics.T, dynamics.dZ):

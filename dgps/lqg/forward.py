@@ -56,7 +56,7 @@ def state_marginals(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
 def forward_pass(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """State-action marginals: mu [M, T, dZ], sigma [M, T, dZ, dZ] of z_t = [x_t; u_t]."""
-    _check_pair(policy, dynamics)
+    check_pair(policy, dynamics)
     K, k, C = policy.K, policy.k, policy.cov
     mu_x, S_x = state_marginals(K, k, C, dynamics)
     mu_u = (K @ mu_x.unsqueeze(-1)).squeeze(-1) + k
@@ -113,7 +113,7 @@ def laplace_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
     return expected_cost_batched(K, k, cov, mu_x, S_x, cost)
 
 
-def _check_pair(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics) -> None:
+def check_pair(policy: LinearGaussianPolicy, dynamics: LinearGaussianDynamics) -> None:
     if (policy.M, policy.T, policy.dX, policy.dU) != (dynamics.M, dynamics.T, dynamics.dX,
                                                       dynamics.dU):
         raise ValueError(

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from dgps.lqg.forward import _check_pair, state_marginals
+from dgps.lqg.forward import check_pair, state_marginals
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy
 
 __all__ = ["kl_divergence", "kl_divergence_per_t", "policy_log_density_quadratic", "kl_terms", "kl_pieces"]
@@ -45,8 +45,8 @@ def kl_terms(K, k, cov, logdet, mu_x, S_x, q: LinearGaussianPolicy, batch_dims: 
 def kl_divergence_per_t(p: LinearGaussianPolicy, q: LinearGaussianPolicy,
                         dynamics: LinearGaussianDynamics) -> torch.Tensor:
     """Per-step KL(p||q) [M, T] (state marginals of p under `dynamics`)."""
-    _check_pair(p, dynamics)
-    _check_pair(q, dynamics)
+    check_pair(p, dynamics)
+    check_pair(q, dynamics)
     mu_x, S_x = state_marginals(p.K, p.k, p.cov, dynamics)
     return kl_terms(p.K, p.k, p.cov, p.logdet, mu_x, S_x, q)
 
