@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 
 from dgps.lqg import LinearGaussianDynamics, LinearGaussianPolicy
+from dgps.lqg.dual import KL_TOL
 from dgps.lqg.forward import state_marginals
 from dgps.lqg.kl import kl_divergence, kl_pieces
 from dgps.step_size import adapted_dualist_bounds
@@ -43,9 +44,18 @@ __all__ = ["SCHEMES", "BoundState", "dualist_bounds", "adapt_relative_bounds", "
 
 SCHEMES = ("fixed", "authors_scaled", "relative", "adaptive")
 
-# gap limits of the adaptive scheme: 1 - chi_rel in [GAP_MIN, GAP_MAX_GOOD], xi_rel - 1 in
-# [GAP_MIN, GAP_MAX_BAD]; the floor keeps a constraint alive so that it can widen again
-GAP_MIN = 0.01
+# The solver counts a bound as met within its relative tolerance KL_TOL: KL(p || g) <= chi (1 + tol),
+# KL(p || b) >= xi (1 - tol). A relative bound therefore acts only where the plain MDGPS step
+# violates it by more than that: chi_rel (1 + tol) < 1 and xi_rel (1 - tol) > 1, that is
+# chi_rel < CHI_REL_MAX (0.909) and xi_rel > XI_REL_MIN (1.111). Closer to 1 the update is the
+# plain MDGPS step, reported "met" (the 0.95 / 1.05 sweep in RESULTS.md).
+CHI_REL_MAX = 1.0 / (1.0 + KL_TOL)
+XI_REL_MIN = 1.0 / (1.0 - KL_TOL)
+# gap limits of the adaptive scheme: 1 - chi_rel in [GAP_MIN_GOOD, GAP_MAX_GOOD], xi_rel - 1 in
+# [GAP_MIN_BAD, GAP_MAX_BAD]; the floors (0.01 beyond the tolerance) keep a constraint acting, so
+# that it can widen again
+GAP_MIN_GOOD = 1.0 - CHI_REL_MAX + 0.01
+GAP_MIN_BAD = XI_REL_MIN - 1.0 + 0.01
 GAP_MAX_GOOD = 0.9
 GAP_MAX_BAD = 10.0
 
@@ -87,14 +97,14 @@ def adapt_relative_bounds(state: BoundState, cost_now: torch.Tensor, factor: flo
     worse = cost_now > state.last_cost
     fin = torch.isfinite(cost_now) & torch.isfinite(state.last_cost)
 
-    def step(gap, active, cap):
+    def step(gap, active, floor, cap):
         up = fin & improved & active
         down = fin & worse & active
         g = torch.where(up, gap * factor, torch.where(down, gap / factor, gap))
-        return g.clamp(GAP_MIN, cap)
+        return g.clamp(floor, cap)
 
-    good_gap = step(1.0 - state.chi_rel, state.good_active, GAP_MAX_GOOD)
-    bad_gap = step(state.xi_rel - 1.0, state.bad_active, GAP_MAX_BAD)
+    good_gap = step(1.0 - state.chi_rel, state.good_active, GAP_MIN_GOOD, GAP_MAX_GOOD)
+    bad_gap = step(state.xi_rel - 1.0, state.bad_active, GAP_MIN_BAD, GAP_MAX_BAD)
     return BoundState(1.0 - good_gap, 1.0 + bad_gap, cost_now)
 
 

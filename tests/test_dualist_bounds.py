@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from dgps.config import ConfigError
-from dgps.dualist_bounds import (BoundState, adapt_relative_bounds, constraint_activity, constraint_scales,
+from dgps.dualist_bounds import (GAP_MIN_BAD, GAP_MIN_GOOD, BoundState, adapt_relative_bounds, constraint_activity, constraint_scales,
                                  dualist_bounds)
 from dgps.lqg import LinearGaussianPolicy, dualist_update
+from dgps.lqg.dual import KL_TOL
 from dgps.lqg.kl import kl_divergence
 from dgps.lqg.testing import random_problem
 from dgps.mdgps import run
@@ -108,28 +109,58 @@ def test_relative_bad_bound_binds_and_is_met():
 
 
 def test_adaptive_rule_widens_after_gain_narrows_after_loss():
-    st = BoundState(torch.full((5,), 0.9, dtype=F64), torch.full((5,), 1.2, dtype=F64),
+    st = BoundState(torch.full((5,), 0.7, dtype=F64), torch.full((5,), 1.4, dtype=F64),
                     last_cost=torch.tensor([10.0, 10.0, 10.0, float("nan"), 10.0], dtype=F64),
                     good_active=torch.tensor([True, True, False, True, True]),
                     bad_active=torch.tensor([True, False, True, True, True]))
     now = torch.tensor([8.0, 12.0, 8.0, 8.0, 10.0], dtype=F64)
     new = adapt_relative_bounds(st, now, factor=2.0)
-    # good gaps 0.1: x2 (cheaper, active), /2 (dearer, active), kept (inactive), kept (nan), kept (equal)
-    assert torch.allclose(new.chi_rel, torch.tensor([0.8, 0.95, 0.9, 0.9, 0.9], dtype=F64))
-    # bad gaps 0.2: x2, kept (inactive), x2, kept (nan), kept (equal)
-    assert torch.allclose(new.xi_rel, torch.tensor([1.4, 1.2, 1.4, 1.2, 1.2], dtype=F64))
+    # good gaps 0.3: x2 (cheaper, active), /2 (dearer, active), kept (inactive), kept (nan), kept (equal)
+    assert torch.allclose(new.chi_rel, torch.tensor([0.4, 0.85, 0.7, 0.7, 0.7], dtype=F64))
+    # bad gaps 0.4: x2, kept (inactive), x2, kept (nan), kept (equal)
+    assert torch.allclose(new.xi_rel, torch.tensor([1.8, 1.4, 1.8, 1.4, 1.4], dtype=F64))
     assert torch.equal(new.last_cost, now)
     # the gaps stay inside their limits
-    wide = BoundState(torch.full((1,), 0.11, dtype=F64), torch.full((1,), 1.001, dtype=F64),
+    wide = BoundState(torch.full((1,), 0.11, dtype=F64), torch.full((1,), 1.13, dtype=F64),
                       torch.tensor([1.0], dtype=F64), torch.tensor([True]), torch.tensor([True]))
     w = adapt_relative_bounds(wide, torch.tensor([0.5], dtype=F64), 2.0)
     assert float(w.chi_rel) == pytest.approx(0.1)  # gap capped at 0.9
     n = adapt_relative_bounds(wide, torch.tensor([2.0], dtype=F64), 2.0)
-    assert float(n.xi_rel) == pytest.approx(1.01)  # gap floored at 0.01
+    assert float(n.xi_rel) == pytest.approx(1.0 + GAP_MIN_BAD)  # gap 0.065 floored
+    narrow = adapt_relative_bounds(BoundState(torch.full((1,), 0.85, dtype=F64), torch.full((1,), 1.2, dtype=F64),
+                                              torch.tensor([1.0], dtype=F64), torch.tensor([True]),
+                                              torch.tensor([True])), torch.tensor([2.0], dtype=F64), 2.0)
+    assert float(narrow.chi_rel) == pytest.approx(1.0 - GAP_MIN_GOOD)  # gap 0.075 floored
+    # ... and the floors lie beyond the solver's tolerance: a floored bound still acts
+    assert (1.0 - GAP_MIN_GOOD) * (1.0 + KL_TOL) < 1.0 < (1.0 + GAP_MIN_BAD) * (1.0 - KL_TOL)
     # the first call only records the cost
     first = adapt_relative_bounds(BoundState(torch.full((1,), 0.9, dtype=F64), torch.full((1,), 1.1, dtype=F64)),
                                   torch.tensor([3.0], dtype=F64), 2.0)
     assert float(first.chi_rel) == 0.9 and float(first.last_cost) == 3.0
+
+
+def test_relative_bad_bound_within_the_tolerance_leaves_the_plain_step():
+    """xi_rel = 1.05: the plain MDGPS step meets xi (1 - KL_TOL) already, so nu stays 0 and the
+    update is the plain step, reported met (why the config refuses xi_rel <= XI_REL_MIN)."""
+    dyn, cost, prior, _, bad = _problem()
+    eps = 0.05 * kl_divergence(prior, bad, dyn)
+    plain = dualist_update(dyn, cost, prior, eps=eps)
+    _, xi = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=None,
+                           bad=bad, xi_rel=1.05)
+    res = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=1e4, infeasible="cap")
+    act = constraint_activity(res.kl_good, None, res.omega, res.kl_bad, xi, res.nu, 0.1, 1e4)
+    assert bool((res.nu == 0).all()) and bool(act["bad_met"].all()) and not bool(act["bad_active"].any())
+    assert bool((res.kl_bad < xi).all())  # below the bound itself, within its tolerance
+    torch.testing.assert_close(res.policy.k, plain.policy.k, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("algo,field,value", [("dmdgps", "chi_rel", 0.95), ("dmdgps", "xi_rel", 1.05),
+                                              ("bmdgps", "xi_rel", 1.1)])
+@pytest.mark.parametrize("bounds", ["relative", "adaptive"])
+def test_relative_factors_within_the_tolerance_are_refused(algo, field, value, bounds):
+    with pytest.raises(ConfigError, match=f"algo.{field} = {value}.*never acts"):
+        small_config(f"algo={algo}", f"bounds={bounds}", f"algo.{field}={value}")
+    small_config("algo=bmdgps", f"bounds={bounds}", "algo.chi_rel=0.95")  # B-MDGPS has no good constraint
 
 
 def test_activity_flags():

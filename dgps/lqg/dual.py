@@ -72,7 +72,11 @@ from dgps.lqg.backends import resolve_backend, sweep_backend
 from dgps.lqg.forward import check_pair
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
-__all__ = ["dualist_update", "DualistResult", "evaluate_multipliers"]
+__all__ = ["dualist_update", "DualistResult", "evaluate_multipliers", "KL_TOL"]
+
+# relative tolerance of every constraint (eps, chi, xi) unless a caller passes another kl_tol;
+# a bound within it of what the update already reaches counts as met (docs/design.md 3.10)
+KL_TOL = 0.1
 
 log = logging.getLogger(__name__)
 
@@ -533,7 +537,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    prior: LinearGaussianPolicy, good: LinearGaussianPolicy | None = None,
                    bad: LinearGaussianPolicy | None = None, eps=None, chi=None, xi=None, *,
                    max_omega: float = 0.1, max_nu: float = 2.0, min_eta: float = 1e-8,
-                   max_eta: float = 1e16, kl_tol: float = 0.1, eta_init=None,
+                   max_eta: float = 1e16, kl_tol: float = KL_TOL, eta_init=None,
                    omega_init=None, nu_init=None,
                    n_eta: int = 8, n_eta_pair: int = 3, n_eta_warm: int = 4,
                    warm_eta_decades: float = 1.5, max_eta_sweeps: int = 12,
