@@ -7,7 +7,8 @@ Each seed is one fresh `python -m dgps.train OVERRIDES seed=S record=false figur
 progress=false hydra.run.dir=OUT/<variant>/sS` process. From every run's metrics.csv it prints
 per seed the first iteration at which the global policy's mean final distance on the training
 conditions (final_dist_train) and the local controllers' samples' (sample_dist_train, where the
-run writes it) is below 0.10 m and 0.05 m, the last iteration's train and test distances and
+run writes it) is below 0.10 m and 0.05 m, how many seeds have every training condition's
+samples below them (the largest sample_dist_c<i>), the last iteration's train and test distances and
 the median seconds per iteration; over seeds the means with 95 % Student-t intervals and how
 many seeds reach each threshold; the mean learning curve; and, with a baseline, both medians
 side by side with their ratio (current / baseline: below 1 the current tree learns in fewer
@@ -109,6 +110,20 @@ def by_iteration(table: dict[str, np.ndarray], name: str) -> np.ndarray:
     return out
 
 
+def worst_condition_curve(table: dict[str, np.ndarray]) -> np.ndarray | None:
+    """Per iteration, the largest of the training conditions' mean sample distances
+    (sample_dist_c<i>): below a threshold exactly when every condition's samples are. NaN where
+    a condition has no value; None when the run wrote no per-condition columns."""
+    names = sorted(k for k in table if re.fullmatch(r"sample_dist_c\d+", k))
+    if not names:
+        return None
+    cols = np.stack([by_iteration(table, k) for k in names])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        worst = np.max(cols, axis=0)  # NaN in any condition gives NaN: not "every condition below"
+    return worst
+
+
 def iterations_to(curve: np.ndarray, threshold: float) -> int | None:
     """First iteration whose value is below `threshold` (NaN never is); None: never."""
     hit = np.flatnonzero(np.asarray(curve, dtype=float) < threshold)  # NaN < x is False
@@ -126,15 +141,19 @@ def seed_stats(table: dict[str, np.ndarray], thresholds=THRESHOLDS) -> dict:
     the last iteration's distances, the median seconds per iteration (iteration 0, which also
     trains the initial policy and compiles kernels, left out when there are later ones)."""
     train, test, samples = (by_iteration(table, c) for c in CURVES)
+    worst = worst_condition_curve(table)
     sec = by_iteration(table, "seconds_iteration")
     n = len(train)
     later = sec[1:] if n > 1 else sec
     has_global, has_samples = np.isfinite(train).any(), np.isfinite(samples).any()
+    has_worst = worst is not None and np.isfinite(worst).any()
     return {
         "iterations": int(np.isfinite(table.get("iteration", np.arange(n_rows(table), dtype=float))).sum()),
         "reach": {
             "global": {f"{t:.2f}": iterations_to(train, t) for t in thresholds} if has_global else None,
             "samples": {f"{t:.2f}": iterations_to(samples, t) for t in thresholds} if has_samples else None,
+            "samples_every": ({f"{t:.2f}": iterations_to(worst, t) for t in thresholds}
+                              if has_worst else None),
         },
         "final_dist_train": float(train[-1]) if n else math.nan,
         "final_dist_test": float(test[-1]) if n else math.nan,
@@ -222,7 +241,7 @@ def summarize_variant(runs: list[RunResult], thresholds=THRESHOLDS) -> dict:
         # None where no seed has any value of that column
         "reached": {kind: ({k: count_reached((s["reach"][kind] or {}).get(k) for s in st) for k in keys}
                            if any(s["reach"][kind] is not None for s in st) else None)
-                    for kind in ("global", "samples")},
+                    for kind in ("global", "samples", "samples_every")},
         "curves": mean_curves([r.table for r in good]),
     }
 
@@ -298,8 +317,9 @@ def format_variant(v: Variant, summary: dict, thresholds=THRESHOLDS) -> str:
                            fmt_interval(iv["median_seconds_iteration"], ".2f")]]),
             ""]
     reach_rows = []
-    for kind, label in (("global", "global policy (final_dist_train)"), ("samples", "local samples (sample_dist_train)")):
-        c = summary["reached"][kind]
+    for kind, label in (("global", "global policy (final_dist_train)"), ("samples", "local samples (sample_dist_train)"),
+                        ("samples_every", "every condition's samples (max of sample_dist_c<i>)")):
+        c = summary["reached"].get(kind)
         reach_rows.append([label] + (["n/a (no values)"] * len(keys) if c is None
                                      else [f"{c[k][0]} of {c[k][1]} seeds" for k in keys]))
     out.append(format_table(["reaches"] + [f"< {k} m" for k in keys], reach_rows))

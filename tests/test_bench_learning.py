@@ -3,6 +3,7 @@ and its argument checks; no training run."""
 import csv
 import json
 import math
+import re
 import sys
 import textwrap
 
@@ -63,7 +64,23 @@ def test_seed_without_any_value_of_a_column_has_no_thresholds(tmp_path):
     s = L.seed_stats(t)
     assert s["reach"]["global"] is None and s["reach"]["samples"] is None
     summary = L.summarize_variant([L.RunResult(0, "ok", table=t)])
-    assert summary["reached"] == {"global": None, "samples": None}
+    assert summary["reached"] == {"global": None, "samples": None, "samples_every": None}
+
+
+def test_every_condition_reaches_only_when_the_worst_one_does(tmp_path):
+    """The trajectory-optimization goal: every training condition's samples below the threshold;
+    the mean can be below while one condition is not, and an empty cell is not below."""
+    t = run_table(tmp_path, "c", final_dist_train=[None] * 4, sample_dist_train=[0.3, 0.04, 0.03, 0.02],
+                  sample_dist_c0=[0.5, 0.01, 0.01, 0.01], sample_dist_c1=[0.1, 0.07, None, 0.03])
+    np.testing.assert_allclose(L.worst_condition_curve(t)[[0, 1, 3]], [0.5, 0.07, 0.03])
+    assert math.isnan(L.worst_condition_curve(t)[2])
+    s = L.seed_stats(t)
+    assert s["reach"]["samples"] == {"0.10": 1, "0.05": 1}
+    assert s["reach"]["samples_every"] == {"0.10": 1, "0.05": 3}
+    assert L.worst_condition_curve(run_table(tmp_path, "d", final_dist_train=[0.1])) is None
+    v = L.Variant("current", "fake", tmp_path, [], runs=[L.RunResult(0, "ok", table=t)])
+    text = L.format_variant(v, L.summarize_variant(v.runs))
+    assert re.search(r"\| every condition's samples \(max of sample_dist_c<i>\) \| +1 of 1 seeds \| +1 of 1 seeds \|", text)
 
 
 def test_by_iteration_places_rows_by_their_iteration_number(tmp_path):
