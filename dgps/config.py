@@ -399,15 +399,15 @@ def validate(c: Config) -> None:
         _fail("algo.xi_rel", a.xi_rel, "must be >= 1")
     if a.dualist_bounds in ("relative", "adaptive"):
         # within the solver's tolerance the plain MDGPS step already meets a relative bound
-        from dgps.dualist_bounds import CHI_REL_MAX, XI_REL_MIN
+        from dgps.dualist_bounds import CHI_REL_MAX, KL_TOL, XI_REL_MIN
 
         if a.use_good and not a.chi_rel < CHI_REL_MAX:
             _fail("algo.chi_rel", a.chi_rel, f"must be < {CHI_REL_MAX:.4f} with algo.dualist_bounds="
-                  f"{a.dualist_bounds} (1 / (1 + the solver's KL tolerance 0.1): closer to 1 the "
+                  f"{a.dualist_bounds} (1 / (1 + the solver's KL tolerance {KL_TOL:g}): closer to 1 the "
                   "good constraint never acts)")
         if a.use_bad and not a.xi_rel > XI_REL_MIN:
             _fail("algo.xi_rel", a.xi_rel, f"must be > {XI_REL_MIN:.4f} with algo.dualist_bounds="
-                  f"{a.dualist_bounds} (1 / (1 - the solver's KL tolerance 0.1): closer to 1 the "
+                  f"{a.dualist_bounds} (1 / (1 - the solver's KL tolerance {KL_TOL:g}): closer to 1 the "
                   "bad constraint never acts)")
     if not a.adapt_factor > 1:
         _fail("algo.adapt_factor", a.adapt_factor, "must be > 1")

@@ -145,7 +145,7 @@ def dualist_bounds(scheme: str, *, T: int, chi: float, xi: float, reference: Lin
 
 def constraint_activity(kl_good: torch.Tensor, chi: torch.Tensor | None, omega: torch.Tensor,
                         kl_bad: torch.Tensor, xi: torch.Tensor | None, nu: torch.Tensor,
-                        max_omega: float, max_nu: float, tol: float = 0.1) -> dict[str, torch.Tensor]:
+                        max_omega: float, max_nu: float, tol: float = KL_TOL) -> dict[str, torch.Tensor]:
     """Per-condition [M] bool flags of what each dualist constraint did in one update.
 
     active: its multiplier > 0 (it changed the solution); met: the bound holds to the solver's
