@@ -126,7 +126,7 @@ class _Problem:
         self._root_idx = torch.arange(dyn.M, device=dyn.F.device)
         self._ref_cols = {"good": 1 if good is not None else None,
                           "bad": (2 if good is not None else 1) if bad is not None else None}
-        # the callers resolve "auto" (`resolve_backend`); any other name is the torch sweep, as before
+        # the callers resolve "auto" (`resolve_backend`); any other name is the torch sweep
         self.sweep = sweep_backend("warp" if backend == "warp" else "torch")(self)
 
     @property
