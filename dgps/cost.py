@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 _KINDS = ("sqrt", "lorentzian")
-_CURVATURES = ("auto", "exact", "psd")
+_CURVATURES = ("auto", "exact", "psd", "majorize")
 _BACKENDS = ("analytic", "fcl")
 
 
@@ -62,8 +62,9 @@ class CostConfig:
     hinge_length: length scale ell of the hinge's Gauss-Newton curvature w/ell n n' (None: d_safe;
         0 or inf: no curvature). See `ReachingCost.expand`.
     curvature: "exact" keeps the autograd Hessian of the smooth part, "psd" clips its negative
-        eigenvalues (needed for the non-convex Lorentzian), "auto" = exact for sqrt, psd for
-        lorentzian.
+        eigenvalues (needed for the non-convex Lorentzian), "majorize" replaces the rho term's
+        Hessian by that of its tangent quadratic upper bound, whose minimizer is the target
+        (see `ReachingCost.expand`), "auto" = exact for sqrt, psd for lorentzian.
     distance: "analytic" (torch) or "fcl" (python-fcl through `physics.distance`).
     """
 
@@ -217,6 +218,7 @@ class ReachingCost:
         if 0 < ell < math.inf:
             self._hinge_k = 1.0 / ell  # times the hinge weight
         self._psd = c.curvature == "psd" or (c.curvature == "auto" and c.kind == "lorentzian")
+        self._majorize = c.curvature == "majorize"
         from physics.distance import CylinderObstacle
 
         # the cylinder in the obstacle's own frame (o = ee - obstacle position)
@@ -276,6 +278,22 @@ class ReachingCost:
         arg = prm[..., 3] + r2
         rho = torch.sqrt(arg) if self.config.kind == "sqrt" else torch.log(arg)
         return prm[..., 0] * rho + prm[..., 1] * r2
+
+    def _majorizer_hessian(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
+        """Hessian [P, p, p] of the target term's tangent quadratic upper bound at g [P, p].
+
+        With s = sum_k w_k g_k^2 (W = diag(g_weights)), the term is w_rho phi(gamma + s) + w_quad s
+        with phi = sqrt or log, concave: phi(gamma + s) <= phi(gamma + s0) + phi'(gamma + s0) (s - s0).
+        The right side is quadratic in g, equals the term and its gradient at g0, lies above it
+        everywhere, and has its minimum at g = 0 (the target); its Hessian is
+        2 (w_rho phi'(gamma + s0) + w_quad) W. The exact Hessian has almost no curvature along g0
+        itself (sqrt: w_rho gamma / (gamma + s0)^1.5), so its model decreases linearly through the
+        target and past it."""
+        gw = torch.tensor(self._g_weights, dtype=g.dtype, device=g.device)
+        arg = prm[..., 3] + (gw * g * g).sum(-1)
+        dphi = 0.5 / torch.sqrt(arg) if self.config.kind == "sqrt" else 1.0 / arg
+        scale = 2.0 * (prm[..., 0] * dphi + prm[..., 1])
+        return scale[:, None, None] * torch.diag(gw)
 
     def _smooth(self, x: torch.Tensor, u: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
         """Smooth part (target and control terms) of every point."""
@@ -383,7 +401,9 @@ class ReachingCost:
             rows = [torch.autograd.grad(grad_g[:, k].sum(), gv, retain_graph=k + 1 < p)[0] for k in range(p)]
         H_g = torch.stack(rows, 1)
         H_g = 0.5 * (H_g + H_g.mT)
-        if self._psd:  # the smooth part is separable in g and u: projecting the g block suffices
+        if self._majorize:
+            H_g = self._majorizer_hessian(gv.detach(), prm)
+        elif self._psd:  # the smooth part is separable in g and u: projecting the g block suffices
             ev, V = torch.linalg.eigh(H_g)
             H_g = (V * ev.clamp_min(0.0)[..., None, :]) @ V.mT
             H_g = 0.5 * (H_g + H_g.mT)

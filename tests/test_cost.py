@@ -306,3 +306,40 @@ def test_expansion_at_paper_size_runs():
     x, u = _points(PLANAR, 4, 6, 500, seed=12)
     qc = cost.expand(x, u)
     assert tuple(qc.L.shape) == (4, 500, 15, 15)
+
+
+@pytest.mark.parametrize("layout,kind", [(PLANAR, "sqrt"), (PLANAR, "lorentzian"), (ARM, "sqrt"), (ARM, "lorentzian")])
+def test_majorized_model_is_tangent_upper_bound_with_minimum_at_target(layout, kind):
+    # target term only (no hinge, no control): the model around every sample point must equal the
+    # cost and its gradient there, lie above the cost everywhere in g, and be lowest at g = 0
+    kw = dict(kind=kind, w3=0.0, w6=0.0, w7=0.0, curvature="majorize", gamma1=1e-4, gamma2=1e-4)
+    cost = _cost(layout, **kw)
+    exact = _cost(layout, **{**kw, "curvature": "exact"})
+    x, u = _points(layout, 1, 3, 4, seed=9)
+    ex = cost.expand(x, u, per_sample=True)
+    ref = exact.expand(x, u, per_sample=True)
+    z0 = torch.cat([x, u], -1)
+    fin = _final_mask(x.shape[:-1])
+    torch.testing.assert_close(_model(ex.L, ex.l, ex.c, z0), cost.evaluate(x, u, fin), rtol=1e-12, atol=1e-9)
+    grad = (ex.L @ z0[..., None])[..., 0] + ex.l
+    grad_ref = (ref.L @ z0[..., None])[..., 0] + ref.l
+    torch.testing.assert_close(grad, grad_ref, rtol=1e-10, atol=1e-8)
+    assert torch.linalg.eigvalsh(ex.L).min() >= 0
+    gs = layout.g_slice
+    gen = torch.Generator().manual_seed(10)
+    for scale in (0.01, 0.3, 3.0):  # random g near and far from the expansion point
+        x2 = x.clone()
+        x2[..., gs] = x[..., gs] + scale * torch.randn(x[..., gs].shape, generator=gen, dtype=F64)
+        z2 = torch.cat([x2, u], -1)
+        assert (_model(ex.L, ex.l, ex.c, z2) >= cost.evaluate(x2, u, fin) - 1e-9).all()
+    # the model's minimizer in g (everything else held) is the target g = 0 ...
+    Lg, lg = ex.L[..., gs, gs], (ex.L[..., gs, :] @ z0[..., None])[..., 0] - (ex.L[..., gs, gs] @ x[..., gs, None])[..., 0] + ex.l[..., gs]
+    g_star = -torch.linalg.solve(Lg, lg)
+    torch.testing.assert_close(g_star, torch.zeros_like(g_star), rtol=0, atol=1e-10)
+    # ... while the exact Hessian's lies beyond it: with almost no curvature along g0 itself, the
+    # model's minimum is about w_rho / (2 w_quad) past the target (planar3: 1e4 / 100 = 100 m at
+    # the final step; arm7's larger quadratic weight: 0.5 m)
+    Lr = ref.L[..., gs, gs] + 1e-12 * torch.eye(gs.stop - gs.start, dtype=F64)
+    lr = (ref.L[..., gs, :] @ z0[..., None])[..., 0] - (ref.L[..., gs, gs] @ x[..., gs, None])[..., 0] + ref.l[..., gs]
+    if kind == "sqrt" and layout.planar:
+        assert (torch.linalg.solve(Lr, -lr).norm(dim=-1) > 3 * x[..., gs].norm(dim=-1)).any()
