@@ -60,6 +60,7 @@ algo:
   train_policy: true       # step 9; algo=trajopt has no global policy
   sample_from: local       # step 3's samples: the local controllers (Algorithm 1) or the global policy (global: on-policy MDGPS)
   clip_targets: true       # supervised targets clipped to the torque limits (the simulator applies no more)
+  kl_tol: 0.1              # the dual solver's relative tolerance on eps, chi and xi (dgps/lqg/dual.py)
 
 dynamics:
   n_clusters: 20

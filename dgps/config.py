@@ -55,7 +55,7 @@ class CostConfig:
     w7_final: float = MISSING  # control cost at the final step (the paper has none)
     g_weights: Optional[list[float]] = MISSING  # per-component weights of |g|^2 (None: all 1)
     hinge_length: Optional[float] = MISSING  # hinge Gauss-Newton curvature length (None: d_safe; 0: none)
-    curvature: str = MISSING  # "auto" | "exact" | "psd" (see dgps.cost)
+    curvature: str = MISSING  # "auto" | "exact" | "psd" | "majorize" (see dgps.cost)
     distance: str = MISSING  # "analytic" | "fcl" signed distance in the cost
 
 
@@ -137,6 +137,9 @@ class AlgoConfig:
     train_policy: bool = MISSING  # step 9 (false: no global policy, algo=trajopt)
     sample_from: str = MISSING  # step 3's samples: the local controllers (Algorithm 1) or the global policy (on-policy)
     clip_targets: bool = MISSING  # supervised targets clipped to the torque limits the simulator applies
+    # the dual solver's relative tolerance on every KL bound (eps, chi, xi): a bound within it counts
+    # as met, so relative bounds act only for chi_rel < 1 / (1 + kl_tol), xi_rel > 1 / (1 - kl_tol)
+    kl_tol: float = MISSING
 
 
 @dataclass
@@ -362,7 +365,7 @@ def validate(c: Config) -> None:
             _fail("task.cost.g_weights", t.cost.g_weights, "finite weights >= 0")
     if t.cost.hinge_length is not None:
         _nonneg("task.cost.hinge_length", t.cost.hinge_length)
-    _choice("task.cost.curvature", t.cost.curvature, ("auto", "exact", "psd"))
+    _choice("task.cost.curvature", t.cost.curvature, ("auto", "exact", "psd", "majorize"))
     _choice("task.cost.distance", t.cost.distance, ("analytic", "fcl"))
     if not t.policy.hidden or any(h < 1 for h in t.policy.hidden):
         _fail("task.policy.hidden", t.policy.hidden, "a non-empty list of positive layer widths")
@@ -397,18 +400,20 @@ def validate(c: Config) -> None:
         _fail("algo.chi_rel", a.chi_rel, "must be in (0, 1]")
     if not a.xi_rel >= 1:
         _fail("algo.xi_rel", a.xi_rel, "must be >= 1")
+    if not 0 < a.kl_tol <= 0.5:
+        _fail("algo.kl_tol", a.kl_tol, "must be in (0, 0.5]")
     if a.dualist_bounds in ("relative", "adaptive"):
         # within the solver's tolerance the plain MDGPS step already meets a relative bound
-        from dgps.dualist_bounds import CHI_REL_MAX, KL_TOL, XI_REL_MIN
+        from dgps.dualist_bounds import chi_rel_max, xi_rel_min
 
-        if a.use_good and not a.chi_rel < CHI_REL_MAX:
-            _fail("algo.chi_rel", a.chi_rel, f"must be < {CHI_REL_MAX:.4f} with algo.dualist_bounds="
-                  f"{a.dualist_bounds} (1 / (1 + the solver's KL tolerance {KL_TOL:g}): closer to 1 the "
-                  "good constraint never acts)")
-        if a.use_bad and not a.xi_rel > XI_REL_MIN:
-            _fail("algo.xi_rel", a.xi_rel, f"must be > {XI_REL_MIN:.4f} with algo.dualist_bounds="
-                  f"{a.dualist_bounds} (1 / (1 - the solver's KL tolerance {KL_TOL:g}): closer to 1 the "
-                  "bad constraint never acts)")
+        if a.use_good and not a.chi_rel < chi_rel_max(a.kl_tol):
+            _fail("algo.chi_rel", a.chi_rel, f"must be < {chi_rel_max(a.kl_tol):.4f} with algo.dualist_bounds="
+                  f"{a.dualist_bounds} (1 / (1 + algo.kl_tol = {a.kl_tol:g}, the solver's KL tolerance): "
+                  "closer to 1 the good constraint never acts)")
+        if a.use_bad and not a.xi_rel > xi_rel_min(a.kl_tol):
+            _fail("algo.xi_rel", a.xi_rel, f"must be > {xi_rel_min(a.kl_tol):.4f} with algo.dualist_bounds="
+                  f"{a.dualist_bounds} (1 / (1 - algo.kl_tol = {a.kl_tol:g}, the solver's KL tolerance): "
+                  "closer to 1 the bad constraint never acts)")
     if not a.adapt_factor > 1:
         _fail("algo.adapt_factor", a.adapt_factor, "must be > 1")
     _positive("algo.min_step_mult", a.min_step_mult)

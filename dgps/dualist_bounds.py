@@ -40,22 +40,39 @@ from dgps.lqg.kl import kl_divergence, kl_pieces
 from dgps.step_size import adapted_dualist_bounds
 
 __all__ = ["SCHEMES", "BoundState", "dualist_bounds", "adapt_relative_bounds", "constraint_activity",
-           "constraint_scales"]
+           "constraint_scales", "chi_rel_max", "xi_rel_min", "gap_floors"]
 
 SCHEMES = ("fixed", "authors_scaled", "relative", "adaptive")
 
-# The solver counts a bound as met within its relative tolerance KL_TOL: KL(p || g) <= chi (1 + tol),
+# The solver counts a bound as met within its relative tolerance tol (algo.kl_tol, default KL_TOL):
+# KL(p || g) <= chi (1 + tol),
 # KL(p || b) >= xi (1 - tol). A relative bound therefore acts only where the plain MDGPS step
 # violates it by more than that: chi_rel (1 + tol) < 1 and xi_rel (1 - tol) > 1, that is
-# chi_rel < CHI_REL_MAX (0.909) and xi_rel > XI_REL_MIN (1.111). Closer to 1 the update is the
-# plain MDGPS step, reported "met" (the 0.95 / 1.05 sweep in RESULTS.md).
-CHI_REL_MAX = 1.0 / (1.0 + KL_TOL)
-XI_REL_MIN = 1.0 / (1.0 - KL_TOL)
-# gap limits of the adaptive scheme: 1 - chi_rel in [GAP_MIN_GOOD, GAP_MAX_GOOD], xi_rel - 1 in
-# [GAP_MIN_BAD, GAP_MAX_BAD]; the floors (0.01 beyond the tolerance) keep a constraint acting, so
-# that it can widen again
-GAP_MIN_GOOD = 1.0 - CHI_REL_MAX + 0.01
-GAP_MIN_BAD = XI_REL_MIN - 1.0 + 0.01
+# chi_rel < chi_rel_max(tol) and xi_rel > xi_rel_min(tol) (0.909 and 1.111 at tol = 0.1). Closer to
+# 1 the update is the plain MDGPS step, reported "met" (the 0.95 / 1.05 sweep in RESULTS.md).
+
+
+def chi_rel_max(tol: float = KL_TOL) -> float:
+    """The largest chi_rel that can act under the solver's relative tolerance tol: 1 / (1 + tol)."""
+    return 1.0 / (1.0 + tol)
+
+
+def xi_rel_min(tol: float = KL_TOL) -> float:
+    """The smallest xi_rel that can act under the solver's relative tolerance tol: 1 / (1 - tol)."""
+    return 1.0 / (1.0 - tol)
+
+
+def gap_floors(tol: float = KL_TOL) -> tuple[float, float]:
+    """The adaptive scheme's smallest gaps (1 - chi_rel, xi_rel - 1) under tolerance tol: 0.01
+    beyond where the constraint stops acting, so that it keeps acting and can widen again."""
+    return 1.0 - chi_rel_max(tol) + 0.01, xi_rel_min(tol) - 1.0 + 0.01
+
+
+CHI_REL_MAX = chi_rel_max()
+XI_REL_MIN = xi_rel_min()
+# gap limits of the adaptive scheme at the default tolerance: 1 - chi_rel in [GAP_MIN_GOOD,
+# GAP_MAX_GOOD], xi_rel - 1 in [GAP_MIN_BAD, GAP_MAX_BAD]
+GAP_MIN_GOOD, GAP_MIN_BAD = gap_floors()
 GAP_MAX_GOOD = 0.9
 GAP_MAX_BAD = 10.0
 
@@ -83,13 +100,15 @@ class BoundState:
         return cls(**d)
 
 
-def adapt_relative_bounds(state: BoundState, cost_now: torch.Tensor, factor: float) -> BoundState:
+def adapt_relative_bounds(state: BoundState, cost_now: torch.Tensor, factor: float,
+                          tol: float = KL_TOL) -> BoundState:
     """One step of the adaptive scheme: `state` set at the last iteration, `cost_now` [M] the mean
     total cost of this iteration's samples (drawn from the controller that update produced).
 
     A gap widens (x factor) where the cost went down and its constraint was active, narrows
     (/ factor) where the cost went up, and stays where the constraint was slack or the cost is
-    not finite.
+    not finite. Gaps stay within [gap_floors(tol), (GAP_MAX_GOOD, GAP_MAX_BAD)], tol the solver's
+    relative KL tolerance.
     """
     if state.last_cost is None:
         return BoundState(state.chi_rel, state.xi_rel, cost_now)
@@ -103,8 +122,9 @@ def adapt_relative_bounds(state: BoundState, cost_now: torch.Tensor, factor: flo
         g = torch.where(up, gap * factor, torch.where(down, gap / factor, gap))
         return g.clamp(floor, cap)
 
-    good_gap = step(1.0 - state.chi_rel, state.good_active, GAP_MIN_GOOD, GAP_MAX_GOOD)
-    bad_gap = step(state.xi_rel - 1.0, state.bad_active, GAP_MIN_BAD, GAP_MAX_BAD)
+    floor_good, floor_bad = gap_floors(tol)
+    good_gap = step(1.0 - state.chi_rel, state.good_active, floor_good, GAP_MAX_GOOD)
+    bad_gap = step(state.xi_rel - 1.0, state.bad_active, floor_bad, GAP_MAX_BAD)
     return BoundState(1.0 - good_gap, 1.0 + bad_gap, cost_now)
 
 

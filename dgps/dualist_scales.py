@@ -30,7 +30,7 @@ def scales(cfg) -> tuple[list[tuple[str, dict[str, float]]], dict[str, float]]:
     good_idx, bad_idx = select_good_bad(samples.cost, cfg.algo.n_good, cfg.algo.n_bad, samples.usable())
     T, a = cfg.horizon, cfg.algo
     eps = a.base_kl_step * T
-    plain = dualist_update(dyn, cost, st.local, eps=eps, backend=comp.accel.sweep).policy
+    plain = dualist_update(dyn, cost, st.local, eps=eps, kl_tol=a.kl_tol, backend=comp.accel.sweep).policy
     c = a.good_bad_cov
     cases = (
         (f"KL(p_i || g), g open loop, {c:g} I (authors)", st.local, fit_good_bad(samples, good_idx, "open_loop", c, st.local)),

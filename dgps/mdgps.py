@@ -436,7 +436,7 @@ def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
                                            a.min_step_mult, a.max_step_mult)
     bounds = st.bounds
     if bounds is not None and gb.used:  # adaptive: last update's effect
-        bounds = adapt_relative_bounds(bounds, _mean_sample_cost(samples), a.adapt_factor)
+        bounds = adapt_relative_bounds(bounds, _mean_sample_cost(samples), a.adapt_factor, a.kl_tol)
     return StepSize(step_mult, a.base_kl_step * step_mult * T, bounds, lc.get("bad", lc.get("cur")), lc.get("cur"))
 
 
@@ -452,7 +452,7 @@ def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
     if a.dualist_bounds in ("relative", "adaptive") and gb.used:
         # the bounds are relative to where the plain MDGPS step would end (dgps/dualist_bounds.py)
         plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback,
-                               backend=comp.accel.sweep)
+                               kl_tol=a.kl_tol, backend=comp.accel.sweep)
         reference = _keep_failed(plain.policy, st.local, plain.ok if plain.ok is not None else ok_all(M))
         if a.good_bad_model == "local":  # g and b re-centred on that step instead of on p_i
             gb = GoodBad(None if gb.good is None else good_bad.recentred_local(samples, gb.good_idx, reference),
@@ -465,7 +465,8 @@ def solve_local(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
         xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step.step_mult,
         cost_bad=step.cost_bad, cost_current=step.cost_current)
     res = dualist_update(dyn, cost, pbar, gb.good, gb.bad, eps=step.eps, chi=chi, xi=xi, max_omega=a.max_omega,
-                         max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback, backend=comp.accel.sweep,
+                         max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback, kl_tol=a.kl_tol,
+                         backend=comp.accel.sweep,
                          **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
     ok = res.ok if res.ok is not None else ok_all(M)
     if bounds is not None:  # what the adaptive rule judges at the next iteration

@@ -40,7 +40,8 @@ def iteration_metrics(comp, k: int, samples, ro, step, sol, sl_loss: float, dist
         "n_passes": int(res.n_passes),
     }
     a = cfg.algo
-    act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, xi, res.nu, a.max_omega, a.max_nu)
+    act = constraint_activity(res.kl_good, chi, res.omega, res.kl_bad, xi, res.nu, a.max_omega, a.max_nu,
+                              tol=a.kl_tol)
     for name, dist_ in (("good", gb.good), ("bad", gb.bad)):
         if dist_ is not None:
             for what in ("active", "met", "capped"):

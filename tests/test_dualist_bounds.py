@@ -9,7 +9,7 @@ import torch
 
 from dgps.config import ConfigError
 from dgps.dualist_bounds import (GAP_MIN_BAD, GAP_MIN_GOOD, BoundState, adapt_relative_bounds, constraint_activity, constraint_scales,
-                                 dualist_bounds)
+                                 dualist_bounds, gap_floors)
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.lqg.dual import KL_TOL
 from dgps.lqg.kl import kl_divergence
@@ -152,6 +152,39 @@ def test_relative_bad_bound_within_the_tolerance_leaves_the_plain_step():
     assert bool((res.nu == 0).all()) and bool(act["bad_met"].all()) and not bool(act["bad_active"].any())
     assert bool((res.kl_bad < xi).all())  # below the bound itself, within its tolerance
     torch.testing.assert_close(res.policy.k, plain.policy.k, rtol=1e-6, atol=1e-9)
+
+
+def test_a_tighter_tolerance_lets_the_same_mild_bad_bound_act():
+    """The same xi_rel = 1.05 as above with kl_tol = 0.01: nu > 0, and the bound holds to that
+    tolerance (the plain step does not meet it)."""
+    tol = 0.01
+    dyn, cost, prior, _, bad = _problem()
+    eps = 0.05 * kl_divergence(prior, bad, dyn)
+    plain = dualist_update(dyn, cost, prior, eps=eps, kl_tol=tol)
+    _, xi = dualist_bounds("relative", T=30, chi=0.4, xi=60.0, reference=plain.policy, dynamics=dyn, good=None,
+                           bad=bad, xi_rel=1.05)
+    res = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=1e4, infeasible="cap", kl_tol=tol)
+    act = constraint_activity(res.kl_good, None, res.omega, res.kl_bad, xi, res.nu, 0.1, 1e4, tol=tol)
+    assert bool((res.nu > 0).all()) and bool(act["bad_active"].all()) and bool(act["bad_met"].all())
+    assert bool((res.kl_bad >= (1 - tol) * xi).all())
+    assert not bool((kl_divergence(plain.policy, bad, dyn) >= (1 - tol) * xi).any())  # the plain step fails it
+
+
+def test_the_tolerance_sets_the_refused_band_and_the_adaptive_floors():
+    small_config("algo=dmdgps", "bounds=relative", "algo.kl_tol=0.02", "algo.chi_rel=0.95", "algo.xi_rel=1.05")
+    with pytest.raises(ConfigError, match="algo.xi_rel = 1.01.*kl_tol = 0.02.*never acts"):
+        small_config("algo=bmdgps", "bounds=relative", "algo.kl_tol=0.02", "algo.xi_rel=1.01")
+    with pytest.raises(ConfigError, match="algo.kl_tol"):
+        small_config("algo.kl_tol=0.0")
+    for tol in (0.02, 0.1, 0.3):
+        floor_good, floor_bad = gap_floors(tol)
+        assert (1.0 - floor_good) * (1.0 + tol) < 1.0 < (1.0 + floor_bad) * (1.0 - tol)
+    st = BoundState(torch.full((1,), 0.97, dtype=F64), torch.full((1,), 1.03, dtype=F64),
+                    torch.tensor([1.0], dtype=F64), torch.tensor([True]), torch.tensor([True]))
+    worse = torch.tensor([2.0], dtype=F64)
+    # at the default tolerance the narrowed gaps are floored beyond 0.1, at 0.02 they may stay small
+    assert float(adapt_relative_bounds(st, worse, 1.5).xi_rel) == pytest.approx(1.0 + GAP_MIN_BAD)
+    assert float(adapt_relative_bounds(st, worse, 1.5, tol=0.02).xi_rel) == pytest.approx(1.0 + gap_floors(0.02)[1])
 
 
 @pytest.mark.parametrize("algo,field,value", [("dmdgps", "chi_rel", 0.95), ("dmdgps", "xi_rel", 1.05),
