@@ -155,3 +155,16 @@ def test_yaml_task_matches_the_task_module_defaults(task):
                [(list(map(float, x.q0)), list(map(float, x.target)), list(map(float, x.obstacle))) for x in want]
     for w in ("kind", "w1", "w2", "w3", "w4", "w5", "w6", "w7", "gamma1", "gamma2", "d_safe"):
         assert getattr(c.cost, w) == getattr(ref.cost, w), w
+
+
+@pytest.mark.parametrize("task,final", [("planar3", (1.0e4, 50.0, 2.0e6)), ("arm7", (300.0, 300.0, 500.0))])
+def test_trajopt_weighs_the_final_step_as_a_stage_step_and_the_paper_preset_restores_it(task, final):
+    c = to_typed(compose_dict([f"task={task}", "algo=trajopt"])).task.cost
+    assert (c.w1, c.w2, c.w3) == (c.w4, c.w5, c.w6)
+    assert (c.w1, c.w2, c.w3) != final
+    mdgps = to_typed(compose_dict([f"task={task}", "algo=mdgps"])).task.cost
+    assert (mdgps.w1, mdgps.w2, mdgps.w3) == final  # the other algorithms keep the task's final weights
+    paper = to_typed(compose_dict([f"task={task}", "algo=trajopt", "preset=paper"])).task.cost
+    assert (paper.w1, paper.w2, paper.w3) == final
+    own = to_typed(compose_dict([f"task={task}", "algo=trajopt", "task.cost.w1=7.0"])).task.cost
+    assert own.w1 == 7.0 and own.w2 == c.w5

@@ -6,9 +6,11 @@ when the loop stops learning, not when it learns a little slower.
   defaults every seed is under 0.10 m by iterations 5-9 and under 0.05 m by 5-14 (seed 0: 0.06 m
   at iteration 9, 0.044 m at 12). The bound, under 0.10 m at one of iterations 9-11 on seed 0,
   is what "the policy reaches the target" means at the issue's tolerance of 0.1 m.
-- trajopt: the samples' mean final distance (exploration noise included) falls from 1.4 m to
-  0.23-0.34 m by iteration 15 on seeds 0-2 and is still falling; the bound 0.5 m on seed 0
-  says that it moved most of the way.
+- trajopt: every training condition's samples (exploration noise included) are within 0.05 m by
+  iterations 8-14 on seeds 0-4 (seed 2: 0.045 m at iteration 8, 0.022-0.033 m at 10-12). The
+  bound, every condition under 0.05 m at one of iterations 10-12 on seed 2, fails when a
+  condition's local controller stops reaching its target (as with the task's own final-step
+  weights: 0.06-0.69 m for one condition of most seeds).
 """
 import csv
 
@@ -28,11 +30,11 @@ def _rows(tmp_path, *overrides):
 
 
 @pytest.mark.slow
-def test_trajectory_optimization_brings_the_samples_to_the_targets(tmp_path):
-    rows = _rows(tmp_path, "algo=trajopt", "iterations=16", "seed=0")
-    d = [float(r["sample_dist_train"]) for r in rows]
-    assert d[0] > 1.2  # the initial controller holds the start, far from every target
-    assert min(d[-3:]) < 0.5, d
+def test_trajectory_optimization_brings_every_condition_to_its_target(tmp_path):
+    rows = _rows(tmp_path, "algo=trajopt", "iterations=13", "seed=2")
+    worst = [max(float(v) for k, v in r.items() if k.startswith("sample_dist_c")) for r in rows]
+    assert worst[0] > 1.2  # the initial controller holds the start, far from every target
+    assert min(worst[-3:]) < 0.05, worst
 
 
 @pytest.mark.slow
