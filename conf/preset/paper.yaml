@@ -22,5 +22,6 @@ algo:
   xi: 60.0
   max_omega: 0.1
   max_nu: 2.0
+  kl_tol: 0.1               # the solver's tolerance (bounds=mild: 0.02)
 dynamics:
   fit_state: full           # regress the whole task state (the default: [q, qd], task rows by the kinematics)
