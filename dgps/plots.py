@@ -46,6 +46,9 @@ MAIN_VARIANTS = ("MDGPS", "B-MDGPS", "D-MDGPS")
 FIG_NUMBERS = {"planar3": {"drop": "fig2", "safe": "fig3", "dist": "fig4"},
                "arm7": {"drop": "drop_worst", "safe": "fig6", "dist": "fig7"}}
 SUFFIX_NAMES = {"drop": "drop_worst", "safe": "safe_cost", "dist": "final_distance"}
+# the dual solver's default relative tolerance (dgps.lqg.dual.KL_TOL; not imported, so that this
+# module needs no torch); runs solved to another algo.kl_tol are variants of their own
+KL_TOL = 0.1
 _FOLDER_RE = re.compile(r"^\d+_(?P<task>[^_]+)_(?P<algo>.+)_(?P<dyn>fitted|analytic)_s(?P<seed>-?\d+)$")
 
 
@@ -62,10 +65,11 @@ class Run:
     columns: dict[str, np.ndarray]
     n_rows: int
     bounds: str = "fixed"
+    kl_tol: float = KL_TOL
 
     @property
     def variant(self) -> str:
-        return variant_name(self.algo, self.drop_worst, self.samples, self.bounds)
+        return variant_name(self.algo, self.drop_worst, self.samples, self.bounds, self.kl_tol)
 
 
 @dataclass
@@ -92,14 +96,21 @@ class Group:
         return np.stack([r.columns[name][:n] for r in self.runs])
 
 
-def variant_name(algo: str, drop_worst: int, samples: int | None, bounds: str = "fixed") -> str:
+def variant_name(algo: str, drop_worst: int, samples: int | None, bounds: str = "fixed",
+                 kl_tol: float = KL_TOL) -> str:
     """Display name; B-/D-MDGPS with a bound scheme other than the authors' fixed bounds get it
-    in parentheses (algo.dualist_bounds)."""
+    in parentheses (algo.dualist_bounds), and any variant solved to another KL tolerance than
+    the default (algo.kl_tol) gets "tol <value>": "D-MDGPS (relative 0.95/1.05 tol 0.02 bounds)",
+    "MDGPS (tol 0.02)"."""
+    tol = "" if kl_tol == KL_TOL else f"tol {kl_tol:g}"
     if algo == "mdgps_drop_worst":
-        return f"MDGPS no {drop_worst}/{samples if samples is not None else '?'} worst"
+        name = f"MDGPS no {drop_worst}/{samples if samples is not None else '?'} worst"
+        return f"{name} ({tol})" if tol else name
     name = VARIANT_NAMES.get(algo, algo)
-    if algo in ("bmdgps", "dmdgps") and bounds != "fixed":
-        name += f" ({bounds} bounds)"
+    if algo in ("bmdgps", "dmdgps") and (bounds != "fixed" or tol):
+        name += f" ({' '.join(s for s in (bounds if bounds != 'fixed' else '', tol) if s)} bounds)"
+    elif tol:
+        name += f" ({tol})"
     return name
 
 
@@ -150,7 +161,7 @@ def _identity(run_dir: Path) -> dict:
                     "drop_worst": int(algo.get("drop_worst", 0) or 0),
                     "dynamics": str(cfg["dynamics"]["kind"]), "seed": int(cfg["seed"]),
                     "samples": int(cfg["samples"]) if cfg.get("samples") is not None else None,
-                    "bounds": _bound_scheme(algo)}
+                    "bounds": _bound_scheme(algo), "kl_tol": float(algo.get("kl_tol", KL_TOL))}
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{cfg_path}: missing or bad field ({exc!r}); expected task.name, "
                              "algo.name, algo.drop_worst, dynamics.kind, seed, samples") from exc
@@ -550,9 +561,12 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
         "paired": [],
     }
     idx = {(g.task, g.variant, g.dynamics): g for g in groups}
-    for (task, variant, dyn), g in idx.items():  # every variant against MDGPS on the same seeds
-        if variant != "MDGPS" and (task, "MDGPS", dyn) in idx:
-            p = paired(g, idx[(task, "MDGPS", dyn)])
+    for (task, variant, dyn), g in idx.items():  # every variant against MDGPS on the same seeds,
+        # solved to the same KL tolerance where that MDGPS was run
+        same_tol = variant_name("mdgps", 0, None, "fixed", g.runs[0].kl_tol)
+        base = same_tol if (task, same_tol, dyn) in idx else "MDGPS"
+        if variant != base and (task, base, dyn) in idx:
+            p = paired(g, idx[(task, base, dyn)])
             if p is not None:
                 summary["paired"].append(p)
     for (task, variant, dyn), g in idx.items():  # the same variant on both dynamics models

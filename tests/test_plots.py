@@ -23,10 +23,12 @@ DMDGPS_LAST = {0: 0.06, 1: 0.05, 2: 0.19}  # D - M final distance: +0.01, -0.02,
 
 
 def _write_run(root, num, task, algo, dyn, seed, rows, *, safe, touch, dist, test, secs,
-               drop_worst=0, samples=6, bounds=None, factors=None, extra=None):
+               drop_worst=0, samples=6, bounds=None, factors=None, extra=None, kl_tol=None):
     d = root / f"{num}_{task}_{algo}_{dyn}_s{seed}"
     d.mkdir(parents=True)
     b = "" if bounds is None else f"  dualist_bounds: {bounds}\n"
+    if kl_tol is not None:
+        b += f"  kl_tol: {kl_tol}\n"
     if factors is not None:  # (chi_rel, xi_rel)
         b += f"  chi_rel: {factors[0]}\n  xi_rel: {factors[1]}\n"
     (d / "config_resolved.yaml").write_text(
@@ -266,3 +268,28 @@ def test_relative_bounds_with_other_factors_are_another_variant(tmp_path):
                                 "planar3 | B-MDGPS (relative 0.95/1.05 bounds) | fitted"}
     assert {(p["a"], p["b"]) for p in s["paired"]} == {
         ("B-MDGPS (relative 0.85/1.15 bounds)", "MDGPS"), ("B-MDGPS (relative 0.95/1.05 bounds)", "MDGPS")}
+
+
+def test_another_kl_tolerance_is_another_variant_paired_with_mdgps_at_that_tolerance(tmp_path):
+    """algo.kl_tol names its variants ("tol 0.02"), and a D-MDGPS solved to 0.02 is paired with
+    the MDGPS solved to 0.02, not with the default-tolerance MDGPS."""
+    from dgps.lqg.dual import KL_TOL
+
+    assert plots.KL_TOL == KL_TOL
+    common = dict(safe=[1.0] * 3, touch=[0] * 3, test=[1.0] * 3, secs=[1] * 3)
+    rel = dict(bounds="relative", factors=(0.95, 1.05))
+    for seed in (0, 1):
+        _write_run(tmp_path, 4 * seed, "planar3", "mdgps", "fitted", seed, 3, dist=[1.0, 0.5, 0.1], **common)
+        _write_run(tmp_path, 4 * seed + 1, "planar3", "mdgps", "fitted", seed, 3, dist=[1.0, 0.4, 0.05],
+                   kl_tol=0.02, **common)
+        _write_run(tmp_path, 4 * seed + 2, "planar3", "dmdgps", "fitted", seed, 3, dist=[1.0, 0.3, 0.05],
+                   kl_tol=0.02, **rel, **common)
+        _write_run(tmp_path, 4 * seed + 3, "planar3", "dmdgps", "fitted", seed, 3, dist=[1.0, 0.5, 0.2],
+                   **rel, **common)
+    s = plots.summarize(tmp_path, out=tmp_path / "out", figures=False)
+    assert set(s["groups"]) == {"planar3 | MDGPS | fitted", "planar3 | MDGPS (tol 0.02) | fitted",
+                                "planar3 | D-MDGPS (relative 0.95/1.05 tol 0.02 bounds) | fitted",
+                                "planar3 | D-MDGPS (relative 0.95/1.05 bounds) | fitted"}
+    pairs = {(p["a"], p["b"]) for p in s["paired"]}
+    assert pairs == {("D-MDGPS (relative 0.95/1.05 tol 0.02 bounds)", "MDGPS (tol 0.02)"),
+                     ("D-MDGPS (relative 0.95/1.05 bounds)", "MDGPS")}
