@@ -8,8 +8,9 @@ defaults:
   - task: planar3
   - algo: dmdgps
   - dynamics: fitted
-  # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/dualist_bounds.py)
-  - bounds: authors
+  # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/dualist_bounds.py):
+  # mild relative bounds that act (the authors' literal ones, bounds=authors or preset=paper, do not)
+  - bounds: mild
   # which implementation of each accelerated piece runs (conf/accel/, dgps/accel.py): none (the
   # torch references end to end), cpu (the accelerated ones, today's numbers) or gpu (on device=cuda)
   - accel: cpu

@@ -282,10 +282,15 @@ def test_recentred_local_passes_through_the_sample_and_keeps_the_gains():
 def test_bounds_groups_and_the_paper_preset():
     rel = small_config("bounds=relative").algo
     assert (rel.dualist_bounds, rel.good_bad_model, rel.max_omega, rel.max_nu) == ("relative", "local", 1e4, 1e4)
-    for over in ([], ["bounds=authors"], ["preset=paper"], ["bounds=adaptive", "preset=paper"]):  # [] the default
+    for over in (["bounds=authors"], ["preset=paper"], ["bounds=adaptive", "preset=paper"],
+                 ["bounds=mild", "preset=paper"]):
         a = small_config(*over).algo
         assert (a.dualist_bounds, a.good_bad_model, a.good_bad_cov, a.chi, a.xi, a.max_omega, a.max_nu) == \
             ("fixed", "open_loop", 0.03, 0.4, 60.0, 0.1, 2.0), over
+        assert a.kl_tol == 0.1, over
+    default = small_config().algo  # bounds=mild
+    assert (default.dualist_bounds, default.good_bad_model, default.chi_rel, default.xi_rel, default.kl_tol) == \
+        ("relative", "local", 0.95, 1.05, 0.02)
     assert small_config("bounds=adaptive").algo.dualist_bounds == "adaptive"
 
 
