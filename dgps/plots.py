@@ -519,7 +519,8 @@ def markdown_table(summary: dict) -> str:
             lines.append(f"| {g['task']} | {g['dynamics']} | {g['variant']} | " + " | ".join(cells) + " |")
         lines.append("")
         lines.append("Fraction of updates (conditions x iterations) in which each dualist constraint was "
-                     "active (multiplier > 0), met (bound holds to 10 %) or capped (multiplier at its cap, "
+                     "active (multiplier > 0), met (bound holds to the solver's tolerance algo.kl_tol: "
+                     "10 % unless the variant names another 'tol') or capped (multiplier at its cap, "
                      "bound violated); mean ± 95 % interval over seeds.")
     if summary["paired"]:
         lines += ["", "| task | dynamics | a - b | seeds | metric | mean difference | "
