@@ -45,9 +45,9 @@ __all__ = ["SCHEMES", "BoundState", "dualist_bounds", "adapt_relative_bounds", "
 SCHEMES = ("fixed", "authors_scaled", "relative", "adaptive")
 
 # The solver counts a bound as met within its relative tolerance tol (algo.kl_tol, default KL_TOL):
-# KL(p || g) <= chi (1 + tol),
-# KL(p || b) >= xi (1 - tol). A relative bound therefore acts only where the plain MDGPS step
-# violates it by more than that: chi_rel (1 + tol) < 1 and xi_rel (1 - tol) > 1, that is
+# KL(p || g) <= chi (1 + tol), KL(p || b) >= xi (1 - tol). A relative bound therefore acts only
+# where the plain MDGPS step violates it by more than that: chi_rel (1 + tol) < 1 and
+# xi_rel (1 - tol) > 1, that is
 # chi_rel < chi_rel_max(tol) and xi_rel > xi_rel_min(tol) (0.909 and 1.111 at tol = 0.1). Closer to
 # 1 the update is the plain MDGPS step, reported "met" (the 0.95 / 1.05 sweep in RESULTS.md).
 
