@@ -16,8 +16,10 @@ from dgps.supervised_worker import SupervisedWorker
 
 ROOT = Path(__file__).resolve().parents[1]
 # the supervised step (3000 Adam steps in the worker) is most of an iteration: the signal lands in it
+# loop mechanics: the bound scheme does not matter here, and the authors' bounds are the cheapest
+# dual solve (the default bounds=mild costs ~80 sweeps per update; it is run by the loop tests)
 ARGS = ["iterations=50", "horizon=20", "samples=2", "task.policy.iterations=3000", "record=false", "figures=false",
-        "progress=false"]
+        "progress=false", "bounds=authors"]
 
 
 def _start(run_dir):

@@ -15,8 +15,10 @@ import torch
 from dgps.run_io import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
+# loop mechanics: the bound scheme does not matter here, and the authors' bounds are the cheapest
+# dual solve (the default bounds=mild costs ~80 sweeps per update; it is run by the loop tests)
 ARGS = ["iterations=3", "horizon=25", "samples=3", "task.policy.iterations=30", "task.policy.batch_size=64",
-        "record=false", "figures=false", "progress=false"]
+        "record=false", "figures=false", "progress=false", "bounds=authors"]
 
 
 def train(run_dir, *extra, kill=None, env_extra=None):

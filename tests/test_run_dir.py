@@ -14,8 +14,10 @@ from dgps.run_io import (MetricsTable, RunDirInUse, atomic_write_bytes, lock_run
                          save_checkpoint)
 
 ROOT = Path(__file__).resolve().parents[1]
+# loop mechanics: the bound scheme does not matter here, and the authors' bounds are the cheapest
+# dual solve (the default bounds=mild costs ~80 sweeps per update; it is run by the loop tests)
 ARGS = ["iterations=1", "horizon=30", "samples=3", "task.policy.iterations=30", "task.policy.batch_size=64",
-        "record=false", "figures=false", "progress=false"]
+        "record=false", "figures=false", "progress=false", "bounds=authors"]
 CONFIG_ERROR = "task.obstacle_radius=0"
 # a process that takes the lock and keeps it until it is killed
 HOLD = "import sys, time; from dgps.run_io import lock_run_dir; lock_run_dir(sys.argv[1]); print('locked', flush=True); time.sleep(300)"
