@@ -397,13 +397,16 @@ class ReachingCost:
         with torch.enable_grad():
             gv = x[:, gs].detach().requires_grad_(True)
             val_g = self._target_term(gv, prm)
-            (grad_g,) = torch.autograd.grad(val_g.sum(), gv, create_graph=True)
-            rows = [torch.autograd.grad(grad_g[:, k].sum(), gv, retain_graph=k + 1 < p)[0] for k in range(p)]
-        H_g = torch.stack(rows, 1)
-        H_g = 0.5 * (H_g + H_g.mT)
+            # the majorizer's Hessian is closed-form: no second reverse pass for it
+            (grad_g,) = torch.autograd.grad(val_g.sum(), gv, create_graph=not self._majorize)
+            if not self._majorize:
+                rows = [torch.autograd.grad(grad_g[:, k].sum(), gv, retain_graph=k + 1 < p)[0] for k in range(p)]
         if self._majorize:
             H_g = self._majorizer_hessian(gv.detach(), prm)
-        elif self._psd:  # the smooth part is separable in g and u: projecting the g block suffices
+        else:
+            H_g = torch.stack(rows, 1)
+            H_g = 0.5 * (H_g + H_g.mT)
+        if self._psd and not self._majorize:  # the smooth part is separable in g and u: projecting the g block suffices
             ev, V = torch.linalg.eigh(H_g)
             H_g = (V * ev.clamp_min(0.0)[..., None, :]) @ V.mT
             H_g = 0.5 * (H_g + H_g.mT)
