@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Run many `dgps.train` runs at once on the lent machine's CPU cores (16 on a one-GPU machine),
+# each a process of its own with one thread and its own Warp kernel cache, in the background
+# (setsid), so that the runs outlive the device call that starts them while the machine is held.
+#
+# Usage on the device, after bench/gpu_setup.sh (see bench/README.md):
+#   bash bench/gpu_sweep.sh start RUNS_FILE OUT_DIR [COMMON_OVERRIDES...]
+#       one run per non-empty line of RUNS_FILE (that line's Hydra overrides, plus the common
+#       ones), in OUT_DIR/<line number>_<overrides with spaces as '_'>; a run directory that
+#       already has a checkpoint resumes from it (dgps.train does that by itself)
+#   bash bench/gpu_sweep.sh status OUT_DIR      # rows in each run's metrics.csv, running or not
+#   bash bench/gpu_sweep.sh pack OUT_DIR TARBALL # metrics.csv, config and logs of every run, no
+#                                               # checkpoints (they are 60 MB each on arm7)
+# `dgps.plots OUT_DIR` reads the unpacked tarball like any multirun directory.
+set -uo pipefail
+PYTHON=${PYTHON:-python3}
+export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
+cmd=${1:?start, status or pack}
+shift
+case "$cmd" in
+start)
+  runs=${1:?RUNS_FILE}; out=${2:?OUT_DIR}; shift 2
+  mkdir -p "$out"
+  n=0
+  while IFS= read -r line; do
+    [ -z "${line// }" ] && continue
+    n=$((n + 1))
+    name="${n}_$(echo "$line" | tr ' =' '_-' | tr -cd 'A-Za-z0-9._-')"
+    dir="$out/$name"
+    mkdir -p "$dir" "/tmp/gpu_sweep_warp/$name"
+    # one thread per process: the runs already fill the cores (results do not depend on it)
+    WARP_CACHE_PATH="/tmp/gpu_sweep_warp/$name" DGPS_LQG_THREADS=1 OMP_NUM_THREADS=1 \
+      MKL_NUM_THREADS=1 PYTHONUNBUFFERED=1 \
+      setsid nohup "$PYTHON" -m dgps.train $line "$@" record=false figures=false progress=false \
+        pipeline=false threads=1 "hydra.run.dir=$dir" >"$dir/stdout.log" 2>&1 </dev/null &
+    echo "started $name (pid $!)"
+  done <"$runs"
+  echo "$n runs started in $out"
+  ;;
+status)
+  out=${1:?OUT_DIR}
+  for d in "$out"/*/; do
+    rows=0
+    [ -f "$d/metrics.csv" ] && rows=$(($(wc -l <"$d/metrics.csv") - 1))
+    echo "$(basename "$d"): $rows iterations"
+  done
+  echo "dgps.train processes running: $(pgrep -fc 'dgps.train' || true)"
+  ;;
+pack)
+  out=${1:?OUT_DIR}; tarball=${2:?TARBALL}
+  tar czf "$tarball" --exclude=checkpoints --exclude='*.rrd' -C "$(dirname "$out")" "$(basename "$out")"
+  ls -la "$tarball"
+  ;;
+*)
+  echo "unknown command $cmd (start, status or pack)" >&2
+  exit 2
+  ;;
+esac
