@@ -65,6 +65,10 @@ class PolicyConfig:
     iterations: int = MISSING  # Adam steps per supervised step
     batch_size: int = MISSING
     lr: float = MISSING
+    # floor on each diagonal entry of Sigma_theta (the network's action covariance, N^2 m^2): the
+    # closed-form fit (mean local precision)^-1 collapses as the local controllers converge, and
+    # with it the KL trust region around pbar in torque space (0: none, the paper's)
+    min_var: float = MISSING
 
 
 @dataclass
@@ -372,6 +376,7 @@ def validate(c: Config) -> None:
     _at_least("task.policy.iterations", t.policy.iterations, 0)
     _at_least("task.policy.batch_size", t.policy.batch_size, 1)
     _positive("task.policy.lr", t.policy.lr)
+    _nonneg("task.policy.min_var", t.policy.min_var)
     _nonneg("task.init.kp", t.init.kp)
     _nonneg("task.init.kd", t.init.kd)
     _positive("task.init.variance", t.init.variance)

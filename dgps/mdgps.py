@@ -295,7 +295,8 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
     losses = supervised_step(comp.policy, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size,
                              lr=pc.lr, generator=generator, optimizer=optimizer, worker=worker,
                              trainer=comp.accel.supervised)
-    comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True).to(comp.policy.action_cov))
+    comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True, min_var=pc.min_var)
+                                .to(comp.policy.action_cov))
     return float(losses[-50:].mean()) if len(losses) else float("nan")
 
 

@@ -9,6 +9,8 @@ diagonal Sigma_theta, 1 / diag(mean of C_p^-1).
 """
 from __future__ import annotations
 
+import math
+
 import warnings
 from typing import Protocol, Sequence
 
@@ -343,20 +345,31 @@ def _eq13_step_grads(linears: list[nn.Linear], x: torch.Tensor, mu: torch.Tensor
     return loss
 
 
-def closed_form_covariance(precision: torch.Tensor, diagonal: bool = False) -> torch.Tensor:
+def closed_form_covariance(precision: torch.Tensor, diagonal: bool = False, min_var: float = 0.0
+                           ) -> torch.Tensor:
     """Sigma_theta minimizing the eq. 13 covariance term over S sample states.
 
     precision [S, dU, dU] -> [dU, dU] float64: (mean_s P_s)^-1, or with `diagonal`
-    diag(1 / diag(mean_s P_s)) (the minimizer among diagonal covariances).
+    diag(1 / diag(mean_s P_s)) (the minimizer among diagonal covariances). `min_var` > 0: the
+    minimizer subject to a floor, diagonal: every variance >= min_var (each clipped from below);
+    full: Sigma >= min_var I (the eigenvalues clipped, the eigenvectors kept; the problem is convex
+    and the minimizer commutes with mean_s P_s).
     """
+    if not (min_var >= 0 and math.isfinite(min_var)):
+        raise ValueError(f"min_var: must be finite and >= 0, got {min_var}")
     if precision.dim() != 3 or precision.shape[1] != precision.shape[2] or precision.shape[0] < 1:
         raise ValueError(f"precision: expected shape [S, dU, dU] with S >= 1, got {list(precision.shape)}")
     pbar = precision.to(torch.float64).mean(0)
     pbar = 0.5 * (pbar + pbar.mT)
     if diagonal:
-        return torch.diag(1.0 / pbar.diagonal())
+        return torch.diag((1.0 / pbar.diagonal()).clamp_min(min_var))
     cov = torch.cholesky_inverse(torch.linalg.cholesky(pbar))
-    return 0.5 * (cov + cov.mT)
+    cov = 0.5 * (cov + cov.mT)
+    if min_var > 0:
+        w, v = torch.linalg.eigh(cov)
+        cov = (v * w.clamp_min(min_var)[..., None, :]) @ v.mT
+        cov = 0.5 * (cov + cov.mT)
+    return cov
 
 
 def supervised_targets(samples: SampleBatch, local: LinearGaussianPolicy, drop_worst_k: int = 0,

@@ -91,6 +91,36 @@ def test_closed_form_covariance_formula_and_optimality():
         assert term(diag) <= term(diag + dd)
 
 
+def test_closed_form_covariance_floor_is_the_constrained_minimizer():
+    g = torch.Generator().manual_seed(6)
+    D = torch.tensor([1.0, 30.0, 900.0], dtype=DT).sqrt().diag()
+    P = D @ _spd(g, 40, d=3) @ D  # SPD, with precisions of very different sizes per action
+    floor = 0.5 / float(P.mean(0).diagonal().median())  # binds for some entries, not all
+    assert torch.equal(closed_form_covariance(P, diagonal=True, min_var=0.0),
+                       closed_form_covariance(P, diagonal=True))
+
+    def term(S):  # eq. 13 covariance term: mean_s tr(P_s S) - logdet S
+        return float(torch.einsum("sij,ji->s", P, S).mean() - torch.logdet(S))
+
+    diag = closed_form_covariance(P, diagonal=True, min_var=floor)
+    free = torch.diag(1.0 / P.mean(0).diagonal())
+    assert (diag.diagonal() >= floor - 1e-15).all()
+    assert (diag.diagonal() > free.diagonal()).any() and (diag.diagonal() == free.diagonal()).any()
+    full = closed_form_covariance(P, min_var=floor)
+    assert torch.linalg.eigvalsh(full).min() >= floor - 1e-12
+    assert torch.linalg.eigvalsh(torch.linalg.inv(P.mean(0))).min() < floor  # the floor binds
+    for _ in range(20):  # no feasible perturbation does better
+        dd = torch.diag(1e-3 * torch.randn(3, generator=g, dtype=DT))
+        if (diag + dd).diagonal().min() >= floor:
+            assert term(diag) <= term(diag + dd)
+        E = 1e-3 * torch.randn(3, 3, generator=g, dtype=DT)
+        cand = full + 0.5 * (E + E.T)
+        if torch.linalg.eigvalsh(cand).min() >= floor:
+            assert term(full) <= term(cand) + 1e-12
+    with pytest.raises(ValueError, match="min_var"):
+        closed_form_covariance(P, min_var=-1.0)
+
+
 def _samples(M=2, N=7, T=3, dX=4, dU=2, seed=0):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(M, N, T, dX, generator=g, dtype=DT)

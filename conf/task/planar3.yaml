@@ -38,6 +38,7 @@ policy:
   iterations: 5000
   batch_size: 128
   lr: 1.0e-3
+  min_var: 0.0   # floor on the network's action variances (dgps/policy.py closed_form_covariance); 0: none
 init:
   kp: 1.0
   kd: 0.3
