@@ -132,3 +132,10 @@ def test_on_policy_loop_samples_the_network_after_iteration_0_and_is_checked():
         small_config("algo=trajopt", "algo.sample_from=global")
     with pytest.raises(ConfigError, match="algo.sample_from"):
         small_config("algo.sample_from=policy")
+
+
+def test_policy_variance_floor_reaches_the_network_after_the_supervised_step():
+    floor = 50.0  # far above what the closed form gives (<= the initial variance 0.5)
+    _, comp, _, _, _, _ = _one_iteration("algo=mdgps", f"task.policy.min_var={floor}")
+    var = comp.policy.action_cov.diagonal()
+    assert torch.allclose(var, torch.full_like(var, floor))
