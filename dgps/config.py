@@ -203,9 +203,10 @@ class Config:
 RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer", "record_stride", "figures", "progress",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
 # fields added after checkpoints were written that act only where another field selects them
-# (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds): a checkpoint
-# without one resumes whatever its value (dgps.runner._check_resumable)
-INERT_WHEN_ABSENT = ("dynamics.numdiff_eps",)
+# (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or whose default
+# is what older runs did (task.policy.min_var: 0, no floor): a checkpoint without one resumes
+# (dgps.runner._check_resumable)
+INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", "task.policy.min_var")
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 

@@ -206,7 +206,7 @@ def test_cli_one_line_exit_2(tmp_path, args, field):
 
 
 def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path):
-    """A checkpoint's config written before dynamics.numdiff_eps existed (and one lacking a field
+    """A checkpoint's config written before dynamics.numdiff_eps and task.policy.min_var existed (and one lacking a field
     the schema has no default for) still resumes: the missing field takes conf/'s value and, being
     inert unless dynamics.kind=numdiff, is not a difference."""
     from dataclasses import asdict
@@ -216,8 +216,10 @@ def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path
     new = to_typed(compose_cfg(["iterations=5"]))
     saved = asdict(to_typed(compose_cfg([])))
     del saved["dynamics"]["numdiff_eps"]
+    del saved["task"]["policy"]["min_var"]  # added later too; its default 0 is what older runs did
     resumed = resume_config(new, saved, ["iterations"])
     assert resumed.dynamics.numdiff_eps == new.dynamics.numdiff_eps and resumed.iterations == 5
+    assert resumed.task.policy.min_var == 0.0
     _check_resumable(resumed, {"config": saved}, tmp_path / "last.pt")  # no ConfigError
     # a field that does act still refuses, as before
     saved_other = asdict(to_typed(compose_cfg(["algo.chi=0.5"])))
