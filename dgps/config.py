@@ -299,7 +299,8 @@ def resume_config(new: Config, saved: dict, explicit: Iterable[str] = ()) -> Con
         if e.split(".")[0] in RUN_CONTROL_FIELDS or e.startswith("hydra"):
             continue
         for k in sorted(new_flat):
-            if (k == e or k.startswith(e + ".")) and new_flat[k] != old_flat.get(k):
+            if ((k == e or k.startswith(e + ".")) and new_flat[k] != old_flat.get(k)
+                    and not (k in INERT_WHEN_ABSENT and k not in old_flat)):
                 raise ConfigError(f"config error: {k} = {new_flat[k]!r}: this run was started with {k} = "
                                   f"{old_flat.get(k)!r}; a resumed run keeps its config (only "
                                   f"{', '.join(RUN_CONTROL_FIELDS[:-1])} may change)")

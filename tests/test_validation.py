@@ -220,6 +220,8 @@ def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path
     resumed = resume_config(new, saved, ["iterations"])
     assert resumed.dynamics.numdiff_eps == new.dynamics.numdiff_eps and resumed.iterations == 5
     assert resumed.task.policy.min_var == 0.0
+    # also when its group is named on the command line (`make sweep-arm7` passes task=arm7)
+    assert resume_config(new, saved, ["task", "dynamics"]).task.policy.min_var == 0.0
     _check_resumable(resumed, {"config": saved}, tmp_path / "last.pt")  # no ConfigError
     # a field that does act still refuses, as before
     saved_other = asdict(to_typed(compose_cfg(["algo.chi=0.5"])))
