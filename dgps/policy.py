@@ -10,7 +10,6 @@ diagonal Sigma_theta, 1 / diag(mean of C_p^-1).
 from __future__ import annotations
 
 import math
-
 import warnings
 from typing import Protocol, Sequence
 
