@@ -64,6 +64,36 @@ def test_dualist_meets_constraints_with_complementary_slackness(seed):
     assert r.n_passes >= 2
 
 
+@pytest.mark.parametrize("caps", [(0.1, 2.0), (1e4, 1e4)])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_small_multipliers_are_found_under_large_caps(seed, caps):
+    """Known optima with multipliers from 0.005 to 0.5, at the mild bounds' tolerance 0.02:
+    whatever the caps (the authors' 0.1 / 2, the mild bounds' 1e4), every condition is
+    feasible and the optimum's active constraints end active to the tolerance (KL within 2 % of
+    the bound, not overshooting it; the multipliers themselves are ill-determined at that
+    tolerance, so they are not compared). A zoom on the multipliers themselves cannot place a
+    point below cap / 2^rounds (39 at 1e4): it overshot chi and xi there by 5-30 % and called
+    condition 3's feasible bounds infeasible."""
+    tol = 0.02
+    eta0 = [2.0, 3.0, 4.0, 2.5]
+    omega0 = [0.05, 0.0, 0.08, 0.005]
+    nu0 = [0.3, 0.4, 0.0, 0.01]
+    omega0 = [min(w, caps[0] * 0.9) for w in omega0]
+    (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(seed, eta0, omega0, nu0, slack_good=(1,),
+                                                               slack_bad=(2,))
+    r = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi, max_omega=caps[0],
+                       max_nu=caps[1], kl_tol=tol, infeasible="cap")
+    assert bool(r.feasible.all()) and r.fallback == ["none"] * 4, (r.fallback, r.omega, r.nu)
+    assert bool(((r.kl_prior - eps).abs() <= tol * eps).all())
+    assert bool((r.kl_good <= chi * (1 + tol)).all()) and bool((r.kl_bad >= xi * (1 - tol)).all())
+    for m, (w, n) in enumerate(zip(omega0, nu0)):
+        if w > 0:
+            assert abs(float(r.kl_good[m] / chi[m]) - 1) <= tol, (m, r.kl_good[m], chi[m])
+        if n > 0:
+            assert abs(float(r.kl_bad[m] / xi[m]) - 1) <= tol, (m, r.kl_bad[m], xi[m])
+    assert r.omega[1] == 0 and r.nu[2] == 0  # the slack ones
+
+
 def test_mdgps_and_bmdgps_modes():
     (dyn, cost, prior, good, bad), eps, chi, xi = _kkt_problem(
         2, [2.0, 3.0, 1.0], [0.0, 0.0, 0.0], [0.3, 0.0, 0.2], slack_bad=(1,))

@@ -26,14 +26,17 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    eta = min_eta already gives KL_prior <= eps (slack: eta stays at its lower bound). A candidate
    with a non-PD Q_uu or D <= 0 counts as KL = inf (eta too small).
 2. If good/bad are given and the eta-only solution violates KL_good <= chi or KL_bad >= xi, a zooming
-   grid over (omega, nu): each round evaluates a `grid` x `grid` set of pairs (default 2 x 2, the
-   box corners; `grid` x 1 / 1 x `grid` when only one of good/bad is given) spanning the current
-   box, each pair with its own eta-search (step 1 with `n_eta_pair` candidates, first bracket
+   grid over (omega, nu) in zoom coordinates u in [0, 1] per multiplier (multiplier
+   s (exp(u log(1 + cap / s)) - 1), s = ZOOM_FLOOR cap: geometric from 1e-6 cap up to the cap,
+   exactly 0 and the cap at the ends): each round evaluates a `grid` x `grid` set of pairs
+   (default 3 x 3, the box corners and centre; `grid` x 1 / 1 x `grid` when only one of good/bad
+   is given) spanning the current box, each pair with its own eta-search (step 1 with `n_eta_pair` candidates, first bracket
    +-`pair_eta_decades` around a predicted eta: the best eta so far shifted to keep
    D = eta + omega - nu unchanged; a pair already searched to convergence, such as step 1's
    (0, 0), is taken from a per-condition cache). The profile dual h(omega, nu) = max_eta g is
    concave; the box is re-centred on the usable pair of largest h and its half-width halved
-   (round 1 spans [0, max_omega] x [0, max_nu]). Among all evaluated pairs whose three
+   (round 1 spans [0, max_omega] x [0, max_nu]; with the centre in the grid the best pair so far
+   is always among the next round's). Among all evaluated pairs whose three
    constraints hold to kl_tol (relative), the one with the largest h is kept (frozen once the
    condition is done). A condition is done when that pair satisfies the KKT conditions to
    tolerance (each of omega, nu at 0 or with its constraint active within kl_tol);
@@ -350,6 +353,25 @@ def _feasible(ev, prob: _Problem, tol: float) -> torch.Tensor:
     return f
 
 
+# Step 2 searches each multiplier in a coordinate u in [0, 1] with multiplier
+# s (exp(u log(1 + cap / s)) - 1), s = ZOOM_FLOOR cap: 0 at u = 0, the cap at u = 1, and the
+# same relative resolution from s up to the cap. On the multiplier itself the halved box could
+# not resolve anything below cap / 2^max_rounds (39 at the mild bounds' cap 1e4 after 8 rounds,
+# where the optimum is often below 1): the constraint then overshot by 5-200 % at that grid
+# point, and a feasible bound whose multiplier lay below it was reported infeasible.
+ZOOM_FLOOR = 1e-6
+
+
+def _multiplier(u: torch.Tensor, cap: float) -> torch.Tensor:
+    """Multiplier of zoom coordinate u in [0, 1] (comment above ZOOM_FLOOR); exactly 0 and cap at
+    the ends, so the box KKT tests at the cap hold."""
+    if cap <= 0:
+        return torch.zeros_like(u)
+    s = ZOOM_FLOOR * cap
+    m = s * torch.expm1(u * math.log1p(cap / s))
+    return torch.where(u >= 1, torch.full_like(u, cap), m.clamp(0.0, cap))
+
+
 def _grid(center, half, cap, n):
     """n points spanning [center - half, center + half] clipped to [0, cap]: [m, n]."""
     lo = (center - half).clamp(min=0.0)
@@ -413,9 +435,10 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
     cap_n = opt["max_nu"] if use_b else 0.0
     nw = opt["grid"] if use_g else 1
     nn = opt["grid"] if use_b else 1
-    cw = torch.full((m,), cap_w / 2, dtype=dt, device=dev)
-    cn = torch.full((m,), cap_n / 2, dtype=dt, device=dev)
-    hw, hn = cap_w / 2, cap_n / 2
+    # box centre and half-width in zoom coordinates (u in [0, 1], _multiplier)
+    cw = torch.full((m,), 0.5, dtype=dt, device=dev)
+    cn = torch.full((m,), 0.5, dtype=dt, device=dev)
+    hw, hn = 0.5, 0.5
     best = {"dual": torch.full((m,), -math.inf, dtype=dt, device=dev)}
     for n in ("log_eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
         best[n] = torch.zeros(m, dtype=dt, device=dev)
@@ -436,10 +459,11 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
         cache.add(z, z, {k: known[k][:, None] for k in _PAIR_KEYS},
                   torch.ones_like(z, dtype=torch.bool))
     for _ in range(opt["max_rounds"]):
-        W = _grid(cw, hw, cap_w, nw)  # [m, nw]
-        N = _grid(cn, hn, cap_n, nn)
-        omega = W[:, :, None].expand(m, nw, nn).reshape(m, nw * nn)
-        nu = N[:, None, :].expand(m, nw, nn).reshape(m, nw * nn)
+        Wu = _grid(cw, hw, 1.0, nw)  # [m, nw] zoom coordinates
+        Nu = _grid(cn, hn, 1.0, nn)
+        uw = Wu[:, :, None].expand(m, nw, nn).reshape(m, nw * nn)
+        un = Nu[:, None, :].expand(m, nw, nn).reshape(m, nw * nn)
+        omega, nu = _multiplier(uw, cap_w), _multiplier(un, cap_n)
         # predicted eta of each pair: keep D = eta + omega - nu of the reference point
         e_ref = center_eta.exp()[:, None]
         guess = (e_ref + (nu - ref_n[:, None]) - (omega - ref_w[:, None])).clamp(min=0.1 * e_ref)
@@ -468,11 +492,11 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
         for n, v in (("log_eta", r["log_eta"]), ("omega", omega), ("nu", nu), ("dual", hall),
                      ("kl_good", r["kl_good"]), ("kl_bad", r["kl_bad"])):
             any_best[n] = torch.where(up, v.gather(-1, ja).squeeze(-1), any_best[n])
-        cw, cn = omega.gather(-1, ja).squeeze(-1), nu.gather(-1, ja).squeeze(-1)
+        cw, cn = uw.gather(-1, ja).squeeze(-1), un.gather(-1, ja).squeeze(-1)
         okj = r["ok"].gather(-1, ja).squeeze(-1)
         center_eta = torch.where(okj, r["log_eta"].gather(-1, ja).squeeze(-1), center_eta)
-        ref_w = torch.where(okj, cw, ref_w)
-        ref_n = torch.where(okj, cn, ref_n)
+        ref_w = torch.where(okj, omega.gather(-1, ja).squeeze(-1), ref_w)
+        ref_n = torch.where(okj, nu.gather(-1, ja).squeeze(-1), ref_n)
         hw, hn = hw / 2, hn / 2
         done |= found & _kkt(best, prob, cap_w, cap_n, tol)
         if opt.get("infeasible") == "cap":  # nothing feasible, but the box-constrained dual is solved
@@ -541,7 +565,7 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    omega_init=None, nu_init=None,
                    n_eta: int = 8, n_eta_pair: int = 3, n_eta_warm: int = 4,
                    warm_eta_decades: float = 1.5, max_eta_sweeps: int = 12,
-                   max_rounds: int = 8, grid: int = 2, pair_eta_decades: float = 1.0,
+                   max_rounds: int = 8, grid: int = 3, pair_eta_decades: float = 1.0,
                    max_candidates: int = 4096, infeasible: str = "relax",
                    backend: str = "auto", condition_block: int | None = None) -> DualistResult:
     """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
