@@ -69,6 +69,12 @@ class PolicyConfig:
     # closed-form fit (mean local precision)^-1 collapses as the local controllers converge, and
     # with it the KL trust region around pbar in torque space (0: none, the paper's)
     min_var: float = MISSING
+    # cap on each sample's weight in the eq. 13 loss, as a multiple of the median: precisions
+    # C_t^-1 whose trace exceeds precision_clip times the median trace over the training set are
+    # scaled down to it (the loss only; Sigma_theta keeps the unclipped mean). Near a target the
+    # Lorentzian cost's curvature (2 w / gamma) shrinks the local covariances by orders of
+    # magnitude, so a few late steps would otherwise outweigh the rest (0: none, the paper's)
+    precision_clip: float = MISSING
 
 
 @dataclass
@@ -204,9 +210,9 @@ RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
 # fields added after checkpoints were written that act only where another field selects them
 # (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or whose default
-# is what older runs did (task.policy.min_var: 0, no floor): a checkpoint without one resumes
+# is what older runs did (task.policy.min_var, task.policy.precision_clip: 0, none): a checkpoint without one resumes
 # (dgps.runner._check_resumable)
-INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", "task.policy.min_var")
+INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", "task.policy.min_var", "task.policy.precision_clip")
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
@@ -379,6 +385,9 @@ def validate(c: Config) -> None:
     _at_least("task.policy.batch_size", t.policy.batch_size, 1)
     _positive("task.policy.lr", t.policy.lr)
     _nonneg("task.policy.min_var", t.policy.min_var)
+    if t.policy.precision_clip != 0 and not t.policy.precision_clip >= 1:
+        _fail("task.policy.precision_clip", t.policy.precision_clip,
+              "must be 0 (none) or >= 1 (a multiple of the median precision trace)")
     _nonneg("task.init.kp", t.init.kp)
     _nonneg("task.init.kd", t.init.kd)
     _positive("task.init.variance", t.init.variance)

@@ -47,7 +47,7 @@ from dgps.lqg.backends import expected_cost_backend, resolve_backend
 from dgps.lqg.forward import laplace_expected_cost
 from dgps.metrics import iteration_metrics
 from dgps.noise import exploration_noise
-from dgps.policy import GlobalPolicy, closed_form_covariance, supervised_step, supervised_targets
+from dgps.policy import GlobalPolicy, clip_precision, closed_form_covariance, supervised_step, supervised_targets
 from dgps.samples import SampleBatch
 from dgps.sampling import Rollouts, linear_gaussian_offset
 from dgps.step_size import update_step_mult
@@ -292,7 +292,8 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
     pc = comp.cfg.task.policy
     limit = comp.robot.torque_limit if comp.cfg.algo.clip_targets else None
     x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst, action_limit=limit)
-    losses = supervised_step(comp.policy, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size,
+    losses = supervised_step(comp.policy, x, mu, clip_precision(prec, pc.precision_clip), iterations=pc.iterations,
+                             batch_size=pc.batch_size,
                              lr=pc.lr, generator=generator, optimizer=optimizer, worker=worker,
                              trainer=comp.accel.supervised)
     comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True, min_var=pc.min_var)

@@ -371,6 +371,25 @@ def closed_form_covariance(precision: torch.Tensor, diagonal: bool = False, min_
     return cov
 
 
+def clip_precision(precision: torch.Tensor, factor: float) -> torch.Tensor:
+    """Each sample's precision scaled down so that its trace is at most `factor` times the median
+    trace over the samples (factor 0: unchanged). precision [S, dU, dU] -> [S, dU, dU].
+
+    A sample's precision is its weight in the eq. 13 loss; near a target the local covariances
+    shrink by orders of magnitude (the Lorentzian's curvature 2 w / gamma), and the few steps
+    there would outweigh all others. The cap keeps each precision's shape (direction
+    weighting), only its scale, as the robust median cap on the sample weights of the original
+    GPS code keeps every weight within twice the median."""
+    if factor < 0 or (0 < factor < 1):
+        raise ValueError(f"factor: must be 0 (none) or >= 1, got {factor}")
+    if factor == 0 or precision.shape[0] == 0:
+        return precision
+    tr = precision.diagonal(dim1=-2, dim2=-1).sum(-1)
+    cap = factor * tr.median()
+    scale = torch.where(tr > cap, cap / tr, torch.ones_like(tr))
+    return precision * scale[:, None, None]
+
+
 def supervised_targets(samples: SampleBatch, local: LinearGaussianPolicy, drop_worst_k: int = 0,
                        action_limit: torch.Tensor | None = None
                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

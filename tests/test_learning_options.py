@@ -2,6 +2,7 @@
 applied torques in the samples, clipped supervised targets, the paper preset, sample distances."""
 import csv
 
+import pytest
 import torch
 
 from dgps.lqg.kl import kl_divergence
@@ -139,3 +140,20 @@ def test_policy_variance_floor_reaches_the_network_after_the_supervised_step():
     _, comp, _, _, _, _ = _one_iteration("algo=mdgps", f"task.policy.min_var={floor}")
     var = comp.policy.action_cov.diagonal()
     assert torch.allclose(var, torch.full_like(var, floor))
+
+
+def test_precision_clip_changes_the_supervised_step_and_not_the_covariance():
+    _, plain, _, _, _, _ = _one_iteration("algo=mdgps")
+    _, clipped, _, _, _, _ = _one_iteration("algo=mdgps", "task.policy.precision_clip=1.0")
+    # Sigma_theta comes from the unclipped precisions: the same
+    torch.testing.assert_close(clipped.policy.action_cov, plain.policy.action_cov)
+    # the network was fitted to other weights: its parameters differ
+    diff = max(float((a - b).abs().max().detach()) for a, b in zip(plain.policy.parameters(), clipped.policy.parameters()))
+    assert diff > 1e-6
+
+
+@pytest.mark.parametrize("value", [-1.0, 0.5])
+def test_precision_clip_out_of_range_is_refused_by_name(value):
+    from dgps.config import compose
+    with pytest.raises(ValueError, match="task.policy.precision_clip"):
+        compose([f"task.policy.precision_clip={value}"], check_task=False)

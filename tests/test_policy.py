@@ -326,3 +326,28 @@ def test_rollout_fn_is_bitwise_the_forward_pass_and_follows_updates():
         supervised_step(pol, x, torch.randn(40, 2, dtype=torch.float64),
                         torch.eye(2, dtype=torch.float64).expand(40, 2, 2), iterations=5)
         assert torch.equal(fn(x), pol(x))
+
+
+def test_clip_precision_caps_the_trace_at_a_multiple_of_the_median_and_keeps_the_shape():
+    from dgps.policy import clip_precision
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(9, 3, 3, generator=g, dtype=torch.float64)
+    P = A @ A.mT + 0.1 * torch.eye(3, dtype=torch.float64)
+    P[7] *= 1e4  # the collapsed covariance near a target
+    P[8] *= 1e2
+    tr = P.diagonal(dim1=-2, dim2=-1).sum(-1)
+    out = clip_precision(P, 2.0)
+    tr_out = out.diagonal(dim1=-2, dim2=-1).sum(-1)
+    cap = 2.0 * tr.median()
+    assert bool((tr_out <= cap * (1 + 1e-12)).all())
+    big = tr > cap
+    assert bool(big[7]) and bool(big[8])
+    torch.testing.assert_close(tr_out[big], torch.full_like(tr_out[big], float(cap)))
+    torch.testing.assert_close(out[~big], P[~big])  # below the cap: untouched
+    # the shape (direction weighting) is kept: a positive multiple of the original
+    ratio = out[7] / P[7]
+    torch.testing.assert_close(ratio, torch.full_like(ratio, float(ratio[0, 0])))
+    assert clip_precision(P, 0.0) is P
+    torch.testing.assert_close(clip_precision(P, 1e9), P)
+    with pytest.raises(ValueError, match="factor"):
+        clip_precision(P, 0.5)

@@ -217,6 +217,7 @@ def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path
     saved = asdict(to_typed(compose_cfg([])))
     del saved["dynamics"]["numdiff_eps"]
     del saved["task"]["policy"]["min_var"]  # added later too; its default 0 is what older runs did
+    del saved["task"]["policy"]["precision_clip"]  # likewise
     resumed = resume_config(new, saved, ["iterations"])
     assert resumed.dynamics.numdiff_eps == new.dynamics.numdiff_eps and resumed.iterations == 5
     assert resumed.task.policy.min_var == 0.0
