@@ -104,6 +104,9 @@ class TaskConfig:
     init: InitConfig = field(default_factory=InitConfig)
     noise_smooth_sigma: float = MISSING
     yaw: str = MISSING  # planar yaw features: "unwrapped" (continuous in q) or "wrapped" (cut at +-pi)
+    # spatial tasks' rotation features: "log" (rotation vectors, 3 each; cut at angle pi, where the
+    # axis flips) or "matrix" (the 9 entries of R - I each: continuous everywhere)
+    rotation: str = MISSING
     # the action a sample records (dynamics fit, cost, good/bad fits): the torque the simulator
     # "applied" (clipped to the limits) or the one the controller "commanded"
     sample_action: str = MISSING
@@ -210,9 +213,10 @@ RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
 # fields added after checkpoints were written that act only where another field selects them
 # (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or whose default
-# is what older runs did (task.policy.min_var, task.policy.precision_clip: 0, none): a checkpoint without one resumes
+# is what older runs did (task.policy.min_var, task.policy.precision_clip: 0, none; task.rotation: log): a checkpoint without one resumes
 # (dgps.runner._check_resumable)
-INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", "task.policy.min_var", "task.policy.precision_clip")
+INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", "task.policy.min_var", "task.policy.precision_clip",
+                     "task.rotation")
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
@@ -397,6 +401,7 @@ def validate(c: Config) -> None:
     if a.sample_from == "global" and not a.train_policy:
         _fail("algo.sample_from", a.sample_from, "needs a global policy (algo.train_policy=true)")
     _choice("task.yaw", t.yaw, ("unwrapped", "wrapped"))
+    _choice("task.rotation", t.rotation, ("log", "matrix"))
     _choice("task.sample_action", t.sample_action, ("applied", "commanded"))
     if not 0 <= a.drop_worst < c.samples:
         _fail("algo.drop_worst", a.drop_worst, f"must be in [0, samples-1] = [0, {c.samples - 1}]")

@@ -20,7 +20,8 @@ vectorized closed form for a finite cylinder, the default: ~1 ms for 12000 point
 (python-fcl point by point, ~0.1 s per 1000 points); tests check they agree.
 
 State layout (`StateLayout`): x = [q (n), qd (n), g (p), o (p)] with p = 3 (planar: x, y, yaw) or
-p = 6 (spatial: position, rotation vector); the positions of o are its first 2 (planar, the point
+p = 6 (spatial: position, rotation vector) or 12 (spatial with task.rotation = "matrix": position,
+the 9 entries of R_rel - I); the positions of o are its first 2 (planar, the point
 is (o_x, o_y, 0) in the arm's plane) or 3 components. Action u = joint torques (n).
 """
 from __future__ import annotations
@@ -147,14 +148,16 @@ def arm7_cost_config(**overrides: Any) -> CostConfig:
 
 @dataclass(frozen=True)
 class StateLayout:
-    """Index layout of x = [q, qd, g, o]; `planar` selects pose dimension 3 (else 6)."""
+    """Index layout of x = [q, qd, g, o]; `planar` selects pose dimension 3, else 3 position
+    components and `rot_dim` rotation ones (3: rotation vector; 9: the entries of R - I)."""
 
     n_joints: int
     planar: bool
+    rot_dim: int = 3
 
     @property
     def pose_dim(self) -> int:
-        return 3 if self.planar else 6
+        return 3 if self.planar else 3 + self.rot_dim
 
     @property
     def dX(self) -> int:
@@ -208,7 +211,10 @@ class ReachingCost:
         self.obstacle_radius = float(obstacle_radius)
         self.obstacle_height = float(obstacle_height)
         p = layout.pose_dim
-        gw = self.config.g_weights if self.config.g_weights is not None else [1.0] * p
+        # default weights 1; the 9 entries of R_rel - I weigh 1/2: |R - I|_F^2 / 2 = 4 sin^2(th / 2),
+        # th^2 near the target, as the rotation vector's |phi|^2 = th^2
+        gw = self.config.g_weights if self.config.g_weights is not None else (
+            [1.0] * p if layout.planar or layout.rot_dim == 3 else [1.0] * 3 + [0.5] * layout.rot_dim)
         if len(gw) != p:
             raise ValueError(f"CostConfig.g_weights: expected {p} values, got {len(gw)}")
         self._g_weights = tuple(float(v) for v in gw)

@@ -9,7 +9,8 @@ launch per step and the network's forward pass only (`features_step_kernel`).
 The features are those of `ReachingTask._pose_features` (dgps/task.py), written again for Warp:
 planar (p - p_target, yaw - yaw_target, p - p_obstacle, yaw) with the continuous yaw yaw0 + a.q,
 or with wrap() of both yaw terms for the atan2 yaw (`ReachingTask.yaw`), or spatial
-(p - p_target, log(R_target' R), p - p_obstacle, log(R)); tests/test_rollout_kernels.py checks
+(p - p_target, log(R_target' R), p - p_obstacle, log(R)), or with `ReachingTask.rotation` =
+"matrix" the entries of R_target' R - I and R - I in place of the two logs; tests/test_rollout_kernels.py checks
 them against the torch functions, including rotations at and near pi.
 
 Do not add `from __future__ import annotations` here: Warp reads the annotation objects.
@@ -33,18 +34,21 @@ def _yaw_tag(yaw_line) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def build(n: int, scalar, planar: bool, yaw_line: tuple | None = None) -> SimpleNamespace:
-    """Kernels for an n-joint chain in `scalar` with planar (p = 3) or spatial (p = 6) pose
-    features: dX = 2n + 2p, dU = n. yaw_line (planar): (yaw0, a_1..a_n) for the unwrapped EE
-    yaw yaw0 + a.q (`ReachingTask.yaw_line`), None for the wrapped atan2 yaw."""
+def build(n: int, scalar, planar: bool, yaw_line: tuple | None = None,
+          matrix: bool = False) -> SimpleNamespace:
+    """Kernels for an n-joint chain in `scalar` with planar (p = 3) or spatial (p = 6; p = 12
+    with `matrix`, `ReachingTask.rotation` = "matrix") pose features: dX = 2n + 2p, dU = n.
+    yaw_line (planar): (yaw0, a_1..a_n) for the unwrapped EE yaw yaw0 + a.q
+    (`ReachingTask.yaw_line`), None for the wrapped atan2 yaw."""
     phys = physics_kernels.build(n, scalar)
     N = n
-    P = 3 if planar else 6
+    matrix = bool(matrix) and not planar
+    P = 3 if planar else (12 if matrix else 6)
     G = 2 * N  # offset of the target features g in x
     O = 2 * N + P  # offset of the obstacle features o
     dX = 2 * N + 2 * P
     mod = wp.get_module(f"dgps_rollout_n{n}_{scalar.__name__}_{'planar' if planar else 'spatial'}"
-                        f"{_yaw_tag(yaw_line)}")
+                        f"{'_matrix' if matrix else ''}{_yaw_tag(yaw_line)}")
     unwrapped = planar and yaw_line is not None
     YAW0 = scalar(yaw_line[0]) if unwrapped else scalar(0.0)
     YAW_A = vecn_of(phys, yaw_line[1:]) if unwrapped else None
@@ -122,6 +126,18 @@ def build(n: int, scalar, planar: bool, yaw_line: tuple | None = None) -> Simple
             x[O + 0] = T[0, 3] - o_pos[0]
             x[O + 1] = T[1, 3] - o_pos[1]
             x[O + 2] = wrap_angle(yaw)
+        elif wp.static(matrix):  # the entries of R_t' R - I and R - I, row-major
+            R = mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
+            Rg = t_rot_t * R
+            for i in range(3):
+                x[G + i] = T[i, 3] - t_pos[i]
+                x[O + i] = T[i, 3] - o_pos[i]
+                for j in range(3):
+                    d = scalar(0.0)
+                    if i == j:
+                        d = scalar(1.0)
+                    x[G + 3 + 3 * i + j] = Rg[i, j] - d
+                    x[O + 3 + 3 * i + j] = R[i, j] - d
         else:
             R = mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
             lg = rotation_log(t_rot_t * R)
@@ -265,10 +281,11 @@ def vecn_of(phys, values) -> object:
 
 
 @functools.lru_cache(maxsize=None)
-def build_mlp(n: int, scalar, planar: bool, widths: tuple, yaw_line: tuple | None = None) -> SimpleNamespace:
+def build_mlp(n: int, scalar, planar: bool, widths: tuple, yaw_line: tuple | None = None,
+              matrix: bool = False) -> SimpleNamespace:
     """The closed loop of a ReLU network (`dgps.policy.GlobalPolicy`: standardized input, float32
     weights) in one launch: widths = (dX, hidden..., n), at most MAX_LAYERS linear layers."""
-    base = build(n, scalar, planar, yaw_line)
+    base = build(n, scalar, planar, yaw_line, matrix)
     L = len(widths) - 1
     if not 1 <= L <= MAX_LAYERS or widths[0] != base.dX or widths[-1] != n:
         raise ValueError(f"widths: expected (dX = {base.dX}, hidden..., n = {n}) with 1 to {MAX_LAYERS} "

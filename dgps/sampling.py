@@ -206,7 +206,8 @@ def _whole_horizon_buffers(q0, qd0, T: int, dX: int):
 def _kernels(sim, frames: dict):
     from dgps.rollout_kernels import build  # local: imports warp
 
-    return build(sim.n, sim.warp_scalar, bool(frames["planar"]), frames.get("yaw_line"))
+    return build(sim.n, sim.warp_scalar, bool(frames["planar"]), frames.get("yaw_line"),
+                 frames.get("rotation", "log") == "matrix")
 
 
 def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, K: torch.Tensor,
@@ -308,7 +309,8 @@ def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon
         if W.dim() != 2 or W.shape[1] != widths[i] or tuple(b.shape) != (W.shape[0],):
             raise ValueError(f"layers[{i}]: expected W [out, {widths[i]}] and b [out], got "
                              f"{list(W.shape)} and {list(b.shape)}")
-    kern = build_mlp(n, sim.warp_scalar, bool(frames["planar"]), tuple(widths), frames.get("yaw_line"))
+    kern = build_mlp(n, sim.warp_scalar, bool(frames["planar"]), tuple(widths), frames.get("yaw_line"),
+                     frames.get("rotation", "log") == "matrix")
     dX = kern.base.dX
     if tuple(x_mean.shape) != (dX,) or tuple(x_std.shape) != (dX,):
         raise ValueError(f"x_mean, x_std: expected [{dX}], got {list(x_mean.shape)} and {list(x_std.shape)}")

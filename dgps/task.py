@@ -99,6 +99,14 @@ def rotation_log(R: torch.Tensor) -> torch.Tensor:
     return torch.where(near_pi[..., None], rv_pi, ratio[..., None] * v)
 
 
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    """[w]x [..., 3, 3] of vectors w [..., 3]."""
+    z = torch.zeros_like(w[..., 0])
+    x, y, zz = w.unbind(-1)
+    return torch.stack([torch.stack([z, -zz, y], -1), torch.stack([zz, z, -x], -1),
+                        torch.stack([-y, x, z], -1)], -2)
+
+
 def so3_left_jacobian_inv(phi: torch.Tensor) -> torch.Tensor:
     """Inverse left Jacobian of SO(3) at rotation vectors phi [..., 3] -> [..., 3, 3]:
     d phi = Jl^-1(phi) w for exp([phi]x) perturbed on the left by exp([w]x).
@@ -187,6 +195,7 @@ class TaskConfig:
     cost: CostConfig
     yaw: str
     planar: Optional[bool]  # planar (x, y, yaw) or spatial features; None: from the robot
+    rotation: str = "log"  # spatial rotation features: "log" (rotation vectors) or "matrix" (R - I)
 
 
 def yaml_task_config(task: str, overrides: tuple = ()) -> TaskConfig:
@@ -195,7 +204,7 @@ def yaml_task_config(task: str, overrides: tuple = ()) -> TaskConfig:
     conds = lambda cs: [ConditionConfig(list(c["q0"]), list(c["target"]), list(c["obstacle"])) for c in cs]  # noqa: E731
     return TaskConfig(robot=t["robot"], obstacle_radius=t["obstacle_radius"], obstacle_height=t["obstacle_height"],
                       train=conds(t["train"]), test=conds(t["test"]), cost=CostConfig.from_dict(t["cost"]),
-                      yaw=t["yaw"], planar=t["planar"])
+                      yaw=t["yaw"], planar=t["planar"], rotation=t["rotation"])
 
 
 def planar3_task_config() -> TaskConfig:
@@ -318,6 +327,11 @@ class ReachingTask:
     # `yaw_line`) or "wrapped" (atan2, cut at +-pi; the samples of the paper's conditions straddle
     # the cut, which breaks the fitted dynamics: RESULTS.md, "differences")
     yaw: str = "unwrapped"
+    # spatial rotation features: "log" (rotation vectors log(R_t' R), log(R): cut at angle pi, where
+    # the axis flips; arm7's condition 0 starts 150 deg from its target, and 20 % of its first
+    # samples' steps lie beyond 170 deg) or "matrix" (the entries of R_t' R - I and R - I,
+    # continuous everywhere)
+    rotation: str = "log"
     cost: ReachingCost = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -329,6 +343,8 @@ class ReachingTask:
         for c in self.conditions:
             if tuple(c.q0.shape) != (n,):
                 raise ValueError(f"Condition.q0: expected shape [{n}], got {list(c.q0.shape)}")
+        if self.rotation not in ("log", "matrix"):
+            raise ValueError(f"task.rotation: expected 'log' or 'matrix', got {self.rotation!r}")
         if self.yaw not in ("unwrapped", "wrapped"):
             raise ValueError(f"task.yaw: expected 'unwrapped' or 'wrapped', got {self.yaw!r}")
         object.__setattr__(self, "_yaw_line", _planar_yaw_line(self.robot) if self.planar and
@@ -375,7 +391,8 @@ class ReachingTask:
         test = tuple(_condition_from_config(c, f"test[{i}]", n, planar, plane_z)
                      for i, c in enumerate(_get(cfg, "test", []) or []))
         return cls(robot, train, test, radius, height, cost_cfg, planar,
-                   name=str(_get(cfg, "name", rname) or rname), yaw=str(_get(cfg, "yaw", base("yaw"))))
+                   name=str(_get(cfg, "name", rname) or rname), yaw=str(_get(cfg, "yaw", base("yaw"))),
+                   rotation=str(_get(cfg, "rotation", base("rotation"))))
 
     # ---------------------------------------------------------------- sizes
     @property
@@ -388,7 +405,7 @@ class ReachingTask:
 
     @property
     def layout(self) -> StateLayout:
-        return StateLayout(self.robot.n_joints, self.planar)
+        return StateLayout(self.robot.n_joints, self.planar, 9 if self.rotation == "matrix" else 3)
 
     @property
     def dX(self) -> int:
@@ -492,6 +509,11 @@ class ReachingTask:
                 yaw = yaw0 + q @ torch.tensor(a, dtype=q.dtype, device=q.device)
                 g = torch.cat([p - t_pos, (yaw - t_rot)[..., None]], -1)
                 o = torch.cat([p - o_pos, yaw[..., None]], -1)
+        elif self.rotation == "matrix":
+            p, R = T[..., :3, 3], T[..., :3, :3]
+            eye = torch.eye(3, dtype=R.dtype, device=R.device)
+            g = torch.cat([p - t_pos, (t_rot @ R - eye).flatten(-2)], -1)
+            o = torch.cat([p - o_pos, (R - eye).flatten(-2)], -1)
         else:
             p, R = T[..., :3, 3], T[..., :3, :3]
             g = torch.cat([p - t_pos, rotation_log(t_rot @ R)], -1)
@@ -536,7 +558,8 @@ class ReachingTask:
         "target_yaw" [B] (planar), "obstacle_pos" [B, 3]}; the same terms as `pose_state_fn`."""
         yaw = (self._target_terms(target, obstacle)[1] if self.planar
                else target.new_zeros(target.shape[0]))  # the planar features' only use of R
-        return {"planar": self.planar, "yaw_line": self._yaw_line, "target_pos": target[:, :3, 3].contiguous(),
+        return {"planar": self.planar, "yaw_line": self._yaw_line, "rotation": self.rotation,
+                "target_pos": target[:, :3, 3].contiguous(),
                 "target_rot_t": target[:, :3, :3].mT.contiguous(), "target_yaw": yaw.contiguous(),
                 "obstacle_pos": obstacle.contiguous()}
 
@@ -554,7 +577,8 @@ class ReachingTask:
         From the robot's geometric EE Jacobian (`robot.ee_jacobian`, rows v, w): positions change
         with v, yaw with w_z, and a rotation vector phi = log(R_rel) with Jl^-1(phi) w_rel, where
         R_rel = R_t' R_ee moves as dR_rel = [R_t' w]x R_rel (`so3_left_jacobian_inv`). The
-        rotation rows diverge at angle pi, where the rotation vector itself jumps.
+        rotation rows diverge at angle pi, where the rotation vector itself jumps. With
+        rotation = "matrix" the rows are vec([R_t' w_j]x R_rel) (g) and vec([w_j]x R) (o).
         """
         self._check_joint_state(q, qd)
         n = self.robot.n_joints
@@ -565,6 +589,16 @@ class ReachingTask:
         if self.planar:  # x, y and yaw rates, identical for g and o
             rows = torch.cat([v[..., :2, :], w[..., 2:3, :]], -2)
             pose_rows = torch.cat([rows, rows], -2)
+        elif self.rotation == "matrix":  # d(R_rel) = [w_rel]x R_rel per joint, entries row-major
+            R = self.ee_pose(q)[..., :3, :3]
+            Rt = target[..., :3, :3].mT
+            w_g = Rt @ w
+
+            def d_entries(wj, Rm):  # wj [..., 3, n], Rm [..., 3, 3] -> [..., 9, n]
+                S = _skew(wj.mT)  # [..., n, 3, 3]
+                return (S @ Rm[..., None, :, :]).flatten(-2).mT
+
+            pose_rows = torch.cat([v, d_entries(w_g, Rt @ R), v, d_entries(w, R)], -2)
         else:  # d log(R_rel) = Jl^-1(phi) w_rel with w_rel = R_t' w (g) or w (o)
             f = self._features(q, self.ee_pose(q), target, obstacle)
             w_g = target[..., :3, :3].mT @ w

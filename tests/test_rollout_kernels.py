@@ -2,6 +2,7 @@
 linear-Gaussian rollout (`simulate_linear_gaussian`) and the per-step feature rollout
 (`simulate_features`) against the torch features (`ReachingTask.pose_state_fn`,
 `rotation_log`) and the torch loop (`dgps.sampling.simulate`)."""
+import dataclasses
 import math
 
 import pytest
@@ -21,8 +22,11 @@ TOL = dict(rtol=1e-12, atol=1e-12)
 
 
 def _setup(name, B, seed=0, device="cpu"):
-    sim = ArmDynamics(load_robot(name), device=device)
+    """name: a robot, or "arm7_matrix" (arm7 with task.rotation = "matrix")."""
+    sim = ArmDynamics(load_robot(name.removesuffix("_matrix")), device=device)
     task = (planar3_task if name == "planar3" else arm7_task)(sim.robot).with_fk(sim.ee_pose, device)
+    if name.endswith("_matrix"):
+        task = dataclasses.replace(task, rotation="matrix")
     tgt, obs = task.condition_frames(torch.arange(B) % len(task.conditions), F64, device)
     g = torch.Generator().manual_seed(seed)
     q0 = (0.4 * torch.randn(B, sim.n, generator=g, dtype=F64)).to(device)
@@ -45,7 +49,7 @@ def _same(got, ref, **tol):
     assert got.finite.tolist() == ref.finite.tolist() and got.fail_step.tolist() == ref.fail_step.tolist()
 
 
-@pytest.mark.parametrize("name", ["planar3", "arm7"])
+@pytest.mark.parametrize("name", ["planar3", "arm7", "arm7_matrix"])
 def test_fused_linear_gaussian_rollout_equals_the_torch_loop(name):
     sim, task, tgt, obs, q0, qd0, g = _setup(name, 6)
     T = 30
@@ -56,7 +60,7 @@ def test_fused_linear_gaussian_rollout_equals_the_torch_loop(name):
     assert ref.finite.all()
 
 
-@pytest.mark.parametrize("name", ["planar3", "arm7"])
+@pytest.mark.parametrize("name", ["planar3", "arm7", "arm7_matrix"])
 def test_feature_rollout_of_a_network_equals_the_torch_loop(name):
     sim, task, tgt, obs, q0, qd0, _ = _setup(name, 5, seed=1)
     torch.manual_seed(0)
@@ -67,7 +71,8 @@ def test_feature_rollout_of_a_network_equals_the_torch_loop(name):
     _same(got, ref)
 
 
-@pytest.mark.parametrize("name,hidden", [("planar3", (40, 40)), ("arm7", (64, 64)), ("planar3", ()),
+@pytest.mark.parametrize("name,hidden", [("planar3", (40, 40)), ("arm7", (64, 64)), ("arm7_matrix", (64, 64)),
+                                         ("planar3", ()),
                                          ("planar3", (7, 5, 9, 6))])
 def test_network_rollout_kernel_equals_the_torch_network_to_float32_rounding(name, hidden):
     """simulate_mlp against simulate_features with the same network: the actions equal the torch
@@ -130,7 +135,7 @@ def _warp_features(sim, task, frames, q, qd):
     return x
 
 
-@pytest.mark.parametrize("name", ["planar3", "arm7"])
+@pytest.mark.parametrize("name", ["planar3", "arm7", "arm7_matrix"])
 def test_warp_features_equal_the_task_state_over_the_workspace(name):
     """Random joint states, joint angles far outside [-pi, pi] (yaw wrapping) included."""
     sim, task, tgt, obs, _, _, g = _setup(name, 64, seed=2)

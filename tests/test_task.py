@@ -251,9 +251,11 @@ def test_so3_left_jacobian_inverse_matches_finite_differences():
         torch.testing.assert_close(so3_left_jacobian_inv(phi), fd, rtol=0, atol=1e-7)
 
 
-@pytest.mark.parametrize("which", ["planar", "arm"])
+@pytest.mark.parametrize("which", ["planar", "arm", "arm_matrix"])
 def test_state_jacobian_matches_finite_differences(which, planar, arm):
     task = planar if which == "planar" else arm
+    if which == "arm_matrix":
+        task = replace(arm, rotation="matrix")
     n = task.robot.n_joints
     g = torch.Generator().manual_seed(3)
     q = task.conditions[0].q0 + 0.4 * torch.randn(6, n, generator=g, dtype=F64)
@@ -344,3 +346,35 @@ def test_pose_state_fn_is_bitwise_state_from_pose_and_state(which, planar, arm):
     x = task.pose_state_fn(tgt, obs)(q, qd, pose)
     assert torch.equal(x, task.state_from_pose(q, qd, pose, target=tgt, obstacle=obs))
     assert torch.equal(x, task.state(q, qd, cond))
+
+
+def test_matrix_rotation_features_are_continuous_through_pi_where_the_log_jumps(arm):
+    """task.rotation = "matrix": a path of end-effector rotations about the target through 180 deg
+    moves the features by a small step; the rotation vector flips there (a jump of about 2 pi).
+    The cost's default weights make |g|^2 the same as the rotation vector's near the target."""
+    from dgps.task import rotation_log
+    mat = replace(arm, rotation="matrix")
+    assert mat.dX == arm.dX + 12 and mat.layout.g_slice.stop - mat.layout.g_slice.start == 12
+    axis = torch.tensor([0.3, -0.5, 0.8], dtype=F64)
+    axis = axis / axis.norm()
+    Rt = mat.conditions[0].target_pose[:3, :3]
+    angles = torch.tensor([math.pi - 0.01, math.pi + 0.01], dtype=F64)
+    K = torch.zeros(3, 3, dtype=F64)
+    K[0, 1], K[0, 2], K[1, 2] = -axis[2], axis[1], -axis[0]
+    K = K - K.mT
+    R_rel = [torch.eye(3, dtype=F64) + a.sin() * K + (1 - a.cos()) * K @ K for a in angles]
+    feats_m = [(R - torch.eye(3, dtype=F64)).flatten() for R in R_rel]
+    feats_l = [rotation_log(R) for R in R_rel]
+    assert float((feats_m[1] - feats_m[0]).norm()) < 0.05
+    assert float((feats_l[1] - feats_l[0]).norm()) > 6.0
+    # the state's g rotation entries are those of R_t' R_ee - I
+    q = mat.conditions[0].q0[None]
+    x = mat.state(q, torch.zeros_like(q), 0)[0]
+    R_ee = mat.ee_pose(q)[0, :3, :3]
+    torch.testing.assert_close(x[mat.layout.g_slice][3:], (Rt.mT @ R_ee - torch.eye(3, dtype=F64)).flatten())
+    # near the target |g|^2 (default weights) equals the rotation vector's to second order
+    small = 1e-3
+    Rs = torch.eye(3, dtype=F64) + math.sin(small) * K + (1 - math.cos(small)) * K @ K
+    w = torch.tensor(mat.cost._g_weights[3:], dtype=F64)
+    g2 = float((w * (Rs - torch.eye(3, dtype=F64)).flatten() ** 2).sum())
+    assert g2 == pytest.approx(small ** 2, rel=1e-5)

@@ -10,6 +10,7 @@ obstacle_radius: 0.06
 obstacle_height: 0.6
 noise_smooth_sigma: 2.0
 yaw: unwrapped          # planar tasks' yaw features (unused by arm7's spatial ones)
+rotation: log           # rotation features: log (rotation vectors, cut at angle pi) or matrix (entries of R - I, continuous)
 sample_action: applied  # samples record the torque the simulator applied (clipped), not the command
 train:
   - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.525, 0.187, -0.136, 106.0, 3.0, -63.1], obstacle: [0.475, 0.008, -0.213]}

@@ -8,6 +8,7 @@ obstacle_radius: 0.05
 obstacle_height: 0.4
 noise_smooth_sigma: 2.0
 yaw: unwrapped          # EE yaw features continuous in q (wrapped: atan2, cut at +-pi)
+rotation: log           # spatial tasks' rotation features (unused by planar ones)
 sample_action: applied  # samples record the torque the simulator applied (clipped), not the command
 train:
   - {q0: [-90.0, 20.0, 2.0], target: [0.369, 0.651, 83.9], obstacle: [0.655, -0.058]}
