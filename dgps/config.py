@@ -212,11 +212,11 @@ class Config:
 RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer", "record_stride", "figures", "progress",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
 # fields added after checkpoints were written that act only where another field selects them
-# (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or whose default
-# is what older runs did (task.policy.min_var, task.policy.precision_clip: 0, none; task.rotation: log): a checkpoint without one resumes
-# (dgps.runner._check_resumable)
-INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", "task.policy.min_var", "task.policy.precision_clip",
-                     "task.rotation")
+# (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or that have a
+# value meaning what older runs did (ABSENT_MEANS): a checkpoint without one resumes
+# (dgps.runner._check_resumable), with that value where there is one
+ABSENT_MEANS = {"task.policy.min_var": 0.0, "task.policy.precision_clip": 0.0, "task.rotation": "log"}
+INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", *ABSENT_MEANS)
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
@@ -302,8 +302,16 @@ def resume_config(new: Config, saved: dict, explicit: Iterable[str] = ()) -> Con
     'task.policy.lr', ...); one that would change any other field of the run is a ConfigError."""
     # a field the checkpoint predates takes the new config's value (conf/'s; `_check_resumable`
     # still refuses it unless it is None or in INERT_WHEN_ABSENT)
-    merged = OmegaConf.merge(OmegaConf.create(asdict(new)), saved, {k: getattr(new, k) for k in RUN_CONTROL_FIELDS})
     old_flat, new_flat = flatten(saved), flatten(asdict(new))
+    # a field the checkpoint predates that has a value meaning "as older runs did" takes that value,
+    # not conf/'s (arm7's default rotation features changed: a run started with rotation vectors
+    # continues with them)
+    legacy = OmegaConf.create()
+    for k, v in ABSENT_MEANS.items():
+        if k not in old_flat:
+            OmegaConf.update(legacy, k, v, force_add=True)
+    merged = OmegaConf.merge(OmegaConf.create(asdict(new)), saved, legacy,
+                             {k: getattr(new, k) for k in RUN_CONTROL_FIELDS})
     for e in explicit:
         e = e.lstrip("+~")
         if e.split(".")[0] in RUN_CONTROL_FIELDS or e.startswith("hydra"):

@@ -195,7 +195,7 @@ class TaskConfig:
     cost: CostConfig
     yaw: str
     planar: Optional[bool]  # planar (x, y, yaw) or spatial features; None: from the robot
-    rotation: str = "log"  # spatial rotation features: "log" (rotation vectors) or "matrix" (R - I)
+    rotation: str  # spatial rotation features: "log" (rotation vectors) or "matrix" (R - I)
 
 
 def yaml_task_config(task: str, overrides: tuple = ()) -> TaskConfig:

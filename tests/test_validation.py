@@ -218,9 +218,14 @@ def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path
     del saved["dynamics"]["numdiff_eps"]
     del saved["task"]["policy"]["min_var"]  # added later too; its default 0 is what older runs did
     del saved["task"]["policy"]["precision_clip"]  # likewise
+    del saved["task"]["rotation"]  # likewise (log)
     resumed = resume_config(new, saved, ["iterations"])
     assert resumed.dynamics.numdiff_eps == new.dynamics.numdiff_eps and resumed.iterations == 5
     assert resumed.task.policy.min_var == 0.0
+    # a field whose absence means what older runs did takes that value, whatever conf/ says now
+    newer = to_typed(compose_cfg(["task.rotation=matrix", "task.policy.precision_clip=2"]))
+    r2 = resume_config(newer, saved, ["iterations"])
+    assert r2.task.rotation == "log" and r2.task.policy.precision_clip == 0.0
     # also when its group is named on the command line (`make sweep-arm7` passes task=arm7)
     assert resume_config(new, saved, ["task", "dynamics"]).task.policy.min_var == 0.0
     _check_resumable(resumed, {"config": saved}, tmp_path / "last.pt")  # no ConfigError
