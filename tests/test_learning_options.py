@@ -80,6 +80,7 @@ def test_paper_preset_restores_the_paper_values_for_both_tasks():
             ("wrapped", "commanded", None, 1.0)
         assert (c.algo.pbar_method, c.algo.clip_targets, c.algo.base_kl_step) == ("regression", False, 0.1)
         assert c.dynamics.fit_state == "full"
+        assert (c.task.rotation, c.task.policy.precision_clip) == ("log", 0.0)
         assert c.algo.chi == 0.4 and c.algo.xi == 60.0 and c.samples == 3  # untouched by the preset
     # task-specific paper values (conf/preset_task/): planar3's stage weight; arm7's is its default
     assert small_config("preset=paper").task.cost.w4 == 10.0
@@ -89,6 +90,9 @@ def test_paper_preset_restores_the_paper_values_for_both_tasks():
     d = small_config()
     assert (d.task.yaw, d.task.sample_action, d.algo.clip_targets) == ("unwrapped", "applied", True)
     assert (d.task.cost.w4, d.dynamics.fit_state, d.algo.sample_from) == (1000.0, "joint", "local")
+    a = small_config("task=arm7")
+    assert (a.task.rotation, a.task.policy.precision_clip) == ("matrix", 2.0)
+    assert (d.task.rotation, d.task.policy.precision_clip) == ("log", 0.0)  # planar3: unused, none
 
 
 def test_on_policy_samples_are_the_network_plus_its_scaled_exploration_noise():

@@ -10,6 +10,9 @@ task:
     g_weights: null         # |g|^2 with unit weights (the default for planar3: yaw weight 0.36)
   init:
     variance: 1.0           # the paper's initial controller variance
+  rotation: log             # rotation vectors (the default for arm7: the entries of R - I)
+  policy:
+    precision_clip: 0.0     # eq. 13 weights uncapped (the default for arm7: 2 x the median)
 algo:
   pbar_method: regression   # pbar by regression on the samples (the default: the network's Jacobian)
   clip_targets: false       # supervised targets as the local controller's mean, unclipped

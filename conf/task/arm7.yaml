@@ -10,7 +10,11 @@ obstacle_radius: 0.06
 obstacle_height: 0.6
 noise_smooth_sigma: 2.0
 yaw: unwrapped          # planar tasks' yaw features (unused by arm7's spatial ones)
-rotation: log           # rotation features: log (rotation vectors, cut at angle pi) or matrix (entries of R - I, continuous)
+# rotation features: matrix (the entries of R_t' R - I and R - I, continuous) or log (rotation
+# vectors, cut at angle pi; preset=paper). Condition 0 starts 150 deg from its target, and its
+# samples cross the cut: with matrix features (and precision_clip below) MDGPS gets within 0.05 m
+# of the targets on 3 of 5 seeds by iteration 50, 1 of 5 with log (RESULTS.md, "The 7-DoF arm")
+rotation: matrix
 sample_action: applied  # samples record the torque the simulator applied (clipped), not the command
 train:
   - {q0: [20.0, 50.0, 35.0, 75.0, 0.0, 0.0, 0.0], target: [0.525, 0.187, -0.136, 106.0, 3.0, -63.1], obstacle: [0.475, 0.008, -0.213]}
@@ -42,7 +46,11 @@ policy:
   batch_size: 128
   lr: 1.0e-3
   min_var: 0.0   # floor on the network's action variances (dgps/policy.py closed_form_covariance); 0: none
-  precision_clip: 0.0   # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy.py clip_precision); 0: none
+  # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy.py
+  # clip_precision); 0: none (preset=paper). The Lorentzian's curvature near the target shrinks
+  # the late steps' covariances; uncapped, their weights drive the late divergence of the
+  # supervised loss (RESULTS.md, "The 7-DoF arm")
+  precision_clip: 2.0
 init:
   kp: 5.0
   kd: 1.0
