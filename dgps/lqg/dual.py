@@ -30,13 +30,13 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    s (exp(u log(1 + cap / s)) - 1), s = ZOOM_FLOOR cap: geometric from 1e-6 cap up to the cap,
    exactly 0 and the cap at the ends): each round evaluates a `grid` x `grid` set of pairs
    (default 3 x 3, the box corners and centre; `grid` x 1 / 1 x `grid` when only one of good/bad
-   is given) spanning the current box, each pair with its own eta-search (step 1 with `n_eta_pair` candidates, first bracket
-   +-`pair_eta_decades` around a predicted eta: the best eta so far shifted to keep
+   is given) spanning the current box, each pair with its own eta-search (step 1 with
+   `n_eta_pair` candidates, first bracket +-`pair_eta_decades` around a predicted eta: the best eta so far shifted to keep
    D = eta + omega - nu unchanged; a pair already searched to convergence, such as step 1's
    (0, 0), is taken from a per-condition cache). The profile dual h(omega, nu) = max_eta g is
    concave; the box is re-centred on the usable pair of largest h and its half-width halved
-   (round 1 spans [0, max_omega] x [0, max_nu]; with the centre in the grid the best pair so far
-   is always among the next round's). Among all evaluated pairs whose three
+   (round 1 spans [0, max_omega] x [0, max_nu]; the centre, the best pair so far, is among the
+   next round's points unless the box is clipped at 0 or the cap). Among all evaluated pairs whose three
    constraints hold to kl_tol (relative), the one with the largest h is kept (frozen once the
    condition is done). A condition is done when that pair satisfies the KKT conditions to
    tolerance (each of omega, nu at 0 or with its constraint active within kl_tol);
@@ -357,8 +357,9 @@ def _feasible(ev, prob: _Problem, tol: float) -> torch.Tensor:
 # s (exp(u log(1 + cap / s)) - 1), s = ZOOM_FLOOR cap: 0 at u = 0, the cap at u = 1, and the
 # same relative resolution from s up to the cap. On the multiplier itself the halved box could
 # not resolve anything below cap / 2^max_rounds (39 at the mild bounds' cap 1e4 after 8 rounds,
-# where the optimum is often below 1): the constraint then overshot by 5-200 % at that grid
-# point, and a feasible bound whose multiplier lay below it was reported infeasible.
+# where the optimum often lies below it): the constraint then overshot at that grid point
+# (planar3 B-MDGPS: median KL(p || b) = 1.19 xi), and a feasible bound whose multiplier lay
+# below it was reported infeasible.
 ZOOM_FLOOR = 1e-6
 
 
