@@ -11,6 +11,10 @@ when the loop stops learning, not when it learns a little slower.
   bound, every condition under 0.05 m at one of iterations 10-12 on seed 2, fails when a
   condition's local controller stops reaching its target (as with the task's own final-step
   weights: 0.06-0.69 m for one condition of most seeds).
+- arm7 MDGPS (rotation features "matrix", eq. 13 weights capped at twice the median: the arm7
+  defaults): under 0.05 m by iteration 50 on seeds 0, 1 and 2 (RESULTS.md, "The 7-DoF arm");
+  seed 2 from 0.35 m at iteration 4 to 0.046 m at 15 and 0.021 m at 19. The bound, under 0.05 m
+  at one of iterations 17-19 on seed 2, fails with the rotation vectors (seed 2: 0.090 m at 19).
 """
 import csv
 
@@ -43,3 +47,11 @@ def test_mdgps_global_policy_reaches_the_targets(tmp_path):
     g = [float(r["final_dist_train"]) for r in rows]
     assert g[0] > 0.5, g
     assert min(g[-3:]) < 0.10, g
+
+
+@pytest.mark.slow
+def test_arm7_mdgps_global_policy_reaches_the_targets(tmp_path):
+    rows = _rows(tmp_path, "task=arm7", "algo=mdgps", "iterations=20", "seed=2")
+    g = [float(r["final_dist_train"]) for r in rows]
+    assert g[0] > 0.3, g
+    assert min(g[-3:]) < 0.05, g
