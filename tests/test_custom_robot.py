@@ -82,7 +82,8 @@ def test_spatial_robot_by_path_is_spatial_whatever_its_file_name(tmp_path, monke
     monkeypatch.chdir(tmp_path)
     cfg = _compose(["task=arm7", "task.robot=planar_looking_arm7.urdf"])
     task = ReachingTask.from_config(cfg.task)
-    assert not task.planar and task.dX == 26
+    # spatial: 2 x 7 joint coordinates and 2 x (3 + 9) pose features (arm7's rotation=matrix)
+    assert not task.planar and task.rotation == "matrix" and task.dX == 38
 
 
 def test_planar_is_read_off_the_joint_axes():

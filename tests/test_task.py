@@ -21,7 +21,9 @@ def planar():
 
 @pytest.fixture(scope="module")
 def arm():
-    return arm7_task()
+    """arm7 with rotation vectors (task.rotation=log), the features most tests here check;
+    arm7's default, "matrix", is tested by name."""
+    return replace(arm7_task(), rotation="log")
 
 
 def _planar_chain(q):
