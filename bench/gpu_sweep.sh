@@ -8,6 +8,8 @@
 #       one run per non-empty line of RUNS_FILE (that line's Hydra overrides, plus the common
 #       ones), in OUT_DIR/<line number>_<overrides with spaces as '_'>; a run directory that
 #       already has a checkpoint resumes from it (dgps.train does that by itself)
+#       WARM_CACHE=DIR: a Warp kernel cache filled beforehand (one short run of each variant), copied
+#       into every run's own cache, so that 70 processes do not compile the same kernels 70 times
 #   bash bench/gpu_sweep.sh status OUT_DIR      # rows in each run's metrics.csv, running or not
 #   bash bench/gpu_sweep.sh pack OUT_DIR TARBALL # metrics.csv, config and logs of every run, no
 #                                               # checkpoints (they are 60 MB each on arm7)
@@ -28,6 +30,7 @@ start)
     name="${n}_$(echo "$line" | tr ' =' '_-' | tr -cd 'A-Za-z0-9._-')"
     dir="$out/$name"
     mkdir -p "$dir" "/tmp/gpu_sweep_warp/$name"
+    if [ -n "${WARM_CACHE:-}" ]; then cp -r "$WARM_CACHE"/. "/tmp/gpu_sweep_warp/$name/"; fi
     # one thread per process: the runs already fill the cores (results do not depend on it)
     WARP_CACHE_PATH="/tmp/gpu_sweep_warp/$name" DGPS_LQG_THREADS=1 OMP_NUM_THREADS=1 \
       MKL_NUM_THREADS=1 PYTHONUNBUFFERED=1 \
