@@ -1,6 +1,7 @@
 task:
   name: planar3
   robot: planar3
+  planar: null
   dt: 0.03
   substeps: 30
   obstacle_radius: 0.05
@@ -89,12 +90,15 @@ task:
     iterations: 5000
     batch_size: 128
     lr: 0.001
+    min_var: 0.0
+    precision_clip: 0.0
   init:
     kp: 1.0
     kd: 0.3
     variance: 0.5
   noise_smooth_sigma: 2.0
   yaw: unwrapped
+  rotation: log
   sample_action: applied
 algo:
   name: dmdgps
@@ -124,6 +128,7 @@ algo:
   train_policy: true
   sample_from: local
   clip_targets: true
+  kl_tol: 0.1
 dynamics:
   kind: fitted
   n_clusters: 20
@@ -133,6 +138,13 @@ dynamics:
   cov_floor: 1.0e-06
   analytic_task_rows: full
   fit_state: joint
+  numdiff_eps: 1.0e-06
+accel:
+  name: cpu
+  sweep: warp
+  expected_cost: warp
+  rollouts: kernels
+  supervised: packed
 seed: 0
 iterations: 25
 samples: 6
