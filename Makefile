@@ -69,17 +69,18 @@ sweeps: sweep-planar3 sweep-arm7 sweep-dynamics
 # (results do not depend on either)
 sweep-planar3 sweep-arm7 sweep-dynamics: export DGPS_LQG_THREADS = 1
 
-# MDGPS, B-MDGPS and D-MDGPS with the mild bounds (bounds=mild, the default: MDGPS runs at their
-# solver tolerance, to be paired with), with the relative ones (bounds=relative) and
-# with the authors' (bounds=authors), MDGPS without the 1/6 and 2/6 worst samples (at the
-# authors' tolerance, beside the MDGPS of bounds=authors); on arm7 the mild and the authors' bounds,
-# each beside the MDGPS of its tolerance
+# planar3: MDGPS, B-MDGPS and D-MDGPS with the mild bounds (bounds=mild, the default, solved to
+# 2 %: MDGPS runs at that tolerance, to be paired with) and with the authors' (bounds=authors,
+# 10 %); beside that MDGPS, B- and D-MDGPS with the relative (bounds=relative) and the adaptive
+# bounds (bounds=adaptive) and MDGPS without the 1/6 and 2/6 worst samples. arm7: the mild and the
+# authors' bounds, each beside the MDGPS of its tolerance
 sweep-planar3: $(STAMP)
 	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps bounds=mild hydra.sweep.dir=runs/sweeps/planar3/mild_tol
-	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps bounds=relative hydra.sweep.dir=runs/sweeps/planar3/main
+	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=relative hydra.sweep.dir=runs/sweeps/planar3/relative
 	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps bounds=authors hydra.sweep.dir=runs/sweeps/planar3/authors_bounds
 	$(PY) -m dgps.train $(PLANAR) algo=mdgps_drop_worst algo.drop_worst=1,2 bounds=authors \
 		hydra.sweep.dir=runs/sweeps/planar3/drop_worst
+	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=adaptive hydra.sweep.dir=runs/sweeps/planar3/adaptive
 
 sweep-arm7: $(STAMP)
 	$(PY) -m dgps.train $(ARM) algo=mdgps,bmdgps,dmdgps bounds=mild hydra.sweep.dir=runs/sweeps/arm7/mild_tol
