@@ -38,6 +38,7 @@ import numpy as np
 import yaml
 
 THRESHOLD_M = 0.1
+THRESHOLD_PRECISE_M = 0.05  # the learning targets' tighter threshold (bench.learning)
 N_BOOTSTRAP = 10000
 BOOTSTRAP_SEED = 0
 VARIANT_NAMES = {"mdgps": "MDGPS", "bmdgps": "B-MDGPS", "dmdgps": "D-MDGPS"}
@@ -276,6 +277,13 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
         d = get(f"final_dist_{split}")
         out[f"iters_to_0.1_{split}"] = first_within(it, d) if d is not None else None
         out[f"final_dist_{split}"] = _finite(d[-1]) if d is not None else None
+    # learning speed as a paired quantity: a run that never gets there counts as n iterations
+    # (a lower bound: it would have needed at least one more), so that no seed drops out of the pair
+    d = get("final_dist_train")
+    for thr, name in ((THRESHOLD_M, "iters_to_0.1_train_censored"),
+                      (THRESHOLD_PRECISE_M, "iters_to_0.05_train_censored")):
+        hit = first_within(it, d, thr) if d is not None else None
+        out[name] = None if d is None else (n if hit is None else hit)
     sec = get("seconds_iteration")
     out["seconds_per_iteration"] = _finite(np.mean(sec)) if sec is not None else None
     return out
@@ -287,7 +295,8 @@ METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "peak_safe_cost_i
 # per-iteration fractions of conditions (metrics.csv, dgps.dualist_bounds.constraint_activity)
 ACTIVITY = ("good_active_frac", "good_met_frac", "good_capped_frac", "bad_active_frac", "bad_met_frac",
             "bad_capped_frac")
-PAIRED_METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "final_dist_train", "final_dist_test")
+PAIRED_METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "final_dist_train", "final_dist_test",
+                  "iters_to_0.1_train_censored", "iters_to_0.05_train_censored")
 
 
 def summarize_group(g: Group) -> dict:
@@ -556,6 +565,9 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
             "incomplete_runs": "dropped" if drop_incomplete else "group cut to its shortest run",
             "iters_to_0.1": "first 0-based iteration with final distance <= 0.1 m; "
                             "never-reached runs counted in n_never_reached, excluded from the mean",
+            "iters_to_*_train_censored": "paired only: first 0-based iteration with the training "
+                                         "distance <= 0.1 m (0.05 m), a never-reached run counted as "
+                                         "the number of iterations compared (a lower bound)",
             "paired": "a - b over shared seeds, both cut to the shorter group; scipy ttest_rel; "
                       f"percentile bootstrap of the mean, {N_BOOTSTRAP} resamples, seed {BOOTSTRAP_SEED}"},
         "groups": {g.key: summarize_group(g) for g in groups},

@@ -161,6 +161,19 @@ def test_paired_dmdgps_vs_mdgps(summary):
     assert f["bootstrap_ci95"] == pytest.approx([-0.02, 0.04])  # same argument
 
 
+def test_paired_iterations_to_threshold_count_never_as_the_run_length(summary):
+    (p,) = [q for q in summary["paired"] if q["b"] == "MDGPS" and q["a"] == "D-MDGPS"]
+    # 0.1 m: MDGPS at 3, 2, never; D-MDGPS shares the first four rows, hence the same
+    c = p["iters_to_0.1_train_censored"]
+    assert c["b"] == [3, 2, 5] and c["a"] == [3, 2, 5]
+    assert c["mean_difference"] == 0 and c["t_pvalue"] is None  # no spread, no test
+    # 0.05 m: MDGPS at 4 (0.05 itself counts), never, never; D-MDGPS never (0.06), 4, never
+    c = p["iters_to_0.05_train_censored"]
+    assert c["b"] == [4, 5, 5] and c["a"] == [5, 4, 5]
+    assert c["differences"] == [1, -1, 0] and c["mean_difference"] == pytest.approx(0.0)
+    assert c["t_pvalue"] == pytest.approx(1.0)
+
+
 def test_paired_analytic_vs_fitted_dynamics(summary):
     (p,) = [q for q in summary["paired"] if q["dynamics"] == "analytic - fitted"]
     assert (p["a"], p["b"], p["seeds"]) == ("D-MDGPS analytic", "D-MDGPS fitted", [0, 1])
