@@ -1,4 +1,4 @@
-"""Sweep figures and summary (issue 6): `python -m dgps.plots <multirun dir> [--out DIR]`.
+"""Sweep figures and summary: `python -m dgps.plots <multirun dir> [--out DIR]`.
 
 Reads every run of a Hydra multirun (each folder with metrics.csv + config_resolved.yaml), groups
 runs by (task, variant, dynamics), aggregates over seeds and writes
@@ -21,7 +21,9 @@ Conventions (also in summary.json["conventions"]):
 - interval: mean +- t_{0.975, n-1} * s / sqrt(n), s the sample std (ddof 1); null for one seed.
 - paired: seeds present in both D-MDGPS and MDGPS of the same task and dynamics, both cut to the
   shorter of the two groups' iteration counts; difference = D-MDGPS - MDGPS; two-sided paired
-  t-test (scipy.stats.ttest_rel) and a percentile bootstrap of the mean difference.
+  t-test (scipy.stats.ttest_rel) and a percentile bootstrap of the mean difference. Learning
+  speed is paired as "iterations to 0.1 m / 0.05 m (train), censored": a run that never gets
+  there counts as the number of iterations compared, a lower bound, so no seed leaves the pair.
 """
 from __future__ import annotations
 
