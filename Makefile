@@ -71,9 +71,10 @@ sweep-planar3 sweep-arm7 sweep-dynamics: export DGPS_LQG_THREADS = 1
 
 # planar3: MDGPS, B-MDGPS and D-MDGPS with the mild bounds (bounds=mild, the default, solved to
 # 2 %: MDGPS runs at that tolerance, to be paired with) and with the authors' (bounds=authors,
-# 10 %); beside that MDGPS, B- and D-MDGPS with the relative (bounds=relative) and the adaptive
-# bounds (bounds=adaptive) and MDGPS without the 1/6 and 2/6 worst samples. arm7: the mild and the
-# authors' bounds, each beside the MDGPS of its tolerance
+# 10 %); beside that MDGPS: B- and D-MDGPS with the relative bounds (bounds=relative, 0.85/1.15,
+# and 0.9/1.12 just outside the tolerance's band) and the adaptive ones (bounds=adaptive), and
+# MDGPS without the 1/6 and 2/6 worst samples. arm7: the mild and the authors' bounds, each
+# beside the MDGPS of its tolerance
 sweep-planar3: $(STAMP)
 	$(PY) -m dgps.train $(PLANAR) algo=mdgps,bmdgps,dmdgps bounds=mild hydra.sweep.dir=runs/sweeps/planar3/mild_tol
 	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=relative hydra.sweep.dir=runs/sweeps/planar3/relative
@@ -81,6 +82,8 @@ sweep-planar3: $(STAMP)
 	$(PY) -m dgps.train $(PLANAR) algo=mdgps_drop_worst algo.drop_worst=1,2 bounds=authors \
 		hydra.sweep.dir=runs/sweeps/planar3/drop_worst
 	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=adaptive hydra.sweep.dir=runs/sweeps/planar3/adaptive
+	$(PY) -m dgps.train $(PLANAR) algo=bmdgps,dmdgps bounds=relative algo.chi_rel=0.9 algo.xi_rel=1.12 \
+		hydra.sweep.dir=runs/sweeps/planar3/edge_bounds
 
 sweep-arm7: $(STAMP)
 	$(PY) -m dgps.train $(ARM) algo=mdgps,bmdgps,dmdgps bounds=mild hydra.sweep.dir=runs/sweeps/arm7/mild_tol
