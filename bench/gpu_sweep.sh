@@ -9,7 +9,8 @@
 #       ones), in OUT_DIR/<line number>_<overrides with spaces as '_'>; a run directory that
 #       already has a checkpoint resumes from it (dgps.train does that by itself)
 #       WARM_CACHE=DIR: a Warp kernel cache filled beforehand (one short run of each variant), copied
-#       into every run's own cache, so that 70 processes do not compile the same kernels 70 times
+#       into every run's own cache, so that N processes do not compile the same kernels N times
+#       (not yet tried on a lent machine)
 #   bash bench/gpu_sweep.sh status OUT_DIR      # rows in each run's metrics.csv, running or not
 #   bash bench/gpu_sweep.sh pack OUT_DIR TARBALL # metrics.csv, config and logs of every run, no
 #                                               # checkpoints (they are 60 MB each on arm7)

@@ -282,10 +282,10 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
     # learning speed as a paired quantity: a run that never gets there counts as n iterations
     # (a lower bound: it would have needed at least one more), so that no seed drops out of the pair
     d = get("final_dist_train")
-    for thr, name in ((THRESHOLD_M, "iters_to_0.1_train_censored"),
-                      (THRESHOLD_PRECISE_M, "iters_to_0.05_train_censored")):
-        hit = first_within(it, d, thr) if d is not None else None
-        out[name] = None if d is None else (n if hit is None else hit)
+    hits = {"0.1": out["iters_to_0.1_train"],
+            "0.05": first_within(it, d, THRESHOLD_PRECISE_M) if d is not None else None}
+    for thr, hit in hits.items():
+        out[f"iters_to_{thr}_train_censored"] = None if d is None else (n if hit is None else hit)
     sec = get("seconds_iteration")
     out["seconds_per_iteration"] = _finite(np.mean(sec)) if sec is not None else None
     return out
