@@ -47,10 +47,10 @@ bench-learning: $(STAMP)
 # (runs/sweeps/<task> -> results/<task>); make figures SWEEP=<multirun dir> [OUT=<dir>]: one sweep
 figures: $(STAMP)
 ifdef SWEEP
-	$(PY) -m dgps.plots $(SWEEP) $(if $(OUT),--out $(OUT))
+	$(PY) -m dgps.tools.sweep_report $(SWEEP) $(if $(OUT),--out $(OUT))
 else
 	@for t in planar3 arm7; do if [ -d runs/sweeps/$$t ]; then \
-		echo "runs/sweeps/$$t -> results/$$t"; $(PY) -m dgps.plots runs/sweeps/$$t --out results/$$t || exit 1; fi; done
+		echo "runs/sweeps/$$t -> results/$$t"; $(PY) -m dgps.tools.sweep_report runs/sweeps/$$t --out results/$$t || exit 1; fi; done
 endif
 
 # The sweeps behind RESULTS.md: seeds 0-9 on planar3 and 0-4 on arm7, N_JOBS parallel processes,

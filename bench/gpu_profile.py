@@ -31,8 +31,8 @@ def main(argv=None) -> int:
 
     from bench.iteration import _replicated
     from dgps.config import compose
-    from dgps.mdgps import PhaseTimer, build, initial_state, iteration
-    from dgps.policy import make_optimizer
+    from dgps.algo.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.policy.network import make_optimizer
 
     cfg = compose([f"task={a.task}", f"algo={a.algo}", "device=cuda", "progress=false", "record=false"])
     comp = build(_replicated(cfg, a.conditions))

@@ -14,7 +14,7 @@
 #   bash bench/gpu_sweep.sh status OUT_DIR      # rows in each run's metrics.csv, running or not
 #   bash bench/gpu_sweep.sh pack OUT_DIR TARBALL # metrics.csv, config and logs of every run, no
 #                                               # checkpoints (they are 60 MB each on arm7)
-# `dgps.plots OUT_DIR` reads the unpacked tarball like any multirun directory.
+# `dgps.tools.sweep_report OUT_DIR` reads the unpacked tarball like any multirun directory.
 set -uo pipefail
 PYTHON=${PYTHON:-python3}
 export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}

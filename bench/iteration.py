@@ -78,8 +78,8 @@ def _config(args):
 
 def _phase_seconds(cfg, iterations: int, device: str):
     """(components, [seconds per phase of each iteration]) of `iterations` loop iterations."""
-    from dgps.mdgps import PhaseTimer, build, initial_state, iteration
-    from dgps.policy import make_optimizer
+    from dgps.algo.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.policy.network import make_optimizer
 
     comp = build(cfg)
     opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)

@@ -22,7 +22,7 @@ replacing (or added to) the shared ones; both together run REV with the replaced
 
 `--jobs K` runs K processes at once, each with its own Warp kernel cache
 ($WARP_CACHE_PATH/learning_job<k>, default .cache/warp/learning_job<k>, seeded with the main
-cache's compiled modules before each run: `dgps.warp_cache`); each training process
+cache's compiled modules before each run: `dgps.run.warp_cache`); each training process
 already uses about two threads, so on a 2-core machine more than one job slows every
 iteration. `--reuse` (with `--out` of an earlier run) keeps the runs whose metrics.csv already
 has the requested number of iterations; every other run starts afresh (its directory is
@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.worktree import WorktreeError, revision_tree
-from dgps.warp_cache import seed_cache
+from dgps.run.warp_cache import seed_cache
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.10, 0.05)  # metres

@@ -57,9 +57,9 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
     """The dual solve's inputs at iteration `iterations` of a real D-MDGPS run (seed 0, paper
     settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options); the
     loop's warm pair (omega_init, nu_init) is left out of options, see `loop_table`."""
-    import dgps.mdgps as mdgps
+    import dgps.algo.mdgps as mdgps
     from dgps.config import compose
-    from dgps.policy import make_optimizer
+    from dgps.policy.network import make_optimizer
 
     cfg = compose([f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"])
     comp = mdgps.build(cfg)

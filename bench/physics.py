@@ -23,7 +23,7 @@ import time
 
 import torch
 
-from dgps.numdiff import step_jacobians
+from dgps.dynamics.central_differences import step_jacobians
 
 F64 = torch.float64
 

@@ -17,7 +17,7 @@ Needs `perf` and `addr2line` (binutils) on the PATH and a kernel launched on the
 workloads:
 - lqg-sweep: the fused LQG sweep (`dgps.lqg._sweep_kernels`) on the planted problem of
   bench/lqg (64 candidates per launch, one thread);
-- tvlg-rollout: planar3's fused linear-Gaussian rollout (`dgps.rollout_kernels`), 24 rollouts
+- tvlg-rollout: planar3's fused linear-Gaussian rollout (`dgps.task.rollout_kernels`), 24 rollouts
   of 500 steps;
 - linearize: the forward-mode step Jacobian (`ArmDynamics.linearize`, `_kernels.linearize_kernel`)
   of planar3 (or --robot) at 1024 states.
@@ -61,9 +61,9 @@ def _workload_tvlg_rollout():
     import torch
     import warp as wp
 
-    from dgps.rollout_kernels import build
-    from dgps.sampling import linear_gaussian_offset, simulate_linear_gaussian
-    from dgps.task import planar3_task
+    from dgps.task.rollout_kernels import build
+    from dgps.task.sampling import linear_gaussian_offset, simulate_linear_gaussian
+    from dgps.task.reaching import planar3_task
     from physics import ArmDynamics
     from robots import load_robot
 

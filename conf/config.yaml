@@ -8,10 +8,10 @@ defaults:
   - task: planar3
   - algo: dmdgps
   - dynamics: fitted
-  # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/dualist_bounds.py):
+  # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/algo/dualist_bounds.py):
   # mild relative bounds that act (the authors' literal ones, bounds=authors or preset=paper, do not)
   - bounds: mild
-  # which implementation of each accelerated piece runs (conf/accel/, dgps/accel.py): none (the
+  # which implementation of each accelerated piece runs (conf/accel/, dgps/run/accel.py): none (the
   # torch references end to end), cpu (the accelerated ones, today's numbers) or gpu (on device=cuda)
   - accel: cpu
   # last, so that it overrides the groups above: `preset=paper` restores the paper's settings
@@ -50,7 +50,7 @@ algo:
   min_step_mult: 0.5
   max_step_mult: 3.0
   good_bad_model: open_loop # g and b: open_loop (the authors', covariance good_bad_cov I), samples, local_cov, local (p_i re-centred on the samples)
-  dualist_bounds: fixed     # chi and xi: fixed (chi T, xi T, the authors'), authors_scaled, relative or adaptive (dgps/dualist_bounds.py)
+  dualist_bounds: fixed     # chi and xi: fixed (chi T, xi T, the authors'), authors_scaled, relative or adaptive (dgps/algo/dualist_bounds.py)
   chi_rel: 0.85             # relative/adaptive: KL(p_new || g) <= chi_rel KL(p_plain || g), p_plain the MDGPS step
   xi_rel: 1.15              # relative/adaptive: KL(p_new || b) >= xi_rel KL(p_plain || b)
   adapt_factor: 1.5         # adaptive: each update's gap change
@@ -70,8 +70,8 @@ dynamics:
   prior_strength: 1.0
   cov_floor: 1.0e-6
   analytic_task_rows: full   # analytic F task-space rows: full (d x'/d x) or delta (increments)
-  fit_state: joint   # fitted: regress [q, qd], task rows by the kinematics (dgps/dynamics_lift.py); the paper's whole-state fit: full (preset=paper)
-  numdiff_eps: 1.0e-6 # numdiff: central-difference step of q, qd, tau (float64; dgps/numdiff.py)
+  fit_state: joint   # fitted: regress [q, qd], task rows by the kinematics (dgps/dynamics/joint_lift.py); the paper's whole-state fit: full (preset=paper)
+  numdiff_eps: 1.0e-6 # numdiff: central-difference step of q, qd, tau (float64; dgps/dynamics/central_differences.py)
 
 hydra:
   run:

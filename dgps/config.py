@@ -5,7 +5,7 @@ OmegaConf checks types against these dataclasses; `validate` checks ranges and r
 an obstacle already overlapping the arm). Every failure raises `ConfigError` with one line naming
 the field, the value and what is allowed. `resume_config` rebuilds the config of a run being
 resumed (its checkpointed config, with only RUN_CONTROL_FIELDS taken from the new one).
-The command line's keys are checked against this schema by `dgps.config_keys`.
+The command line's keys are checked against this schema by `dgps.run.cli_keys`.
 
 One source of values: conf/'s YAML sets every field; the dataclasses here hold only the types
 (every leaf field is `MISSING`, so a value conf/ forgot is an error, never a silent second
@@ -55,7 +55,7 @@ class CostConfig:
     w7_final: float = MISSING  # control cost at the final step (the paper has none)
     g_weights: Optional[list[float]] = MISSING  # per-component weights of |g|^2 (None: all 1)
     hinge_length: Optional[float] = MISSING  # hinge Gauss-Newton curvature length (None: d_safe; 0: none)
-    curvature: str = MISSING  # "auto" | "exact" | "psd" | "majorize" (see dgps.cost)
+    curvature: str = MISSING  # "auto" | "exact" | "psd" | "majorize" (see dgps.task.cost)
     distance: str = MISSING  # "analytic" | "fcl" signed distance in the cost
 
 
@@ -91,7 +91,7 @@ class TaskConfig:
     # planar (x, y, yaw) or spatial (position, rotation) task features. None (conf/task's value)
     # decides from the robot: planar when every joint axis is along z. None, not a string "auto": a
     # checkpoint written before this field existed holds no value for it, which must compare equal
-    # for the run to resume (dgps.mdgps._check_resumable)
+    # for the run to resume (dgps.algo.mdgps._check_resumable)
     planar: Optional[bool] = MISSING
     dt: float = MISSING
     substeps: int = MISSING
@@ -126,11 +126,11 @@ class AlgoConfig:
     n_good: int = MISSING
     n_bad: int = MISSING
     good_bad_cov: float = MISSING  # the good/bad covariance (open_loop: c I) or its floor (samples)
-    # how g and b are fitted (dgps/good_bad.py fit_good_bad): "open_loop" (the authors': the
+    # how g and b are fitted (dgps/algo/good_bad.py fit_good_bad): "open_loop" (the authors': the
     # sample's actions, covariance good_bad_cov I), "samples" (residual covariance, floored),
     # "local_cov" (open loop with p_i's covariance) or "local" (p_i re-centred on the samples)
     good_bad_model: str = MISSING
-    # how chi and xi are set each iteration (dgps/dualist_bounds.py): "fixed" (chi T, xi T, the
+    # how chi and xi are set each iteration (dgps/algo/dualist_bounds.py): "fixed" (chi T, xi T, the
     # authors'), "authors_scaled" (their scaling by step_mult and the b/p cost ratio), "relative"
     # (chi_rel KL(p_plain || g), xi_rel KL(p_plain || b), p_plain the MDGPS step) or "adaptive" (relative, factors adjusted by
     # the improvement each update brought)
@@ -167,14 +167,14 @@ class DynamicsConfig:
     # fitted: regress [q; qd] only and lift to the task state by the kinematics ("joint"), or
     # regress the whole task state ("full", the paper's; preset=paper)
     fit_state: str = MISSING
-    # numdiff: the central-difference step of q, qd and tau (rad, rad/s, N m), float64 (dgps.numdiff):
+    # numdiff: the central-difference step of q, qd and tau (rad, rad/s, N m), float64 (dgps.dynamics.central_differences):
     # truncation error O(eps^2), round-off O(1e-16 / eps); 1e-6 balances the two (about 1e-10 relative)
     numdiff_eps: float = MISSING
 
 
 @dataclass
 class AccelConfig:
-    """Which implementation of each accelerated piece runs (conf/accel/; dgps/accel.py): "none"
+    """Which implementation of each accelerated piece runs (conf/accel/; dgps/run/accel.py): "none"
     every piece's torch reference, "cpu" the accelerated ones (the default), "gpu" those on
     device=cuda. The pieces can be chosen one by one too (accel.sweep=torch)."""
     name: str = MISSING
@@ -214,7 +214,7 @@ RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer",
 # fields added after checkpoints were written that act only where another field selects them
 # (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or that have a
 # value meaning what older runs did (ABSENT_MEANS): a checkpoint without one resumes
-# (dgps.runner._check_resumable), with that value where there is one
+# (dgps.run.runner._check_resumable), with that value where there is one
 ABSENT_MEANS = {"task.policy.min_var": 0.0, "task.policy.precision_clip": 0.0, "task.rotation": "log"}
 INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", *ABSENT_MEANS)
 
@@ -243,7 +243,7 @@ def _composed_container(overrides: tuple[str, ...]) -> dict:
 def composed_values(overrides: Iterable[str] = ()) -> dict:
     """conf/ composed with `overrides` as plain dicts and lists, untyped and unvalidated (a fresh
     copy each call; the composition is cached): the values library code builds its defaults from
-    (`dgps.task.planar3_task_config`, `dgps.cost.planar3_cost_config`, ...)."""
+    (`dgps.task.reaching.planar3_task_config`, `dgps.task.cost.planar3_cost_config`, ...)."""
     import copy
 
     return copy.deepcopy(_composed_container(tuple(overrides)))
@@ -433,7 +433,7 @@ def validate(c: Config) -> None:
         _fail("algo.kl_tol", a.kl_tol, "must be in (0, 0.5]")
     if a.dualist_bounds in ("relative", "adaptive"):
         # within the solver's tolerance the plain MDGPS step already meets a relative bound
-        from dgps.dualist_bounds import chi_rel_max, xi_rel_min
+        from dgps.algo.dualist_bounds import chi_rel_max, xi_rel_min
 
         if a.use_good and not a.chi_rel < chi_rel_max(a.kl_tol):
             _fail("algo.chi_rel", a.chi_rel, f"must be < {chi_rel_max(a.kl_tol):.4f} with algo.dualist_bounds="
@@ -519,7 +519,7 @@ def validate_task(c: Config) -> None:
     # local: torch, the task module and the Warp-backed distance only when a config is checked
     import torch
 
-    from dgps.task import ReachingTask
+    from dgps.task.reaching import ReachingTask
     from physics.distance import CylinderObstacle, signed_distance_links
 
     t = c.task

@@ -4,13 +4,13 @@
 
 Loads the run's config (<run dir>/config_resolved.yaml, through `dgps.config.to_typed`) and the
 network saved after iteration N (<run dir>/checkpoints/policy_iterNNN.pt; default the latest),
-builds the components with `dgps.mdgps.build` and rolls the policy out from each condition of the
+builds the components with `dgps.algo.mdgps.build` and rolls the policy out from each condition of the
 chosen splits (default train and test):
 
-- always one noise-free rollout per condition, exactly `dgps.mdgps.sample_global`'s;
+- always one noise-free rollout per condition, exactly `dgps.algo.mdgps.sample_global`'s;
 - with samples=K > 0 also K noisy rollouts per condition, u_t = mu_theta(x_t) + chol(Sigma_theta)
   n_t with Sigma_theta the network's `action_cov` and n_t the loop's smoothed exploration noise
-  (`dgps.noise.exploration_noise`) drawn from `seed` (default the run's seed) and a stream of its
+  (`dgps.task.noise.exploration_noise`) drawn from `seed` (default the run's seed) and a stream of its
   own (`EVAL_NOISE_STREAM`): reproducible, the same for every checkpoint of a run, and never the
   noise of a training sample.
 
@@ -20,7 +20,7 @@ smallest signed distance to the obstacle (m) and whether it touched the obstacle
 of the T steps, as the loop's `n_touch`). Prints a table (one line per condition) and writes
 eval.json (rows, per-condition and per-split summaries) and eval.csv (rows) into `out` (default
 <run dir>/eval_iterNNN/); when the run records (`record`), also eval.rrd, a Rerun recording of
-the rollouts (the policy blue, noisy rollouts grey, as `dgps.recording` draws them).
+the rollouts (the policy blue, noisy rollouts grey, as `dgps.run.recording` draws them).
 
 Exit status: 0 done; 2 a user error (one line on stderr naming the argument and what is allowed).
 """
@@ -39,12 +39,12 @@ import torch
 from omegaconf import OmegaConf
 
 from dgps.config import Config, ConfigError, compose_dict, to_typed
-from dgps.console import quiet_warp
-from dgps.mdgps import build, final_distance, noisy_policy_rollouts, sample_global
-from dgps.runner import arm_points
-from dgps.recording import RolloutRecorder
-from dgps.run_io import RESOLVED_CONFIG_NAME, atomic_write_bytes
-from dgps.sampling import Rollouts
+from dgps.run.console import quiet_warp
+from dgps.algo.mdgps import build, final_distance, noisy_policy_rollouts, sample_global
+from dgps.run.runner import arm_points
+from dgps.run.recording import RolloutRecorder
+from dgps.run.run_io import RESOLVED_CONFIG_NAME, atomic_write_bytes
+from dgps.task.sampling import Rollouts
 
 SPLITS = ("train", "test")
 # the `iteration` index of the evaluation's noise in `noise_seed(seed, iteration, condition,
@@ -175,7 +175,7 @@ def load_policy_state(path: Path) -> dict:
 
 
 def build_for_eval(cfg: Config, policy_state: dict):
-    """`dgps.mdgps.build` of the run's config with the saved network loaded (in eval mode).
+    """`dgps.algo.mdgps.build` of the run's config with the saved network loaded (in eval mode).
 
     Built without the loop's pipeline and supervised worker (run-control fields: they change no
     number), so no child process starts for an evaluation."""
@@ -264,7 +264,7 @@ class Evaluation:
     # for the recording: the joint paths q [C, 1, T+1, n] and [C, K, T+1, n]
     policy_q: torch.Tensor | None = None
     noisy_q: torch.Tensor | None = None
-    comp: object | None = None  # the built components (dgps.mdgps.Components), for the recording
+    comp: object | None = None  # the built components (dgps.algo.mdgps.Components), for the recording
 
 
 ROW_FIELDS = ("condition", "split", "index", "rollout", "sample", "final_distance_m", "safe_distance_cost",

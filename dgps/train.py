@@ -1,6 +1,6 @@
 """Entry point: `python -m dgps.train task=planar3 algo=dmdgps dynamics=fitted seed=0` (or `dgps-train`).
 
-Hydra composes conf/config.yaml; dgps.config validates it; dgps.mdgps.run trains and writes the run
+Hydra composes conf/config.yaml; dgps.config validates it; dgps.algo.mdgps.run trains and writes the run
 directory (resolved config, metrics.csv, checkpoints/, rollouts.rrd, figures/).
 
 Resume: `python -m dgps.train resume=<run dir>` (or running again with the same hydra.run.dir)
@@ -11,7 +11,7 @@ Hydra in <run dir> itself (`_resume_in_place`): the session's log is appended to
 and no other run directory is created.
 
 Run directory: one live run at a time. The run holds an exclusive lock on <run dir>/.lock
-(`dgps.run_io.lock_run_dir`) from before it writes anything there until it exits; a second run
+(`dgps.run.run_io.lock_run_dir`) from before it writes anything there until it exits; a second run
 started into the same directory (or resuming it) refuses at start-up. A start that fails before
 the run begins (config error, directory in use) removes the directory Hydra created for it when
 it holds nothing but the files Hydra wrote for this launch.
@@ -25,7 +25,7 @@ checkpoint, run directory in use: one line on stderr, no traceback); 3 the run r
 non-finite state (the last checkpoint is intact); 128 + signal number when SIGINT/SIGTERM stopped
 it after a consistent checkpoint; 130 when Ctrl-C stopped it at start-up or, pressed a second
 time, mid-iteration. Either way one line on stderr says where it stopped and how to resume, no
-traceback (`dgps.interrupt`).
+traceback (`dgps.run.interrupt`).
 """
 from __future__ import annotations
 
@@ -52,12 +52,12 @@ def _isolate_warp_cache() -> None:
 
     Warp reads the path once, at initialization, so a reused worker process keeps the cache of its
     first job: one cache per worker process, never shared by two processes at once. The job's
-    cache starts with the main cache's compiled modules (`dgps.warp_cache.seed_cache`), so a job
+    cache starts with the main cache's compiled modules (`dgps.run.warp_cache.seed_cache`), so a job
     compiles only what the main cache lacks.
     """
     from hydra.core.hydra_config import HydraConfig
 
-    from dgps.warp_cache import seed_cache, warp_cache_in_use
+    from dgps.run.warp_cache import seed_cache, warp_cache_in_use
 
     hc = HydraConfig.get()
     target = str(hc.launcher.get("_target_", ""))
@@ -115,7 +115,7 @@ def _refuse(message: str, fresh_files: list[Path] | None, status: int = 2) -> No
             if isinstance(h, logging.FileHandler) and Path(h.baseFilename).resolve() in fresh_files:
                 logging.getLogger().removeHandler(h)
                 h.close()
-        from dgps.run_io import remove_dir_holding_only
+        from dgps.run.run_io import remove_dir_holding_only
 
         remove_dir_holding_only(Path(HydraConfig.get().runtime.output_dir).resolve(), fresh_files)
     print(message, file=sys.stderr)
@@ -127,7 +127,7 @@ def prepare(cfg: DictConfig):
     from hydra.core.hydra_config import HydraConfig
 
     from dgps.config import ConfigError, resume_config, to_typed
-    from dgps.runner import load_for_resume
+    from dgps.run.runner import load_for_resume
 
     typed = to_typed(cfg)
     if typed.resume:
@@ -208,15 +208,15 @@ def cli() -> None:
 
     Here, not in `main`: Hydra applies the overrides before `main`'s body runs, and reports a
     failure itself (several lines, exit 1), so the check has to come first. Ctrl-C from here on is
-    `dgps.interrupt`'s: one line, exit 130."""
-    from dgps import interrupt
+    `dgps.run.interrupt`'s: one line, exit 130."""
+    from dgps.run import interrupt
 
     interrupt.install()
-    from dgps.console import quiet_warp
+    from dgps.run.console import quiet_warp
 
     quiet_warp()  # no Warp greeting or module-load lines between the progress bar's updates
     from dgps.config import ConfigError
-    from dgps.config_keys import check_overrides
+    from dgps.run.cli_keys import check_overrides
 
     overrides = _overrides_to_check(sys.argv[1:])
     if overrides is not None:
@@ -242,7 +242,7 @@ INTERRUPTED_AT_START = "interrupted during start-up; nothing was run"
 
 
 def _job(cfg: DictConfig) -> float:
-    from dgps import interrupt
+    from dgps.run import interrupt
     from dgps.config import ConfigError
 
     fresh_files = _fresh_hydra_files()
@@ -256,7 +256,7 @@ def _job(cfg: DictConfig) -> float:
         _refuse(INTERRUPTED_AT_START, fresh_files, interrupt.EXIT_INTERRUPTED)
     interrupt.raise_from_now_on()
     try:
-        from dgps.run_io import RunDirInUse, lock_run_dir
+        from dgps.run.run_io import RunDirInUse, lock_run_dir
 
         _isolate_warp_cache()
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -281,8 +281,8 @@ def _job(cfg: DictConfig) -> float:
 
 
 def _stop(run_dir: Path, status: int) -> None:
-    """One line naming where the run stopped and how to go on (`dgps.interrupt.message`), exit `status`."""
-    from dgps import interrupt
+    """One line naming where the run stopped and how to go on (`dgps.run.interrupt.message`), exit `status`."""
+    from dgps.run import interrupt
 
     interrupt.leave_on_next()
     text = interrupt.message(run_dir)
@@ -294,9 +294,9 @@ def _stop(run_dir: Path, status: int) -> None:
 def _train(typed, run_dir: Path):
     """Write the resolved config and run the loop; user and numerical errors exit 2 and 3."""
     from dgps.config import ConfigError
-    from dgps.guards import NonFiniteError
-    from dgps.mdgps import run
-    from dgps.run_io import write_resolved_config
+    from dgps.run.finite import NonFiniteError
+    from dgps.algo.mdgps import run
+    from dgps.run.run_io import write_resolved_config
 
     write_resolved_config(run_dir, typed)
     try:

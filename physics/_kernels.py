@@ -597,7 +597,7 @@ def build(n: int, scalar) -> SimpleNamespace:
         matn=matn,
         mat44=mat44,
         Model=Model,
-        substep=substep,  # the functions, for kernels built elsewhere (dgps.rollout_kernels)
+        substep=substep,  # the functions, for kernels built elsewhere (dgps.task.rollout_kernels)
         ee_pose=ee_pose,
         all_finite=all_finite,
         substep_kernel=substep_kernel,

@@ -169,7 +169,7 @@ class ArmDynamics:
         return m
 
     # ------------------------------------------------------------------ Warp parts
-    # for kernels outside this package that call this chain's Warp functions (dgps.rollout_kernels)
+    # for kernels outside this package that call this chain's Warp functions (dgps.task.rollout_kernels)
     @property
     def kernels(self):
         """The chain's Warp types, functions and kernels (`physics._kernels.build(n, scalar)`)."""

@@ -10,7 +10,7 @@ at the start of the phase, plus "metrics_write" (after metrics.csv got the row),
 of the rollout running in it (sampling or evaluation: truly mid-sampling). An optional
 ",signal=TERM" (or INT) sends that signal instead, to test the graceful stop.
 
-The kill is a `dgps.runner.RunObserver` (`KillObserver`) passed to `dgps.runner.run`; then this
+The kill is a `dgps.run.runner.RunObserver` (`KillObserver`) passed to `dgps.run.runner.run`; then this
 runs `dgps.train`'s command line as `python -m dgps.train` does. Production code holds no test hook.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ import os
 import signal
 import threading
 
-from dgps.runner import RunObserver
+from dgps.run.runner import RunObserver
 
 KILL_ENV = "DGPS_TEST_KILL_AT"
 
@@ -81,12 +81,12 @@ class KillObserver(RunObserver):
 
 
 def main() -> None:
-    import dgps.runner
+    import dgps.run.runner
     import dgps.train
 
     spec = os.environ.get(KILL_ENV)
     if spec:
-        dgps.runner.run = functools.partial(dgps.runner.run, observer=KillObserver(spec))
+        dgps.run.runner.run = functools.partial(dgps.run.runner.run, observer=KillObserver(spec))
     dgps.train.cli()
 
 

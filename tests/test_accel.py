@@ -1,4 +1,4 @@
-"""The `accel` seam (dgps/accel.py): each accelerated piece against its torch reference, quantity
+"""The `accel` seam (dgps/run/accel.py): each accelerated piece against its torch reference, quantity
 by quantity, the config group that picks them, and the loop end to end on the references."""
 import csv
 import math
@@ -19,7 +19,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 # the config group
 # ---------------------------------------------------------------------------------------------
 def test_accel_group_picks_the_implementations():
-    from dgps.accel import accel_for
+    from dgps.run.accel import accel_for
 
     default, none = small_config().accel, small_config("accel=none").accel
     assert (default.name, default.sweep, default.expected_cost, default.rollouts, default.supervised) == \
@@ -101,7 +101,7 @@ def test_expected_cost_implementations_agree():
     from dgps.lqg.backends import expected_cost_backend
     from dgps.lqg.forward import laplace_expected_cost
     from dgps.lqg.testing import random_problem
-    from dgps.mdgps import laplace_costs
+    from dgps.algo.mdgps import laplace_costs
 
     dyn, cost, prior, good, _ = random_problem(M=3, T=15, dX=5, dU=2, seed=2)
     assert expected_cost_backend("torch") is laplace_expected_cost
@@ -120,7 +120,7 @@ def test_reference_modules_import_no_kernel():
     import ast
 
     kernel_layer = ("warp", "dgps.lqg.fused", "dgps.lqg._cost_kernels", "dgps.lqg._sweep_kernels",
-                    "dgps.lqg._native", "dgps.rollout_kernels", "dgps.packed_adam")
+                    "dgps.lqg._native", "dgps.task.rollout_kernels", "dgps.policy.packed_adam")
     for rel in ("dgps/lqg/backward.py", "dgps/lqg/forward.py", "dgps/lqg/kl.py", "dgps/lqg/sweep.py",
                 "dgps/lqg/dual_reference.py"):
         tree = ast.parse(open(os.path.join(ROOT, rel)).read())
@@ -179,7 +179,7 @@ def test_paper_dual_scheme_and_dualist_update_agree():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def comp():
-    from dgps.mdgps import build
+    from dgps.algo.mdgps import build
 
     return build(small_config("pipeline=false"))
 
@@ -199,9 +199,9 @@ def test_rollout_engines_agree(comp):
     order and two FKs that agree to 1e-12 (tests/test_robots.py): 1e-11 for the linear-Gaussian
     and torch controllers; the network runs in float32 (the kernel sums each product in order,
     torch in its own blocks), and its rounding carries into the states: 1e-5."""
-    from dgps.mdgps import _initial_joint_state, initial_state
-    from dgps.rollouts import KernelRollouts, StepRollouts
-    from dgps.sampling import linear_gaussian_offset
+    from dgps.algo.mdgps import _initial_joint_state, initial_state
+    from dgps.task.rollouts import KernelRollouts, StepRollouts
+    from dgps.task.sampling import linear_gaussian_offset
 
     ref_task = comp.task.with_fk(None, "cpu")  # pytorch-kinematics: what accel=none builds
     steps, kernels = StepRollouts(), KernelRollouts()
@@ -237,7 +237,7 @@ def test_supervised_trainers_agree(dtype, tol):
     (parameters and moments in one vector) with the same optimizer, over two calls (fresh, then
     warm Adam state). Tolerances: the same elementwise Adam; the packed loop folds the bias into
     the products, so sums differ in order: 1e-12 in float64, 1e-5 in float32 (the loop's)."""
-    from dgps.policy import GlobalPolicy, PackedAdamTrainer, PlainAdamTrainer, make_optimizer, supervised_step
+    from dgps.policy.network import GlobalPolicy, PackedAdamTrainer, PlainAdamTrainer, make_optimizer, supervised_step
 
     g = torch.Generator().manual_seed(3)
     x = torch.randn(40, 6, generator=g, dtype=torch.float64)
@@ -278,7 +278,7 @@ def test_accel_none_runs_the_loop_with_the_default_metrics(tmp_path):
     in other orders, the network's float32 rounding in the rollouts); after two iterations the
     largest difference seen is about 1e-7, so 1e-5 leaves room and still catches a wrong piece
     (a different sweep, cost or rollout moves the metrics at 1e-2 or more)."""
-    from dgps.mdgps import run
+    from dgps.algo.mdgps import run
 
     run(small_config(*TINY, base=[]), tmp_path / "cpu")
     p = subprocess.run([sys.executable, "-m", "dgps.train", "accel=none", *TINY,

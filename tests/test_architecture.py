@@ -1,8 +1,8 @@
-"""Algorithm 1 stays readable in one place: `dgps.mdgps.iteration` is short and calls the steps by name."""
+"""Algorithm 1 stays readable in one place: `dgps.algo.mdgps.iteration` is short and calls the steps by name."""
 import inspect
 import re
 
-import dgps.mdgps as mdgps
+import dgps.algo.mdgps as mdgps
 
 
 def test_iteration_is_short_and_names_the_steps():

@@ -15,7 +15,7 @@ from bench import learning as L
 
 
 def write_metrics(path, columns: dict[str, list]):
-    """metrics.csv as dgps.run_io.MetricsTable writes it: a header, None as an empty cell."""
+    """metrics.csv as dgps.run.run_io.MetricsTable writes it: a header, None as an empty cell."""
     path.parent.mkdir(parents=True, exist_ok=True)
     names = list(columns)
     n = max(len(v) for v in columns.values())

@@ -9,7 +9,7 @@ from omegaconf import MISSING, OmegaConf, open_dict
 
 from dgps import config as schema
 from dgps.config import Config, ConfigError, compose_dict, flatten, to_typed
-from dgps.config_keys import config_groups
+from dgps.run.cli_keys import config_groups
 
 def compose_cfg(overrides):
     return compose_dict(overrides)
@@ -61,13 +61,13 @@ def test_every_schema_leaf_is_missing_and_every_section_is_a_schema_class():
     for cls in _section_classes():
         assert cls.__module__ == "dgps.config", cls
     # the task and cost modules' own config types hold no values either (they come from conf/)
-    from dgps.cost import CostConfig as RuntimeCostConfig
-    from dgps.task import TaskConfig as RuntimeTaskConfig
+    from dgps.task.cost import CostConfig as RuntimeCostConfig
+    from dgps.task.reaching import TaskConfig as RuntimeTaskConfig
 
     for cls in (RuntimeCostConfig, RuntimeTaskConfig):
         assert _leaf_defaults(cls) == {}, cls
     # the fitted model's own hyperparameters: those conf/ sets have no default there
-    from dgps.dynamics_fit import FittedDynamicsConfig
+    from dgps.dynamics.fitted import FittedDynamicsConfig
 
     assert not {"n_clusters", "max_buffer_samples", "em_iters", "strength", "reg"} & set(_leaf_defaults(FittedDynamicsConfig))
 
@@ -143,8 +143,8 @@ def test_cli_rejects_bad_value_without_traceback(tmp_path):
 
 @pytest.mark.parametrize("task", ["planar3", "arm7"])
 def test_yaml_task_matches_the_task_module_defaults(task):
-    """conf/task/*.yaml and dgps.task's programmatic defaults are two spellings of one task: keep them equal."""
-    from dgps.task import arm7_task_config, planar3_task_config
+    """conf/task/*.yaml and dgps.task.reaching's programmatic defaults are two spellings of one task: keep them equal."""
+    from dgps.task.reaching import arm7_task_config, planar3_task_config
 
     c = to_typed(compose_cfg([f"task={task}"])).task
     ref = planar3_task_config() if task == "planar3" else arm7_task_config()

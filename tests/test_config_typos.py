@@ -1,5 +1,5 @@
 """A mistyped key or config-group option on the command line names the nearest valid ones: one line
-on stderr, exit 2, no traceback, no run directory (dgps.config_keys.check_overrides, dgps.train.cli)."""
+on stderr, exit 2, no traceback, no run directory (dgps.run.cli_keys.check_overrides, dgps.train.cli)."""
 import os
 import subprocess
 import sys
@@ -9,7 +9,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from dgps.config import Config, ConfigError, compose_dict, flatten
-from dgps.config_keys import check_overrides, config_groups, find_unknown_key, suggest_keys, suggest_options
+from dgps.run.cli_keys import check_overrides, config_groups, find_unknown_key, suggest_keys, suggest_options
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 

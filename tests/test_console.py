@@ -4,7 +4,7 @@ import logging
 import subprocess
 import sys
 
-from dgps.console import folded_warnings
+from dgps.run.console import folded_warnings
 
 
 def _root_with_console(stream=None, level=logging.WARNING):
@@ -23,13 +23,13 @@ def test_dgps_warnings_are_counted_not_printed_and_the_file_keeps_them(tmp_path,
     root.setLevel(logging.INFO)
     try:
         with folded_warnings() as warned:
-            logging.getLogger("dgps.mdgps").warning("condition 1 infeasible")
+            logging.getLogger("dgps.algo.mdgps").warning("condition 1 infeasible")
             logging.getLogger("dgps.lqg.dual").warning("capped")
-            logging.getLogger("dgps.mdgps").info("an info line")
-            logging.getLogger("dgps.mdgps").error("a real error")
+            logging.getLogger("dgps.algo.mdgps").info("an info line")
+            logging.getLogger("dgps.algo.mdgps").error("a real error")
             logging.getLogger("somelib").warning("a foreign warning")
         assert warned.count == 2
-        logging.getLogger("dgps.mdgps").warning("after the run")  # printed again outside
+        logging.getLogger("dgps.algo.mdgps").warning("after the run")  # printed again outside
     finally:
         root.removeHandler(console)
         root.removeHandler(file_h)
@@ -46,7 +46,7 @@ def test_unfolded_keeps_every_warning(capsys):
     root, console = _root_with_console()
     try:
         with folded_warnings(fold=False) as warned:
-            logging.getLogger("dgps.mdgps").warning("shown")
+            logging.getLogger("dgps.algo.mdgps").warning("shown")
         assert warned.count == 0
     finally:
         root.removeHandler(console)
@@ -54,7 +54,7 @@ def test_unfolded_keeps_every_warning(capsys):
 
 
 def test_warp_greeting_is_off():
-    code = ("from dgps.console import quiet_warp; quiet_warp(); import warp; warp.init(); "
+    code = ("from dgps.run.console import quiet_warp; quiet_warp(); import warp; warp.init(); "
             "print('ok')")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0 and "ok" in p.stdout

@@ -4,8 +4,8 @@ import math
 import pytest
 import torch
 
-from dgps.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
-from dgps.numdiff import central_jacobian
+from dgps.task.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
+from dgps.dynamics.central_differences import central_jacobian
 
 F64 = torch.float64
 PLANAR = StateLayout(3, True)
@@ -301,7 +301,7 @@ def test_bad_input_raises_value_error():
 
 @pytest.mark.slow
 def test_expansion_at_paper_size_runs():
-    # timing is reported by `python -m dgps.cost`; this only checks the full-size call works
+    # timing is reported by `python -m dgps.task.cost`; this only checks the full-size call works
     cost = _cost(PLANAR)
     x, u = _points(PLANAR, 4, 6, 500, seed=12)
     qc = cost.expand(x, u)

@@ -23,7 +23,7 @@ def _compile_ptx(module, out) -> None:
 def test_physics_and_rollout_modules_compile_for_cuda(n, planar, tmp_path):
     from warp._src import context
 
-    from dgps.rollout_kernels import build, build_mlp
+    from dgps.task.rollout_kernels import build, build_mlp
     from physics import _kernels
 
     wp.init()

@@ -12,7 +12,7 @@ import torch
 from omegaconf import OmegaConf
 
 from dgps.config import ConfigError, compose
-from dgps.task import ReachingTask, moves_in_horizontal_plane
+from dgps.task.reaching import ReachingTask, moves_in_horizontal_plane
 from robots import load_robot
 
 ROOT = Path(__file__).resolve().parents[1]

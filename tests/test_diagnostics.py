@@ -1,11 +1,11 @@
-"""dgps.diagnostics: each measurement against an independent computation."""
+"""dgps.tools.diagnostics: each measurement against an independent computation."""
 import pytest
 import torch
 
-from dgps.diagnostics import controller_check, imitation_check, main, model_check, sign_flip_rate
+from dgps.tools.diagnostics import controller_check, imitation_check, main, model_check, sign_flip_rate
 from dgps.lqg import LinearGaussianPolicy
 from dgps.lqg.testing import random_problem
-from dgps.samples import SampleBatch
+from dgps.task.samples import SampleBatch
 
 
 def _simulate(dyn, pol, N: int, seed: int = 0) -> torch.Tensor:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from dgps.numdiff import central_jacobian
+from dgps.dynamics.central_differences import central_jacobian
 from physics.distance import CylinderObstacle, cylinder_signed_distance, signed_distance, signed_distance_links
 
 F64 = torch.float64

@@ -1,4 +1,4 @@
-"""Dualist bound schemes (dgps/dualist_bounds.py): the KL's scales in closed form, relative bounds
+"""Dualist bound schemes (dgps/algo/dualist_bounds.py): the KL's scales in closed form, relative bounds
 that bind and are met (or reported infeasible), the adaptive rule, the activity flags, and the
 loop's metrics."""
 import csv
@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from dgps.config import ConfigError
-from dgps.dualist_bounds import (GAP_MIN_BAD, GAP_MIN_GOOD, BoundState, adapt_relative_bounds, constraint_activity, constraint_scales,
+from dgps.algo.dualist_bounds import (GAP_MIN_BAD, GAP_MIN_GOOD, BoundState, adapt_relative_bounds, constraint_activity, constraint_scales,
                                  dualist_bounds, gap_floors)
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.lqg.dual import KL_TOL
 from dgps.lqg.kl import kl_divergence
 from dgps.lqg.testing import random_problem
-from dgps.mdgps import run
+from dgps.algo.mdgps import run
 from tests.loop_helpers import small_config
 
 F64 = torch.float64
@@ -256,8 +256,8 @@ def test_adaptive_state_survives_resume(tmp_path):
 
 
 def test_recentred_local_passes_through_the_sample_and_keeps_the_gains():
-    from dgps.good_bad import recentred_local
-    from dgps.samples import SampleBatch
+    from dgps.algo.good_bad import recentred_local
+    from dgps.task.samples import SampleBatch
 
     dyn, _, prior, _, _ = random_problem(M=2, T=15, dX=4, dU=2, seed=4)
     g = torch.Generator().manual_seed(0)
@@ -295,9 +295,9 @@ def test_bounds_groups_and_the_paper_preset():
 
 
 def test_dualist_scales_command(capsys):
-    """`python -m dgps.dualist_scales`: the authors' open-loop KLs carry the closed-form covariance
+    """`python -m dgps.tools.dualist_scales`: the authors' open-loop KLs carry the closed-form covariance
     floor of section 3.10; the re-centred ones have none, and no feedback part."""
-    from dgps.dualist_scales import main
+    from dgps.tools.dualist_scales import main
 
     assert main(["horizon=30", "samples=3", "task.policy.iterations=10"]) == 0
     out = capsys.readouterr().out

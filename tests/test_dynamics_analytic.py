@@ -2,10 +2,10 @@
 import pytest
 import torch
 
-from dgps.compare_linearization import compare, one_step_error
-from dgps.dynamics_analytic import AnalyticDynamics
-from dgps.mdgps import build, initial_state, sample_local
-from dgps.numdiff import central_jacobian
+from dgps.tools.compare_linearization import compare, one_step_error
+from dgps.dynamics.analytic import AnalyticDynamics
+from dgps.algo.mdgps import build, initial_state, sample_local
+from dgps.dynamics.central_differences import central_jacobian
 from tests.loop_helpers import small_config
 
 

@@ -1,10 +1,10 @@
-"""Fitted dynamics (dgps.dynamics_fit): NIW posterior, conditioning, convergence, N = 2 safety."""
+"""Fitted dynamics (dgps.dynamics.fitted): NIW posterior, conditioning, convergence, N = 2 safety."""
 import pytest
 import torch
 
-from dgps.dynamics_fit import (FittedDynamics, condition_gaussian, fit_initial_state, fitted_config,
+from dgps.dynamics.fitted import (FittedDynamics, condition_gaussian, fit_initial_state, fitted_config,
                                niw_joint_posterior)
-from dgps.samples import SampleBatch
+from dgps.task.samples import SampleBatch
 
 DT = torch.float64
 M, T, dX, dU = 2, 5, 3, 2
@@ -193,7 +193,7 @@ def test_paper_size_fit_is_well_posed():
 def test_posterior_in_blocks_of_conditions_equals_one_block(monkeypatch, per_condition):
     # FittedDynamics.update fits the per-(m, t) posterior in blocks of conditions (memory at
     # M = 1024); one condition per block must give the one-block result
-    import dgps.dynamics_fit as dfit
+    import dgps.dynamics.fitted as dfit
 
     F, f, W = _system(9)
     samples = _rollouts(F, f, W, 4, seed=9)

@@ -1,13 +1,13 @@
-"""Joint-state fit lifted by the kinematics (dgps/dynamics_lift.py, `dynamics.fit_state=joint`)."""
+"""Joint-state fit lifted by the kinematics (dgps/dynamics/joint_lift.py, `dynamics.fit_state=joint`)."""
 import pytest
 import torch
 
-from dgps.dynamics_fit import FittedDynamics, fitted_config
-from dgps.dynamics_lift import JointSpaceFittedDynamics
+from dgps.dynamics.fitted import FittedDynamics, fitted_config
+from dgps.dynamics.joint_lift import JointSpaceFittedDynamics
 from dgps.lqg.forward import state_marginals
-from dgps.mdgps import build, initial_state, sample_local
-from dgps.numdiff import central_jacobian
-from dgps.samples import SampleBatch
+from dgps.algo.mdgps import build, initial_state, sample_local
+from dgps.dynamics.central_differences import central_jacobian
+from dgps.task.samples import SampleBatch
 from tests.loop_helpers import small_config
 
 

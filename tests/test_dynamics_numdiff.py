@@ -1,4 +1,4 @@
-"""dynamics=numdiff: central differences of the simulator, otherwise the analytic model (dgps/dynamics_numdiff.py)."""
+"""dynamics=numdiff: central differences of the simulator, otherwise the analytic model (dgps/dynamics/numdiff.py)."""
 import os
 import subprocess
 import sys
@@ -6,10 +6,10 @@ import sys
 import pytest
 import torch
 
-from dgps.dynamics_analytic import AnalyticDynamics
-from dgps.dynamics_numdiff import NumDiffDynamics
-from dgps.mdgps import build, initial_state, sample_local
-from dgps.numdiff import central_jacobian, step_jacobians
+from dgps.dynamics.analytic import AnalyticDynamics
+from dgps.dynamics.numdiff import NumDiffDynamics
+from dgps.algo.mdgps import build, initial_state, sample_local
+from dgps.dynamics.central_differences import central_jacobian, step_jacobians
 from tests.loop_helpers import small_config
 
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from dgps import eval as dgps_eval
-from dgps.run_io import write_resolved_config
+from dgps.run.run_io import write_resolved_config
 from tests.loop_helpers import small_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """(run dir, config, metrics rows) of a tiny 2-iteration run, as dgps.train would leave it."""
-    from dgps.mdgps import run
+    from dgps.algo.mdgps import run
 
     d = tmp_path_factory.mktemp("run")
     cfg = small_config("record=false", "figures=false")
@@ -43,7 +43,7 @@ def rollouts(result, kind):
 
 def sample_global_of(cfg, policy_file):
     """The loop's own noise-free evaluation of a saved network: (rollouts, final distances [C])."""
-    from dgps.mdgps import build, sample_global
+    from dgps.algo.mdgps import build, sample_global
 
     comp = build(replace(cfg, supervised_worker=False))
     comp.policy.load_state_dict(torch.load(policy_file))
@@ -111,7 +111,7 @@ def test_noisy_rollouts_are_seeded_and_differ_from_the_noise_free_one(trained, t
 
 
 def test_recording_of_a_run_that_records(trained, tmp_path):
-    from dgps.recording import read_summary
+    from dgps.run.recording import read_summary
 
     d, cfg, _ = trained
     run = tmp_path / "run"

@@ -1,11 +1,11 @@
-"""Per-run figures (dgps.figures): titles, labelled axes, readable scales, the dualist panel."""
+"""Per-run figures (dgps.run.run_figures): titles, labelled axes, readable scales, the dualist panel."""
 import csv
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from dgps.figures import DUALIST_FRACTIONS, plot_run, run_figures, run_title
+from dgps.run.run_figures import DUALIST_FRACTIONS, plot_run, run_figures, run_title
 
 ITERS = 12
 

@@ -1,4 +1,4 @@
-"""Batched EM (dgps.gmm): monotone objective, recovery of a known mixture, exact helpers."""
+"""Batched EM (dgps.dynamics.gmm): monotone objective, recovery of a known mixture, exact helpers."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dgps.gmm import GMM, fit_gmm, moment_match
+from dgps.dynamics.gmm import GMM, fit_gmm, moment_match
 
 DT = torch.float64
 
@@ -111,7 +111,7 @@ def test_bad_input_raises():
 
 
 def test_safe_cholesky_rescues_semidefinite_elements():
-    from dgps.gmm import safe_cholesky
+    from dgps.dynamics.gmm import safe_cholesky
     a = torch.stack([torch.eye(3, dtype=DT), torch.ones(3, 3, dtype=DT)])  # second is rank 1
     L = safe_cholesky(a)
     assert torch.isfinite(L).all()
@@ -136,7 +136,7 @@ def _ill_conditioned(D=12, K=4, Q=400, seed=0):
 
 def test_component_log_prob_matches_direct_densities_when_ill_conditioned():
     # the E-step's expanded quadratic form against torch's whitened log-density
-    from dgps.gmm import _component_log_prob, safe_cholesky
+    from dgps.dynamics.gmm import _component_log_prob, safe_cholesky
 
     z, gmm = _ill_conditioned()
     lp = _component_log_prob(z[None], gmm.weights.log(), gmm.means, safe_cholesky(gmm.covs))[0]
@@ -146,7 +146,7 @@ def test_component_log_prob_matches_direct_densities_when_ill_conditioned():
 
 
 def test_m_step_moments_and_chunked_features_match_direct_sums():
-    from dgps.gmm import _Features, _m_step
+    from dgps.dynamics.gmm import _Features, _m_step
 
     g = torch.Generator().manual_seed(1)
     B, P, D, K = 2, 20000, 5, 3  # > one chunk of rows
@@ -171,7 +171,7 @@ def test_floored_logsumexp_and_responsibilities_equal_torch():
     """The EM's exp floor (e^-700, to keep exp off libm's slow path for very negative arguments)
     changes nothing a sum can see: logsumexp bitwise torch's, responsibilities bitwise torch's
     exp where that is normal, 0 below the floor, NaN kept."""
-    from dgps.gmm import _logsumexp, _responsibilities
+    from dgps.dynamics.gmm import _logsumexp, _responsibilities
 
     g = torch.Generator().manual_seed(0)
     lp = torch.randn(3, 500, 20, generator=g, dtype=torch.float64) * 400.0  # most terms far below the max

@@ -1,9 +1,9 @@
-"""Good/bad selection and fitting (dgps.good_bad)."""
+"""Good/bad selection and fitting (dgps.algo.good_bad)."""
 import pytest
 import torch
 
-from dgps.good_bad import drop_worst_mask, fit_trajectory_distribution, rank_samples, select_good_bad
-from dgps.samples import SampleBatch
+from dgps.algo.good_bad import drop_worst_mask, fit_trajectory_distribution, rank_samples, select_good_bad
+from dgps.task.samples import SampleBatch
 
 DT = torch.float64
 

@@ -7,10 +7,10 @@ import math
 import pytest
 import torch
 
-from dgps.guards import NonFiniteError, clean_metrics, find_nonfinite, mean_expansion_over_usable
-from dgps.run_io import MetricsTable, load_checkpoint, read_metrics, save_checkpoint
-from dgps.samples import SampleBatch
-from dgps.sampling import rollout
+from dgps.run.finite import NonFiniteError, clean_metrics, find_nonfinite, mean_expansion_over_usable
+from dgps.run.run_io import MetricsTable, load_checkpoint, read_metrics, save_checkpoint
+from dgps.task.samples import SampleBatch
+from dgps.task.sampling import rollout
 from tests.loop_helpers import small_config
 
 
@@ -116,7 +116,7 @@ def test_kill_observer_fires_once_at_its_point_and_rejects_bad_spec():
 
 
 def test_cost_expansion_over_usable_samples_only():
-    from dgps.task import ReachingTask
+    from dgps.task.reaching import ReachingTask
 
     cfg = small_config()
     task = ReachingTask.from_config(cfg.task)
@@ -145,7 +145,7 @@ def blowup(monkeypatch):
     (condition 1, sample 1) at step 7 of iteration 1's sampling (a NaN in its controller's
     offset), and the global policy's rollout from condition 0 in iteration 1's evaluation (a
     start velocity of 1e200, which overflows in the first step)."""
-    import dgps.rollouts as rollouts  # the loop's rollouts run through accel.rollouts (KernelRollouts)
+    import dgps.task.rollouts as rollouts  # the loop's rollouts run through accel.rollouts (KernelRollouts)
 
     orig_local, orig_global = rollouts.simulate_linear_gaussian, rollouts.simulate_mlp
     calls = {0: 0, 1: 0}  # per kind of rollout: the iteration it belongs to
@@ -174,7 +174,7 @@ def blowup(monkeypatch):
 def test_blown_up_samples_are_excluded_counted_and_the_run_finishes(tmp_path, blowup, caplog):
     cfg = small_config("iterations=3", "record=false", "figures=false", "horizon=30", "samples=3")
     with caplog.at_level(logging.WARNING):
-        from dgps.mdgps import run
+        from dgps.algo.mdgps import run
 
         rows = run(cfg, tmp_path)
     assert len(rows) == 3
@@ -198,7 +198,7 @@ def test_blown_up_samples_are_excluded_counted_and_the_run_finishes(tmp_path, bl
 
 
 def test_nonfinite_supervised_step_is_rolled_back(tmp_path, monkeypatch):
-    import dgps.mdgps as mdgps
+    import dgps.algo.mdgps as mdgps
 
     orig = mdgps.supervised_update
     n = {"calls": 0}
@@ -241,8 +241,8 @@ def test_a_failure_in_the_pipeline_thread_surfaces_in_its_own_iteration(tmp_path
     """Iteration 1's dynamics fit fails (deterministically: the model's second update). The
     pipeline runs it ahead during iteration 0; the error must still come from iteration 1, after
     iteration 0's checkpoint, with the model as it was (as with pipeline=false)."""
-    from dgps.dynamics_fit import FittedDynamics
-    from dgps.mdgps import run
+    from dgps.dynamics.fitted import FittedDynamics
+    from dgps.algo.mdgps import run
 
     orig, seen = FittedDynamics.update, []
 

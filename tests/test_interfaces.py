@@ -1,13 +1,13 @@
-"""The project's dynamics models, task and simulator satisfy the protocols of dgps.interfaces."""
+"""The project's dynamics models, task and simulator satisfy the protocols of dgps.algo.interfaces."""
 import pytest
 import torch
 
-from dgps.dynamics_analytic import AnalyticDynamics
-from dgps.dynamics_fit import FittedDynamics, fitted_config
-from dgps.dynamics_lift import JointSpaceFittedDynamics
-from dgps.dynamics_numdiff import NumDiffDynamics
-from dgps.interfaces import DynamicsModel, Simulator, Task, WarpSimulator, missing_members, protocol_members
-from dgps.mdgps import build
+from dgps.dynamics.analytic import AnalyticDynamics
+from dgps.dynamics.fitted import FittedDynamics, fitted_config
+from dgps.dynamics.joint_lift import JointSpaceFittedDynamics
+from dgps.dynamics.numdiff import NumDiffDynamics
+from dgps.algo.interfaces import DynamicsModel, Simulator, Task, WarpSimulator, missing_members, protocol_members
+from dgps.algo.mdgps import build
 from tests.loop_helpers import small_config
 
 

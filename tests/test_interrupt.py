@@ -1,6 +1,6 @@
 """Ctrl-C (SIGINT to the run's process group, as a terminal sends it) at start-up and during
 training: one line naming where the run stopped, exit 130, no traceback from the parent or the
-supervised worker (dgps.interrupt, dgps.supervised_worker)."""
+supervised worker (dgps.run.interrupt, dgps.policy.worker)."""
 import os
 import pickle
 import signal
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dgps.supervised_worker import SupervisedWorker
+from dgps.policy.worker import SupervisedWorker
 
 ROOT = Path(__file__).resolve().parents[1]
 # the supervised step (3000 Adam steps in the worker) is most of an iteration: the signal lands in it

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from dgps.lqg.kl import kl_divergence
-from dgps.mdgps import PhaseTimer, build, initial_state, iteration, run, sample_local
-from dgps.policy import make_optimizer, supervised_targets
+from dgps.algo.mdgps import PhaseTimer, build, initial_state, iteration, run, sample_local
+from dgps.policy.network import make_optimizer, supervised_targets
 from tests.loop_helpers import small_config
 
 
@@ -96,8 +96,8 @@ def test_paper_preset_restores_the_paper_values_for_both_tasks():
 
 
 def test_on_policy_samples_are_the_network_plus_its_scaled_exploration_noise():
-    from dgps.mdgps import sample_global, sample_policy
-    from dgps.noise import exploration_noise
+    from dgps.algo.mdgps import sample_global, sample_policy
+    from dgps.task.noise import exploration_noise
 
     comp = build(small_config("algo.sample_from=global", "task.sample_action=commanded"))
     cov = torch.tensor([[0.5, 0.1, 0.0], [0.1, 0.3, 0.0], [0.0, 0.0, 0.2]], dtype=torch.float64)

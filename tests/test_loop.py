@@ -4,8 +4,8 @@ import csv
 import pytest
 import torch
 
-from dgps.mdgps import build, initial_state, run, sample_local
-from dgps.recording import read_summary
+from dgps.algo.mdgps import build, initial_state, run, sample_local
+from dgps.run.recording import read_summary
 from tests.loop_helpers import small_config
 
 
@@ -87,7 +87,7 @@ def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():
     # the step-size rule evaluates up to five (policy, dynamics, cost) triples at once
     from dgps.lqg import expected_cost, forward_pass
     from dgps.lqg.testing import random_problem
-    from dgps.mdgps import laplace_costs
+    from dgps.algo.mdgps import laplace_costs
 
     probs = [random_problem(M=M, T=7, dX=3, dU=2, seed=s) for M, s in ((2, 0), (3, 1), (2, 2))]
     triples = [(prior, dyn, cost) for dyn, cost, prior, _good, _bad in probs]

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from dgps.plots import summarize
+from dgps.tools.sweep_report import summarize
 
 TINY = ["iterations=1", "horizon=15", "samples=3", "task.policy.iterations=10", "progress=false", "record=false"]
 

@@ -1,6 +1,6 @@
 import torch
 
-from dgps.noise import exploration_noise, noise_seed, smooth_noise
+from dgps.task.noise import exploration_noise, noise_seed, smooth_noise
 
 
 def test_noise_depends_only_on_indices():

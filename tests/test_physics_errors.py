@@ -59,7 +59,7 @@ def test_bad_rollout_and_constructor_args(dyn):
 
 
 def test_check_state_and_warp_scalar(dyn):
-    """The public validator that rollout code outside the package uses (dgps.sampling)."""
+    """The public validator that rollout code outside the package uses (dgps.task.sampling)."""
     import warp as wp
 
     q = torch.zeros(2, 3, dtype=F64)

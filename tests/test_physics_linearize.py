@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dgps.numdiff import step_jacobians
+from dgps.dynamics.central_differences import step_jacobians
 from physics import ArmDynamics
 from physics.testing import interior_states
 from robots import load_robot

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from dgps.numdiff import central_jacobian
+from dgps.dynamics.central_differences import central_jacobian
 from physics import ArmDynamics
 from robots import load_robot
 from robots.robot import Robot

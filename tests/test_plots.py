@@ -1,4 +1,4 @@
-"""dgps.plots on a synthetic sweep whose answers are worked out by hand below."""
+"""dgps.tools.sweep_report on a synthetic sweep whose answers are worked out by hand below."""
 from __future__ import annotations
 
 import csv
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from dgps import plots
+from dgps.tools import sweep_report as plots
 
 T975_DF1 = 12.706204736  # Student-t 97.5 % quantiles from tables
 T975_DF2 = 4.302652730

@@ -1,12 +1,12 @@
-"""Global policy (dgps.policy) and its linearization pbar (dgps.linearize_policy)."""
+"""Global policy (dgps.policy.network) and its linearization pbar (dgps.policy.linearize)."""
 import pytest
 import torch
 
-from dgps.linearize_policy import fit_linear_gaussian, linearize_policy
+from dgps.policy.linearize import fit_linear_gaussian, linearize_policy
 from dgps.lqg import LinearGaussianPolicy
-from dgps.policy import (GlobalPolicy, closed_form_covariance, eq13_loss, supervised_step,
+from dgps.policy.network import (GlobalPolicy, closed_form_covariance, eq13_loss, supervised_step,
                          supervised_targets)
-from dgps.samples import SampleBatch
+from dgps.task.samples import SampleBatch
 
 DT = torch.float64
 
@@ -245,7 +245,7 @@ def test_cuda_policy_pipeline():
 
 def test_hand_written_gradient_equals_autograd():
     # the supervised step's manual MLP backward pass (policy._eq13_step_grads) against autograd
-    from dgps.policy import _eq13_step_grads, _linear_layers
+    from dgps.policy.network import _eq13_step_grads, _linear_layers
 
     g = torch.Generator().manual_seed(3)
     pol = GlobalPolicy(5, 2, hidden=(7, 6, 4), dtype=torch.float64)
@@ -272,7 +272,7 @@ def test_packed_adam_loop_equals_plain_optimizer_steps(hidden, batch_size):
     # policy._train_packed (parameters and Adam moments in one flat vector, bias folded into the
     # products) against the plain loop (hand-written gradient, then Adam.step()) on the same
     # minibatches: losses, parameters and Adam state agree, over two calls (fresh, then warm state)
-    from dgps.policy import _packed_adam_applies, _linear_layers, make_optimizer
+    from dgps.policy.network import _packed_adam_applies, _linear_layers, make_optimizer
 
     g = torch.Generator().manual_seed(4)
     x = torch.randn(30, 4, generator=g, dtype=DT)
@@ -304,7 +304,7 @@ def test_packed_adam_loop_equals_plain_optimizer_steps(hidden, batch_size):
 
 
 def test_zero_supervised_iterations_leave_policy_and_optimizer_alone():
-    from dgps.policy import make_optimizer
+    from dgps.policy.network import make_optimizer
 
     x, mu, P, *_ = _teacher(5, S=10)
     pol = GlobalPolicy(4, 2, hidden=(3,), dtype=DT)
@@ -329,7 +329,7 @@ def test_rollout_fn_is_bitwise_the_forward_pass_and_follows_updates():
 
 
 def test_clip_precision_caps_the_trace_at_a_multiple_of_the_median_and_keeps_the_shape():
-    from dgps.policy import clip_precision
+    from dgps.policy.network import clip_precision
     g = torch.Generator().manual_seed(0)
     A = torch.randn(9, 3, 3, generator=g, dtype=torch.float64)
     P = A @ A.mT + 0.1 * torch.eye(3, dtype=torch.float64)

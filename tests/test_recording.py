@@ -1,9 +1,9 @@
-"""Rerun recordings (dgps.recording): link geometry from the URDF, blueprint, batched columns, reader."""
+"""Rerun recordings (dgps.run.recording): link geometry from the URDF, blueprint, batched columns, reader."""
 import numpy as np
 import pytest
 import torch
 
-from dgps.recording import (RolloutRecorder, read_blueprint_views, read_entity, read_scalars, read_summary,
+from dgps.run.recording import (RolloutRecorder, read_blueprint_views, read_entity, read_scalars, read_summary,
                             recording_stats)
 from robots import load_robot
 

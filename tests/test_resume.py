@@ -1,7 +1,7 @@
 """Crash safety: runs killed (SIGKILL) mid-sampling, mid-solve, mid-checkpoint-write and after the
 metrics write, or stopped by SIGTERM, resume to metrics and weights bitwise equal to an uninterrupted
 run of the same seed (CPU); the pipelined loop equals the sequential one. Kill points come from
-DGPS_TEST_KILL_AT, read by the test entry point tests/crash_entry.py (an observer of `dgps.runner.run`)."""
+DGPS_TEST_KILL_AT, read by the test entry point tests/crash_entry.py (an observer of `dgps.run.runner.run`)."""
 import csv
 import os
 import signal
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dgps.run_io import load_checkpoint
+from dgps.run.run_io import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # loop mechanics: the bound scheme does not matter here, and the authors' bounds are the cheapest
@@ -115,8 +115,8 @@ def test_sigterm_stops_after_a_consistent_checkpoint_and_resume_dir_continues(re
 
 
 def test_resume_in_process_keeps_the_first_recording(tmp_path):
-    from dgps.mdgps import run
-    from dgps.recording import read_summary
+    from dgps.algo.mdgps import run
+    from dgps.run.recording import read_summary
     from tests.loop_helpers import small_config
 
     run(small_config("iterations=1", "figures=false", "horizon=20"), tmp_path)
@@ -130,7 +130,7 @@ def test_resume_in_process_keeps_the_first_recording(tmp_path):
 def test_linear_gaussian_objects_roundtrip_bitwise_with_cached_factors():
     from dgps.lqg import dualist_update
     from dgps.lqg.testing import random_problem
-    from dgps.mdgps import _lg_dict, _lg_obj
+    from dgps.algo.mdgps import _lg_dict, _lg_obj
 
     dyn, cost, prior, good, bad = random_problem(2, 6, 3, 2, seed=3)
     pol = dualist_update(dyn, cost, prior, good, bad, eps=1.0, chi=3.0, xi=5.0).policy

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from dgps.numdiff import central_jacobian
+from dgps.dynamics.central_differences import central_jacobian
 from robots import available_robots, load_robot
 from robots.loader import URDF_DIR
 

@@ -1,7 +1,7 @@
-"""The rollout kernels (dgps.rollout_kernels): the task's features written for Warp, the fused
+"""The rollout kernels (dgps.task.rollout_kernels): the task's features written for Warp, the fused
 linear-Gaussian rollout (`simulate_linear_gaussian`) and the per-step feature rollout
 (`simulate_features`) against the torch features (`ReachingTask.pose_state_fn`,
-`rotation_log`) and the torch loop (`dgps.sampling.simulate`)."""
+`rotation_log`) and the torch loop (`dgps.task.sampling.simulate`)."""
 import dataclasses
 import math
 
@@ -9,11 +9,11 @@ import pytest
 import torch
 import warp as wp
 
-from dgps.policy import GlobalPolicy
-from dgps.rollout_kernels import build
-from dgps.sampling import (linear_gaussian_action, simulate, simulate_features, simulate_linear_gaussian,
+from dgps.policy.network import GlobalPolicy
+from dgps.task.rollout_kernels import build
+from dgps.task.sampling import (linear_gaussian_action, simulate, simulate_features, simulate_linear_gaussian,
                            simulate_mlp)
-from dgps.task import arm7_task, planar3_task, rotation_log
+from dgps.task.reaching import arm7_task, planar3_task, rotation_log
 from physics import ArmDynamics
 from robots import load_robot
 
@@ -125,7 +125,7 @@ def test_network_rollout_kernel_flags_failures_and_rejects_bad_layers():
 
 
 def _warp_features(sim, task, frames, q, qd):
-    from dgps.sampling import _frames_wp, _kernels
+    from dgps.task.sampling import _frames_wp, _kernels
 
     kern = _kernels(sim, frames)
     x = q.new_empty(q.shape[0], kern.dX)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dgps.run_io import (MetricsTable, RunDirInUse, atomic_write_bytes, lock_run_dir, remove_dir_holding_only,
+from dgps.run.run_io import (MetricsTable, RunDirInUse, atomic_write_bytes, lock_run_dir, remove_dir_holding_only,
                          save_checkpoint)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,7 +20,7 @@ ARGS = ["iterations=1", "horizon=30", "samples=3", "task.policy.iterations=30", 
         "record=false", "figures=false", "progress=false", "bounds=authors"]
 CONFIG_ERROR = "task.obstacle_radius=0"
 # a process that takes the lock and keeps it until it is killed
-HOLD = "import sys, time; from dgps.run_io import lock_run_dir; lock_run_dir(sys.argv[1]); print('locked', flush=True); time.sleep(300)"
+HOLD = "import sys, time; from dgps.run.run_io import lock_run_dir; lock_run_dir(sys.argv[1]); print('locked', flush=True); time.sleep(300)"
 
 
 def train(run_dir, *extra):

@@ -1,14 +1,14 @@
-"""Closed-loop rollouts: `physics.ArmDynamics.closed_loop` and `dgps.sampling.simulate` (the loop's
+"""Closed-loop rollouts: `physics.ArmDynamics.closed_loop` and `dgps.task.sampling.simulate` (the loop's
 fast path) against the step-by-step references (`ArmDynamics.rollout` with a callback, and
-`dgps.sampling.rollout` over `ArmDynamics.step` and `ReachingTask.state`)."""
+`dgps.task.sampling.rollout` over `ArmDynamics.step` and `ReachingTask.state`)."""
 import math
 
 import pytest
 import torch
 
-from dgps.policy import GlobalPolicy
-from dgps.sampling import linear_gaussian_action, rollout, simulate
-from dgps.task import arm7_task, planar3_task
+from dgps.policy.network import GlobalPolicy
+from dgps.task.sampling import linear_gaussian_action, rollout, simulate
+from dgps.task.reaching import arm7_task, planar3_task
 from physics import ArmDynamics
 from robots import load_robot
 

@@ -1,6 +1,6 @@
 import torch
 
-from dgps.step_size import adapted_dualist_bounds, update_step_mult
+from dgps.algo.step_size import adapted_dualist_bounds, update_step_mult
 
 
 def t(*v):

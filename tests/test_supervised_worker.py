@@ -1,10 +1,10 @@
-"""The supervised step's Adam loop in a child process (dgps.supervised_worker): bitwise the
+"""The supervised step's Adam loop in a child process (dgps.policy.worker): bitwise the
 in-process loop, errors raised in the parent, a dead child replaced."""
 import pytest
 import torch
 
-from dgps.policy import GlobalPolicy, make_optimizer, supervised_step
-from dgps.supervised_worker import SupervisedWorker, WorkerError
+from dgps.policy.network import GlobalPolicy, make_optimizer, supervised_step
+from dgps.policy.worker import SupervisedWorker, WorkerError
 
 
 def _problem(S=600, dX=7, dU=3):
@@ -76,7 +76,7 @@ def test_bad_thread_count_is_refused():
 def test_scripted_steps_are_bitwise_the_eager_loop(dtype, n_layers):
     # TorchScript once dropped the fused-Adam call as dead code (a mutation through a list built
     # inside the script): compare every output, the moments included, over several chunks
-    from dgps.packed_adam import packed_adam_loop
+    from dgps.policy.packed_adam import packed_adam_loop
 
     g = torch.Generator().manual_seed(n_layers)
     S, dX, H, dU, n, B = 300, 5, 9, 3, 70, 32
@@ -101,7 +101,7 @@ def test_scripted_steps_are_bitwise_the_eager_loop(dtype, n_layers):
 def test_a_child_that_cannot_start_falls_back_to_this_process(monkeypatch):
     import sys
 
-    from dgps.supervised_worker import WorkerExited
+    from dgps.policy.worker import WorkerExited
 
     with SupervisedWorker(threads=1) as w:
         w._proc.kill()

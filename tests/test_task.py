@@ -5,8 +5,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from dgps.numdiff import central_jacobian
-from dgps.task import (ConditionConfig, ReachingTask, arm7_task, planar3_task, planar3_task_config,
+from dgps.dynamics.central_differences import central_jacobian
+from dgps.task.reaching import (ConditionConfig, ReachingTask, arm7_task, planar3_task, planar3_task_config,
                        rotation_log,
                        rpy_matrix, so3_left_jacobian_inv, wrap_angle)
 
@@ -180,7 +180,7 @@ def test_unwrapped_yaw_refuses_a_non_planar_chain():
     vertical is refused with a message naming the option."""
     from robots import load_robot
 
-    from dgps.task import _planar_yaw_line
+    from dgps.task.reaching import _planar_yaw_line
 
     with pytest.raises(ValueError, match="task.yaw"):
         _planar_yaw_line(load_robot("arm7"))
@@ -354,7 +354,7 @@ def test_matrix_rotation_features_are_continuous_through_pi_where_the_log_jumps(
     """task.rotation = "matrix": a path of end-effector rotations about the target through 180 deg
     moves the features by a small step; the rotation vector flips there (a jump of about 2 pi).
     The cost's default weights make |g|^2 the same as the rotation vector's near the target."""
-    from dgps.task import rotation_log
+    from dgps.task.reaching import rotation_log
     mat = replace(arm, rotation="matrix")
     assert mat.dX == arm.dX + 12 and mat.layout.g_slice.stop - mat.layout.g_slice.start == 12
     axis = torch.tensor([0.3, -0.5, 0.8], dtype=F64)

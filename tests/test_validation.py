@@ -40,7 +40,7 @@ def resume_changed(tmp):
 
 
 def corrupt_checkpoint(tmp):
-    from dgps.runner import load_for_resume
+    from dgps.run.runner import load_for_resume
 
     (tmp / "last.pt").write_bytes(b"not a checkpoint")
     return load_for_resume(tmp / "last.pt")
@@ -49,7 +49,7 @@ def corrupt_checkpoint(tmp):
 def checkpoint_of_other_run(tmp):
     from dataclasses import asdict
 
-    from dgps.mdgps import _check_resumable
+    from dgps.algo.mdgps import _check_resumable
 
     ck = {"config": asdict(to_typed(compose_cfg(["algo=mdgps"])))}
     return _check_resumable(to_typed(compose_cfg(["algo=dmdgps"])), ck, tmp / "last.pt")
@@ -60,13 +60,13 @@ def lib(fn):
 
 
 def _rollout_bad_q0():
-    from dgps.sampling import rollout
+    from dgps.task.sampling import rollout
 
     rollout(lambda q, qd, u: (q, qd), lambda q, qd: q, torch.zeros(3), torch.zeros(3), 2, lambda t, x: x)
 
 
 def _action_bad_k():
-    from dgps.sampling import linear_gaussian_action
+    from dgps.task.sampling import linear_gaussian_action
 
     linear_gaussian_action(torch.zeros(2, 5, 3, 4), torch.zeros(2, 5, 2), torch.zeros(2, 5, 3, 3), torch.zeros(2, 5, 3))
 
@@ -85,13 +85,13 @@ def _dynamics_bad_cov():
 
 
 def _samples_bad_cost():
-    from dgps.samples import SampleBatch
+    from dgps.task.samples import SampleBatch
 
     SampleBatch(torch.zeros(2, 3, 5, 4), torch.zeros(2, 3, 5, 2), torch.zeros(2, 3, 4))
 
 
 def _supervised_bad_target():
-    from dgps.policy import GlobalPolicy, supervised_step
+    from dgps.policy.network import GlobalPolicy, supervised_step
 
     supervised_step(GlobalPolicy(4, 2, (8,)), torch.zeros(10, 4), torch.zeros(10, 3), torch.eye(2).expand(10, 2, 2),
                     iterations=1)
@@ -108,7 +108,7 @@ def _dual_no_eps():
 def _metrics_nan():
     import tempfile
 
-    from dgps.run_io import MetricsTable
+    from dgps.run.run_io import MetricsTable
 
     MetricsTable(os.path.join(tempfile.mkdtemp(), "m.csv")).append({"iteration": 0, "final_dist_train": math.nan})
 
@@ -211,7 +211,7 @@ def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path
     inert unless dynamics.kind=numdiff, is not a difference."""
     from dataclasses import asdict
 
-    from dgps.mdgps import _check_resumable
+    from dgps.algo.mdgps import _check_resumable
 
     new = to_typed(compose_cfg(["iterations=5"]))
     saved = asdict(to_typed(compose_cfg([])))
@@ -239,7 +239,7 @@ def test_an_old_run_directory_config_still_loads_for_eval(tmp_path):
     from omegaconf import OmegaConf
 
     from dgps.eval import load_run_config
-    from dgps.run_io import RESOLVED_CONFIG_NAME, write_resolved_config
+    from dgps.run.run_io import RESOLVED_CONFIG_NAME, write_resolved_config
 
     write_resolved_config(tmp_path, to_typed(compose_cfg(["seed=3"])))
     raw = OmegaConf.load(tmp_path / RESOLVED_CONFIG_NAME)

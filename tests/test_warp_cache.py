@@ -1,12 +1,12 @@
-"""A job's own Warp kernel cache seeded from the main cache (dgps.warp_cache): the main cache's
+"""A job's own Warp kernel cache seeded from the main cache (dgps.run.warp_cache): the main cache's
 compiled modules linked (or copied) in, nothing of the job's own overwritten."""
 import os
 from pathlib import Path
 
 import pytest
 
-from dgps import warp_cache
-from dgps.warp_cache import seed_cache
+from dgps.run import warp_cache
+from dgps.run.warp_cache import seed_cache
 
 
 def _module(root: Path, name: str, text: str, version: str = "1.19.0") -> Path:

@@ -1,5 +1,5 @@
 # @package algo
-# The default. Mild relative bounds (dgps/dualist_bounds.py): the dualist update must end with KL to g at most
+# The default. Mild relative bounds (dgps/algo/dualist_bounds.py): the dualist update must end with KL to g at most
 # 0.95 times, and KL to b at least 1.05 times, what the plain MDGPS step reaches, with g and b
 # that step re-centred on the best / worst sample. The solver's tolerance is 2 % (algo.kl_tol;
 # 10 % elsewhere), so that a 5 % bound acts instead of counting as met by the plain step: both

@@ -1,6 +1,6 @@
 # @package algo
 # Not the default (conf/bounds/mild.yaml is): these bounds act, and slow learning (RESULTS.md).
-# Bounds relative to the plain MDGPS step (dgps/dualist_bounds.py): the dualist update must end
+# Bounds relative to the plain MDGPS step (dgps/algo/dualist_bounds.py): the dualist update must end
 # with KL to g at most chi_rel times, and KL to b at least xi_rel times, what MDGPS alone would
 # reach, so that both bind by construction. g and b are that plain MDGPS step re-centred on the
 # best / worst sample (its gains and covariance), so that the KLs measure only how far its mean

@@ -1,5 +1,5 @@
 # The project's 7-DoF anthropomorphic arm (robots/urdf/arm7.urdf), the paper's second experiment.
-# Conditions designed against the URDF (dgps/task.py documents how); angles in degrees.
+# Conditions designed against the URDF (dgps/task/reaching.py documents how); angles in degrees.
 # Note: the initial hand is already within d_safe = 0.217 m of each obstacle (hinge active at t = 0).
 name: arm7
 robot: arm7     # a robot of robots/urdf/ by name, or a path to a .urdf file
@@ -45,8 +45,8 @@ policy:
   iterations: 5000
   batch_size: 128
   lr: 1.0e-3
-  min_var: 0.0   # floor on the network's action variances (dgps/policy.py closed_form_covariance); 0: none
-  # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy.py
+  min_var: 0.0   # floor on the network's action variances (dgps/policy/network.py closed_form_covariance); 0: none
+  # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy/network.py
   # clip_precision); 0: none (preset=paper). The Lorentzian's curvature near the target shrinks
   # the late steps' covariances; uncapped, their weights drive the late divergence of the
   # supervised loss (RESULTS.md, "The 7-DoF arm")

@@ -39,8 +39,8 @@ policy:
   iterations: 5000
   batch_size: 128
   lr: 1.0e-3
-  min_var: 0.0   # floor on the network's action variances (dgps/policy.py closed_form_covariance); 0: none
-  precision_clip: 0.0   # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy.py clip_precision); 0: none
+  min_var: 0.0   # floor on the network's action variances (dgps/policy/network.py closed_form_covariance); 0: none
+  precision_clip: 0.0   # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy/network.py clip_precision); 0: none
 init:
   kp: 1.0
   kd: 0.3

@@ -1,0 +1,136 @@
+"""The supervised step's inner loop on packed parameters (torch only, so a worker process that
+imports just this module starts in the time it takes to import torch).
+
+Layer l of an L-layer Linear-ReLU-...-Linear MLP is the contiguous [out, in + 1] block [W | b] of
+one flat parameter vector, and every activation buffer carries a trailing ones column, so the bias
+rides in the matrix products (forward and gradient) and one fused-Adam call per step updates every
+parameter (docs/performance.md, change 9). `dgps.policy.network` packs a network and its Adam state into this
+form and back; `dgps.policy.worker` runs the same function in a child process.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import List
+
+import torch
+
+__all__ = ["packed_adam_loop", "minibatches", "layer_blocks"]
+
+
+def layer_blocks(flat: torch.Tensor, shapes: list[tuple[int, int]]) -> list[torch.Tensor]:
+    """Views [out_l, in_l + 1] = [W_l | b_l] of a packed vector [sum_l out_l (in_l + 1)]."""
+    return [v.view(o, i + 1) for v, (o, i) in zip(flat.split([o * (i + 1) for o, i in shapes]), shapes)]
+
+
+def minibatches(xs, mus, P, idx_all, start, stop):
+    """Minibatches start..stop-1 as lists of [B, .] views (one gather per chunk, not 3 per step)."""
+    if idx_all is None:  # full batch
+        n = stop - start
+        return [xs] * n, [mus] * n, [P] * n
+    i = idx_all[start:stop]
+    return xs[i].unbind(0), mus[i].unbind(0), P[i].unbind(0)
+
+
+def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+                     step: torch.Tensor, shapes: list[tuple[int, int]], xs: torch.Tensor,
+                     mus: torch.Tensor, P: torch.Tensor, idx_all: torch.Tensor | None,
+                     iterations: int, chunk: int, hyper: dict, scripted: bool = False) -> torch.Tensor:
+    """`iterations` Adam steps on the eq. 13 mean term, in place on theta and the moments.
+
+    theta, exp_avg, exp_avg_sq [sum_l out_l (in_l + 1)]: packed parameters and Adam moments;
+    step: Adam's step count before the loop (0-d float32); shapes [(out_l, in_l)];
+    xs [S, dX] standardized inputs, mus [S, dU] targets, P [S, dU, dU] symmetric precisions;
+    idx_all [iterations, B] minibatch rows (None: full batch); chunk: minibatches gathered at once;
+    hyper: lr, betas, eps, weight_decay. Returns losses [iterations] (minibatch loss before each
+    update). All buffers are preallocated and written with `out=`: a step is 5 L ops.
+    scripted: run each chunk's steps compiled by TorchScript (`_scripted()`, the same ops without the
+    Python interpreter between them; it holds the GIL throughout, so only for a process of its own).
+    """
+    dt, dev = xs.dtype, xs.device
+    # Adam's step counter for every step of the loop, precomputed (no increment op per step)
+    step_at = (step + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)).unbind(0)
+    grad = torch.zeros_like(theta)
+    W, dW = layer_blocks(theta, shapes), layer_blocks(grad, shapes)
+    W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
+    W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
+    B = xs.shape[0] if idx_all is None else idx_all.shape[1]
+    ones = torch.ones(xs.shape[0], 1, dtype=dt, device=dev)
+    xs1 = torch.cat([xs, ones], 1)            # inputs with the ones column
+    # layer l's activation buffers carry the ones column; layer 0's input is the minibatch itself
+    acts = [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
+    hidden = [a[:, :-1] for a in acts]
+    pre = [torch.empty(B, o, dtype=dt, device=dev) for o, _ in shapes[:-1]]
+    back = [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
+    back_t = [b.t() for b in back]
+    d, Pd = torch.empty(B, shapes[-1][0], dtype=dt, device=dev), torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
+    # the output gradient is (2 / B) P d: scale P once, subtract mu inside the last product
+    P2, neg_mus = P * (2.0 / B), -mus
+    losses = torch.empty(iterations, dtype=dt, device=dev)
+    loss_at = losses.unbind(0)
+    b1, b2 = hyper["betas"]
+    steps = _scripted() if scripted else _steps
+    # the loop's buffers and views were made above, outside: inside, only in-place writes to
+    # them (allowed on normal tensors) and temporaries; no version counters or autograd dispatch
+    with torch.inference_mode():
+        for start in range(0, iterations, chunk):
+            stop = min(iterations, start + chunk)
+            Xc, Mc, Pc = minibatches(xs1, neg_mus, P2, idx_all, start, stop)
+            steps(list(Xc), list(Mc), list(Pc), W_t, W_no_bias, dW, acts, hidden, pre, back, back_t, d, Pd,
+                  [theta], [grad], [exp_avg], [exp_avg_sq], list(step_at[start:stop]),
+                  list(loss_at[start:stop]), hyper["lr"], b1, b2, hyper["weight_decay"], hyper["eps"])
+    return losses.mul_(0.5)
+
+
+_SCRIPTED = None
+
+
+def _scripted():
+    """`_steps` compiled by TorchScript, once per process. torch 2.13 marks `torch.jit.script`
+    deprecated (torch is pinned); where it fails, the same Python function runs eagerly."""
+    global _SCRIPTED
+    if _SCRIPTED is None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                _SCRIPTED = torch.jit.script(_steps)
+        except Exception as e:  # noqa: BLE001 - a slower but equal fallback
+            warnings.warn(f"TorchScript could not compile the supervised loop ({e}); running it eagerly")
+            _SCRIPTED = _steps
+    return _SCRIPTED
+
+
+def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor], W_t: List[torch.Tensor],
+           W_no_bias: List[torch.Tensor], dW: List[torch.Tensor], acts: List[torch.Tensor],
+           hidden: List[torch.Tensor], pre: List[torch.Tensor], back: List[torch.Tensor],
+           back_t: List[torch.Tensor], d: torch.Tensor, Pd: torch.Tensor, theta: List[torch.Tensor],
+           grad: List[torch.Tensor], exp_avg: List[torch.Tensor], exp_avg_sq: List[torch.Tensor],
+           steps: List[torch.Tensor],
+           losses: List[torch.Tensor], lr: float, beta1: float, beta2: float, weight_decay: float,
+           eps: float) -> None:
+    """len(Xs) Adam steps on preallocated buffers, 5 ops per layer: forward, loss, backward by
+    hand, one fused Adam update (eager Python, or compiled by `_scripted`: the same ops).
+    acts, hidden, back, back_t: the buffers of layers 1..L-1 (layer 0's input is Xs[j]);
+    theta, grad and the moments: one-element lists."""
+    L = len(W_t)
+    d_col, Pd_col, d_flat, Pd_flat, Pd_t = d.unsqueeze(-1), Pd.unsqueeze(-1), d.view(-1), Pd.view(-1), Pd.t()
+    for j in range(len(Xs)):
+        a = Xs[j]
+        for l in range(L - 1):
+            torch.mm(a, W_t[l], out=pre[l])
+            torch.clamp_min(pre[l], 0, out=hidden[l])
+            a = acts[l]
+        torch.addmm(Ms[j], a, W_t[L - 1], out=d)  # d = mu_theta(x) - mu
+        torch.bmm(Ps[j], d_col, out=Pd_col)  # d loss / d output
+        torch.dot(Pd_flat, d_flat, out=losses[j])  # (2 / B) sum_s d' P d
+        gout, gout_t = Pd, Pd_t
+        for k in range(L):
+            l = L - 1 - k
+            torch.mm(gout_t, Xs[j] if l == 0 else acts[l - 1], out=dW[l])
+            if l > 0:
+                torch.mm(gout, W_no_bias[l], out=back[l - 1])
+                torch.ops.aten.threshold_backward(back[l - 1], hidden[l - 1], 0, grad_input=back[l - 1])
+                gout, gout_t = back[l - 1], back_t[l - 1]
+        # the parameter lists come from the caller: TorchScript drops this call as dead code when
+        # they are built here (it does not see the mutation through a fresh list)
+        torch._fused_adam_(theta, grad, exp_avg, exp_avg_sq, [], steps[j:j + 1], lr=lr, beta1=beta1,
+                           beta2=beta2, weight_decay=weight_decay, eps=eps, amsgrad=False, maximize=False)

@@ -1,0 +1,487 @@
+"""The reaching task's cost (paper eq. 14) and its batched quadratic expansions.
+
+Per step t of a trajectory of T steps (index T-1 is the paper's final step x_T):
+
+    stage  l(x, u) = w4 rho(gamma2 + |g|^2) + w5 |g|^2 + w6 max(d_safe - d(o), 0) + w7 |u|^2
+    final  l(x, u) = w1 rho(gamma1 + |g|^2) + w2 |g|^2 + w3 max(d_safe - d(o), 0) + w7_final |u|^2
+
+with rho = sqrt (planar3, the paper's first experiment) or rho = log (the Lorentzian rho-function of
+the paper's second experiment, kind="lorentzian"). The paper has no control cost at T; `w7_final`
+(default 0) keeps one optional. g is the end-effector pose relative to the target and
+|g|^2 = sum_k g_weights[k] g_k^2 (default weights 1: position in metres and angles in radians count
+alike; the paper says only "pose"). The same weighted norm enters the rho and the quadratic term.
+
+d(o) is the signed distance (negative inside) from the end-effector point to the obstacle cylinder's
+surface. The state holds o = ee - obstacle (positions), and the cylinder is vertical with its centre
+at the obstacle position, so d is evaluated on the point o relative to a cylinder centred at the
+origin: identical to evaluating `physics.signed_distance(obstacle_position + o, obstacle)` but needs
+no per-condition data. Both backends are `physics.distance.signed_distance`: "analytic" (its
+vectorized closed form for a finite cylinder, the default: ~1 ms for 12000 points) or "fcl"
+(python-fcl point by point, ~0.1 s per 1000 points); tests check they agree.
+
+State layout (`StateLayout`): x = [q (n), qd (n), g (p), o (p)] with p = 3 (planar: x, y, yaw) or
+p = 6 (spatial: position, rotation vector) or 12 (spatial with task.rotation = "matrix": position,
+the 9 entries of R_rel - I); the positions of o are its first 2 (planar, the point
+is (o_x, o_y, 0) in the arm's plane) or 3 components. Action u = joint torques (n).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping, Optional
+
+import numpy as np
+import torch
+
+from dgps.config import composed_values
+from dgps.lqg import QuadraticCost
+
+__all__ = [
+    "CostConfig",
+    "StateLayout",
+    "ReachingCost",
+    "CostExpansion",
+    "planar3_cost_config",
+    "arm7_cost_config",
+]
+
+_KINDS = ("sqrt", "lorentzian")
+_CURVATURES = ("auto", "exact", "psd", "majorize")
+_BACKENDS = ("analytic", "fcl")
+
+
+@dataclass
+class CostConfig:
+    """Weights of eq. 14. Hydra fills this from `conf/task`; `from_dict` takes any subset and the
+    rest from the paper's planar cost (`planar3_cost_config`, conf/task/planar3.yaml with preset=paper).
+
+    kind: "sqrt" | "lorentzian" (log instead of sqrt in the w1 and w4 terms).
+    w7_final: control weight at the final step (the paper has none: 0).
+    g_weights: per-component weights of |g|^2 (None: all 1).
+    hinge_length: length scale ell of the hinge's Gauss-Newton curvature w/ell n n' (None: d_safe;
+        0 or inf: no curvature). See `ReachingCost.expand`.
+    curvature: "exact" keeps the autograd Hessian of the smooth part, "psd" clips its negative
+        eigenvalues (needed for the non-convex Lorentzian), "majorize" replaces the rho term's
+        Hessian by that of its tangent quadratic upper bound, whose minimizer is the target
+        (see `ReachingCost.expand`), "auto" = exact for sqrt, psd for lorentzian.
+    distance: "analytic" (torch) or "fcl" (python-fcl through `physics.distance`).
+    """
+
+    kind: str
+    w1: float
+    w2: float
+    w3: float
+    w4: float
+    w5: float
+    w6: float
+    w7: float
+    gamma1: float
+    gamma2: float
+    d_safe: float
+    w7_final: float
+    g_weights: Optional[list]
+    hinge_length: Optional[float]
+    curvature: str
+    distance: str
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"CostConfig.kind: expected one of {_KINDS}, got {self.kind!r}")
+        if self.curvature not in _CURVATURES:
+            raise ValueError(f"CostConfig.curvature: expected one of {_CURVATURES}, got {self.curvature!r}")
+        if self.distance not in _BACKENDS:
+            raise ValueError(f"CostConfig.distance: expected one of {_BACKENDS}, got {self.distance!r}")
+        for name in ("w1", "w2", "w3", "w4", "w5", "w6", "w7", "w7_final"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"CostConfig.{name}: expected a finite value >= 0, got {v}")
+        for name in ("gamma1", "gamma2", "d_safe"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"CostConfig.{name}: expected a finite value > 0, got {v}")
+        if self.hinge_length is not None and not float(self.hinge_length) >= 0:
+            raise ValueError(f"CostConfig.hinge_length: expected None or >= 0, got {self.hinge_length}")
+        if self.g_weights is not None:
+            w = [float(v) for v in self.g_weights]
+            if any(not (math.isfinite(v) and v >= 0) for v in w):
+                raise ValueError(f"CostConfig.g_weights: expected finite values >= 0, got {w}")
+            self.g_weights = w
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | "CostConfig") -> "CostConfig":
+        if isinstance(d, CostConfig):
+            return d
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"CostConfig: unknown fields {sorted(unknown)}; expected a subset of {sorted(known)}")
+        kw = {**_yaml_cost(PAPER_PLANAR3_COST), **d} if known - set(d) else dict(d)
+        if kw.get("g_weights") is not None:
+            kw["g_weights"] = list(kw["g_weights"])
+        return cls(**kw)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# the conf/ compositions whose task.cost the builders below return (conf/ holds the values)
+PAPER_PLANAR3_COST = ("task=planar3", "preset=paper")
+ARM7_COST = ("task=arm7",)
+
+
+def _yaml_cost(overrides: tuple[str, ...]) -> dict:
+    return composed_values(overrides)["task"]["cost"]
+
+
+def planar3_cost_config(**overrides: Any) -> CostConfig:
+    """The paper's planar cost (section V-A, docs/design.md section 4.4): conf/task/planar3.yaml's
+    with preset=paper (w4 = 10, unit |g|^2 weights)."""
+    return CostConfig.from_dict({**_yaml_cost(PAPER_PLANAR3_COST), **overrides})
+
+
+def arm7_cost_config(**overrides: Any) -> CostConfig:
+    """The paper's second experiment (Lorentzian rho, section V-B): conf/task/arm7.yaml's cost."""
+    return CostConfig.from_dict({**_yaml_cost(ARM7_COST), **overrides})
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Index layout of x = [q, qd, g, o]; `planar` selects pose dimension 3, else 3 position
+    components and `rot_dim` rotation ones (3: rotation vector; 9: the entries of R - I)."""
+
+    n_joints: int
+    planar: bool
+    rot_dim: int = 3
+
+    @property
+    def pose_dim(self) -> int:
+        return 3 if self.planar else 3 + self.rot_dim
+
+    @property
+    def dX(self) -> int:
+        return 2 * self.n_joints + 2 * self.pose_dim
+
+    @property
+    def dU(self) -> int:
+        return self.n_joints
+
+    @property
+    def g_slice(self) -> slice:
+        s = 2 * self.n_joints
+        return slice(s, s + self.pose_dim)
+
+    @property
+    def o_slice(self) -> slice:
+        s = 2 * self.n_joints + self.pose_dim
+        return slice(s, s + self.pose_dim)
+
+    @property
+    def o_pos_slice(self) -> slice:
+        """Position components of o: (x, y) planar, (x, y, z) spatial."""
+        s = self.o_slice.start
+        return slice(s, s + (2 if self.planar else 3))
+
+
+@dataclass(frozen=True, eq=False)
+class CostExpansion:
+    """Per-sample quadratic expansions: L [M, N, T, dZ, dZ], l [M, N, T, dZ], c [M, N, T]."""
+
+    L: torch.Tensor
+    l: torch.Tensor
+    c: torch.Tensor
+
+
+class ReachingCost:
+    """Eq. 14 for a `StateLayout` and an obstacle cylinder of given radius and height.
+
+    All methods are batched over leading dimensions and run in the dtype/device of their inputs
+    (float64 recommended).
+    """
+
+    def __init__(self, config: CostConfig | Mapping[str, Any], layout: StateLayout,
+                 obstacle_radius: float, obstacle_height: float):
+        self.config = CostConfig.from_dict(config)
+        self.layout = layout
+        if not obstacle_radius > 0:
+            raise ValueError(f"obstacle_radius: expected > 0, got {obstacle_radius}")
+        if not obstacle_height > 0:
+            raise ValueError(f"obstacle_height: expected > 0, got {obstacle_height}")
+        self.obstacle_radius = float(obstacle_radius)
+        self.obstacle_height = float(obstacle_height)
+        p = layout.pose_dim
+        # default weights 1; the 9 entries of R_rel - I weigh 1/2: |R - I|_F^2 / 2 = 4 sin^2(th / 2),
+        # th^2 near the target, as the rotation vector's |phi|^2 = th^2
+        gw = self.config.g_weights if self.config.g_weights is not None else (
+            [1.0] * p if layout.planar or layout.rot_dim == 3 else [1.0] * 3 + [0.5] * layout.rot_dim)
+        if len(gw) != p:
+            raise ValueError(f"CostConfig.g_weights: expected {p} values, got {len(gw)}")
+        self._g_weights = tuple(float(v) for v in gw)
+        c = self.config
+        self._hinge_k = 0.0
+        ell = c.d_safe if c.hinge_length is None else float(c.hinge_length)
+        if 0 < ell < math.inf:
+            self._hinge_k = 1.0 / ell  # times the hinge weight
+        self._psd = c.curvature == "psd" or (c.curvature == "auto" and c.kind == "lorentzian")
+        self._majorize = c.curvature == "majorize"
+        from physics.distance import CylinderObstacle
+
+        # the cylinder in the obstacle's own frame (o = ee - obstacle position)
+        self._cylinder = CylinderObstacle(np.zeros(3), self.obstacle_radius, self.obstacle_height)
+
+    # ------------------------------------------------------------------ inputs
+    def _check(self, x: torch.Tensor, u: torch.Tensor | None) -> None:
+        lay = self.layout
+        if not torch.is_tensor(x) or x.shape[-1:] != (lay.dX,):
+            raise ValueError(f"x: expected a tensor [..., {lay.dX}], got {getattr(x, 'shape', type(x))}")
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError("x: contains non-finite values")
+        if u is not None:
+            if not torch.is_tensor(u) or u.shape[-1:] != (lay.dU,) or u.shape[:-1] != x.shape[:-1]:
+                raise ValueError(f"u: expected a tensor {list(x.shape[:-1]) + [lay.dU]} matching x, "
+                                 f"got {getattr(u, 'shape', type(u))}")
+            if not bool(torch.isfinite(u).all()):
+                raise ValueError("u: contains non-finite values")
+
+    def _params(self, final: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """Per-point weights [..., 5]: (w_rho, w_quad, w_u, gamma, w_hinge); final is bool [...]."""
+        c = self.config
+        stage = torch.tensor([c.w4, c.w5, c.w7, c.gamma2, c.w6], dtype=like.dtype, device=like.device)
+        fin = torch.tensor([c.w1, c.w2, c.w7_final, c.gamma1, c.w3], dtype=like.dtype, device=like.device)
+        return torch.where(final[..., None], fin, stage)
+
+    def _final_mask(self, shape: torch.Size, device) -> torch.Tensor:
+        """[..., T] bool, True at the last step (shape is x.shape[:-1], time last)."""
+        m = torch.zeros(shape, dtype=torch.bool, device=device)
+        m[..., -1] = True
+        return m
+
+    # ------------------------------------------------------------------ pieces
+    def distance(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed EE-to-obstacle-surface distance d [...] from x [..., dX] (touching: d < 0)."""
+        self._check(x, None)
+        return self._distance(x)[0]
+
+    def distance_and_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """d [...] and its gradient w.r.t. o's positions [..., 2 (planar) or 3] from x [..., dX]."""
+        self._check(x, None)
+        return self._distance(x)
+
+    def _distance(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        op = x[..., self.layout.o_pos_slice]
+        if self.layout.planar:  # the EE moves in the plane through the cylinder's centre
+            op = torch.cat([op, torch.zeros_like(op[..., :1])], dim=-1)
+        from physics.distance import signed_distance
+
+        d, g = signed_distance(op.detach(), self._cylinder, method=self.config.distance)
+        return d, g[..., : (2 if self.layout.planar else 3)]
+
+    def _target_term(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
+        """w_rho rho(gamma + |g|^2) + w_quad |g|^2: g [P, p], prm [P, 5] (w_rho, w_quad, w_u, gamma, w_hinge)."""
+        gw = torch.tensor(self._g_weights, dtype=g.dtype, device=g.device)
+        r2 = (gw * g * g).sum(-1)
+        arg = prm[..., 3] + r2
+        rho = torch.sqrt(arg) if self.config.kind == "sqrt" else torch.log(arg)
+        return prm[..., 0] * rho + prm[..., 1] * r2
+
+    def _majorizer_hessian(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
+        """Hessian [P, p, p] of the target term's tangent quadratic upper bound at g [P, p].
+
+        With s = sum_k w_k g_k^2 (W = diag(g_weights)), the term is w_rho phi(gamma + s) + w_quad s
+        with phi = sqrt or log, concave: phi(gamma + s) <= phi(gamma + s0) + phi'(gamma + s0) (s - s0).
+        The right side is quadratic in g, equals the term and its gradient at g0, lies above it
+        everywhere, and has its minimum at g = 0 (the target); its Hessian is
+        2 (w_rho phi'(gamma + s0) + w_quad) W. The exact Hessian has almost no curvature along g0
+        itself (sqrt: w_rho gamma / (gamma + s0)^1.5), so its model decreases linearly through the
+        target and past it."""
+        gw = torch.tensor(self._g_weights, dtype=g.dtype, device=g.device)
+        arg = prm[..., 3] + (gw * g * g).sum(-1)
+        dphi = 0.5 / torch.sqrt(arg) if self.config.kind == "sqrt" else 1.0 / arg
+        scale = 2.0 * (prm[..., 0] * dphi + prm[..., 1])
+        return scale[:, None, None] * torch.diag(gw)
+
+    def _smooth(self, x: torch.Tensor, u: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
+        """Smooth part (target and control terms) of every point."""
+        return self._target_term(x[..., self.layout.g_slice], prm) + prm[..., 2] * (u * u).sum(-1)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, x: torch.Tensor, u: torch.Tensor, final: bool | torch.Tensor = False) -> torch.Tensor:
+        """Cost of each point: x [..., dX], u [..., dU] -> l [...]; `final` (bool or bool [...])
+        selects the final-step weights (w1, w2, w3, gamma1, w7_final)."""
+        self._check(x, u)
+        fin = torch.as_tensor(final, dtype=torch.bool, device=x.device).expand(x.shape[:-1])
+        return self._evaluate(x, u, fin)
+
+    def _evaluate(self, x, u, fin):
+        prm = self._params(fin, x)
+        d, _ = self._distance(x)
+        hinge = torch.clamp(self.config.d_safe - d, min=0.0)
+        return self._smooth(x, u, prm) + prm[..., 4] * hinge
+
+    def evaluate_trajectory(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Per-step costs of trajectories: x [..., T, dX], u [..., T, dU] -> l [..., T]; the last
+        step gets the final cost."""
+        self._check(x, u)
+        if x.dim() < 2:
+            raise ValueError(f"x: expected [..., T, {self.layout.dX}], got {list(x.shape)}")
+        return self._evaluate(x, u, self._final_mask(x.shape[:-1], x.device))
+
+    def total(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Eq. 14 per trajectory: x [..., T, dX], u [..., T, dU] -> [...]."""
+        return self.evaluate_trajectory(x, u).sum(-1)
+
+    def safe_distance_cost(self, x: torch.Tensor) -> torch.Tensor:
+        """The paper's Fig. 2/3/6 metric sum_t max(d_safe - d(o_t), 0): x [..., T, dX] -> [...]."""
+        return torch.clamp(self.config.d_safe - self.distance(x), min=0.0).sum(-1)
+
+    # ------------------------------------------------------------------ expansion
+    def expand(self, x: torch.Tensor, u: torch.Tensor, per_sample: bool = False):
+        """Quadratic expansions of eq. 14 around every sample point, batched.
+
+        x [M, N, T, dX], u [M, N, T, dU]; z = [x; u], dZ = dX + dU. Around each sample's z0 the
+        cost is l(z) ~ 0.5 z' L z + z' l + c (in z itself: L = H, l = grad - H z0,
+        c = f(z0) - grad' z0 + 0.5 z0' H z0, so the model equals the cost and its gradient at z0).
+        per_sample=False: the mean over the N samples of these models, a
+        `dgps.lqg.QuadraticCost` [M, T, ...]; per_sample=True: a `CostExpansion` [M, N, T, ...].
+
+        Smooth part: the target terms (rho and quadratic in g) by autograd over all M*N*T points
+        at once (value, gradient, and the Hessian from one batched reverse pass per g component);
+        with curvature "psd" (default for the Lorentzian, whose log is not convex) the g block's
+        negative eigenvalues are clipped to 0. The control term w7 |u|^2 is quadratic: exact in
+        closed form.
+
+        Hinge w max(d_safe - d(o), 0), w = w6 (w3 at the final step), active where d < d_safe:
+        gradient -w grad_d on o's positions (moving along grad_d, away from the obstacle, lowers
+        the cost). Curvature: the exact Hessian is -w Hess(d), negative semidefinite for a convex
+        obstacle, so it is dropped (Gauss-Newton: keep only first derivatives of the inner
+        function d). Curvature zero would leave the local model linear along grad_d, with no
+        minimizer: the LQG step would then be limited only by the KL bound. We add the rank-one
+        PSD term (w / ell) grad_d grad_d' (ell = hinge_length, default d_safe), the smallest
+        curvature that puts the model's minimum along grad_d a distance ell further from the
+        obstacle, i.e. at or beyond the hinge's kink for any d >= 0. Set hinge_length to 0 (or
+        inf) for no curvature. L stays PSD in every case.
+        """
+        self._check(x, u)
+        if x.dim() != 4:
+            raise ValueError(f"x: expected [M, N, T, {self.layout.dX}], got {list(x.shape)}")
+        M, N, T = x.shape[:3]
+        blocks, c = self._expand_blocks(x.reshape(-1, x.shape[-1]), u.reshape(-1, u.shape[-1]),
+                                        self._final_mask(x.shape[:-1], x.device).reshape(-1))
+        dZ = self.layout.dX + self.layout.dU
+        # assemble the block-sparse expansions, averaging block by block (never materializes
+        # [M, N, T, dZ, dZ] unless per_sample is asked for)
+        lead = (M, N, T) if per_sample else (M, T)
+        L = x.new_zeros(*lead, dZ, dZ)
+        lv = x.new_zeros(*lead, dZ)
+        for s, Hb, lb in blocks:
+            k = s.stop - s.start
+            Hb = Hb.reshape(M, N, T, k, k)
+            lb = lb.reshape(M, N, T, k)
+            if not per_sample:
+                Hb, lb = Hb.mean(1), lb.mean(1)
+            L[..., s, s] += Hb
+            lv[..., s] += lb
+        c = c.reshape(M, N, T)
+        if per_sample:
+            return CostExpansion(L, lv, c)
+
+        return QuadraticCost(L, lv, c.mean(1))
+
+    def _expand_blocks(self, x, u, fin):
+        """Expansions of every point as diagonal blocks: x [P, dX], u [P, dU], fin bool [P] ->
+        ([(slice of z, L_b [P, k, k], l_b [P, k]) for the g, u and o-position blocks], c [P]).
+        The cost is separable in g, u and o's position, so L has no other entries."""
+        lay = self.layout
+        dX, dZ, p = lay.dX, lay.dX + lay.dU, lay.pose_dim
+        prm = self._params(fin, x)
+
+        # target term in g: value, gradient and Hessian by autograd; points are independent, so
+        # one reverse pass per g component over the whole batch gives every point's Hessian
+        # (measured ~3x faster than vmap(jacfwd(jacrev)) here)
+        gs = lay.g_slice
+        with torch.enable_grad():
+            gv = x[:, gs].detach().requires_grad_(True)
+            val_g = self._target_term(gv, prm)
+            # the majorizer's Hessian is closed-form: no second reverse pass for it
+            (grad_g,) = torch.autograd.grad(val_g.sum(), gv, create_graph=not self._majorize)
+            if not self._majorize:
+                rows = [torch.autograd.grad(grad_g[:, k].sum(), gv, retain_graph=k + 1 < p)[0] for k in range(p)]
+        if self._majorize:
+            H_g = self._majorizer_hessian(gv.detach(), prm)
+        else:
+            H_g = torch.stack(rows, 1)
+            H_g = 0.5 * (H_g + H_g.mT)
+        if self._psd and not self._majorize:  # the smooth part is separable in g and u: projecting the g block suffices
+            ev, V = torch.linalg.eigh(H_g)
+            H_g = (V * ev.clamp_min(0.0)[..., None, :]) @ V.mT
+            H_g = 0.5 * (H_g + H_g.mT)
+        grad_g = grad_g.detach()
+
+        # control term w_u |u|^2 (quadratic: exact in closed form)
+        wu = prm[:, 2]
+        H_u = 2 * wu[:, None, None] * torch.eye(lay.dU, dtype=x.dtype, device=x.device)
+        grad_u = 2 * wu[:, None] * u
+
+        # hinge on the signed distance (Gauss-Newton, see docstring)
+        d, gd = self._distance(x)
+        w = prm[:, 4] * (d < self.config.d_safe).to(x.dtype)
+        grad_o = -w[:, None] * gd
+        H_o = (w * self._hinge_k)[:, None, None] * gd[:, :, None] * gd[:, None, :]
+
+        val = val_g.detach() + wu * (u * u).sum(-1) + w * (self.config.d_safe - d)
+        c = val
+        blocks = []
+        for s, Hb, gb, zb in ((gs, H_g, grad_g, x[:, gs]), (slice(dX, dZ), H_u, grad_u, u),
+                              (lay.o_pos_slice, H_o, grad_o, x[:, lay.o_pos_slice])):
+            Hz = (Hb @ zb[:, :, None])[..., 0]
+            blocks.append((s, Hb, gb - Hz))  # l = grad - H z0
+            c = c - (gb * zb).sum(-1) + 0.5 * (zb * Hz).sum(-1)
+        return blocks, c
+
+
+def _bench() -> None:
+    """`python -m dgps.task.cost [--device cuda]`: expansion and distance timings at the paper's size."""
+    ap = argparse.ArgumentParser(description=_bench.__doc__)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--M", type=int, default=4)
+    ap.add_argument("--N", type=int, default=6)
+    ap.add_argument("--T", type=int, default=500)
+    a = ap.parse_args()
+    dev = torch.device(a.device)
+
+    def timed(fn):
+        fn()  # warm-up (torch.func tracing, kernels)
+        ts = []
+        for _ in range(a.repeat):
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fn()
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            ts.append(time.perf_counter() - t0)
+        return min(ts), sorted(ts)[len(ts) // 2]
+
+    g = torch.Generator().manual_seed(0)
+    print(f"device {dev}, M={a.M} N={a.N} T={a.T} ({a.M * a.N * a.T} points), float64; min / median s")
+    for name, lay, cfg, r, h in (("planar3", StateLayout(3, True), planar3_cost_config(), 0.05, 0.4),
+                                 ("arm7", StateLayout(7, False), arm7_cost_config(), 0.06, 0.6)):
+        cost = ReachingCost(cfg, lay, r, h)
+        x = (0.2 * torch.randn(a.M, a.N, a.T, lay.dX, generator=g, dtype=torch.float64)).to(dev)
+        u = torch.randn(a.M, a.N, a.T, lay.dU, generator=g, dtype=torch.float64).to(dev)
+        for label, fn in (("expand (mean)", lambda: cost.expand(x, u)),
+                          ("expand (per sample)", lambda: cost.expand(x, u, per_sample=True)),
+                          ("total", lambda: cost.total(x, u)),
+                          ("distance analytic", lambda: cost.distance(x))):
+            tmin, tmed = timed(fn)
+            print(f"{name:8s} {label:22s} {tmin:8.4f} {tmed:8.4f}")
+        fcl_cost = ReachingCost(CostConfig.from_dict({**cfg.to_dict(), "distance": "fcl"}), lay, r, h)
+        t0 = time.perf_counter()
+        fcl_cost.distance(x)
+        print(f"{name:8s} {'distance fcl (once)':22s} {time.perf_counter() - t0:8.4f}")
+
+
+if __name__ == "__main__":
+    _bench()
