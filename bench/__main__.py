@@ -5,7 +5,7 @@ import argparse
 import importlib
 import sys
 
-SUITE = ["bench.physics", "bench.lqg", "bench.iteration"]
+SUITE = ["bench.physics", "bench.lqg", "bench.cost", "bench.iteration"]
 # the suite's side-by-side baseline of each benchmark where it is not built in (physics: autodiff
 # against finite differences, lqg: the sequential original scheme); on the CPU the iteration runs
 # against the sequential loop (the pipeline is CPU-only)
@@ -13,7 +13,7 @@ CPU_BASELINE = {"bench.iteration": ["--baseline-overrides", "pipeline=false", "-
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--only", default=None, help="comma-separated subset of: " + ", ".join(SUITE))
     args, rest = ap.parse_known_args()

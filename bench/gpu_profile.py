@@ -17,7 +17,7 @@ import torch
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.gpu_profile", description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="planar3")
     ap.add_argument("--algo", default="dmdgps")
     ap.add_argument("--conditions", type=int, default=4)
@@ -31,7 +31,9 @@ def main(argv=None) -> int:
 
     from bench.iteration import _replicated
     from dgps.config import compose
-    from dgps.algo.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.algo.components import build
+    from dgps.algo.mdgps import initial_state, iteration
+    from dgps.run.callbacks import PhaseTimer
     from dgps.policy.network import make_optimizer
 
     cfg = compose([f"task={a.task}", f"algo={a.algo}", "device=cuda", "progress=false", "record=false"])

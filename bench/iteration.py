@@ -20,7 +20,7 @@ import torch
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m bench.iteration", description=__doc__)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--task", default="planar3")
     ap.add_argument("--algo", default="dmdgps")
@@ -78,7 +78,9 @@ def _config(args):
 
 def _phase_seconds(cfg, iterations: int, device: str):
     """(components, [seconds per phase of each iteration]) of `iterations` loop iterations."""
-    from dgps.algo.mdgps import PhaseTimer, build, initial_state, iteration
+    from dgps.algo.components import build
+    from dgps.algo.mdgps import initial_state, iteration
+    from dgps.run.callbacks import PhaseTimer
     from dgps.policy.network import make_optimizer
 
     comp = build(cfg)

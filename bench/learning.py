@@ -57,7 +57,9 @@ from pathlib import Path
 import numpy as np
 
 from bench.worktree import WorktreeError, revision_tree
+from dgps.run.run_io import read_metrics_columns
 from dgps.run.warp_cache import seed_cache
+from dgps.tools.stats import first_iteration_below, t_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.10, 0.05)  # metres
@@ -68,26 +70,9 @@ RECORD = "bench_run.json"  # what produced a run directory (checked by --reuse)
 OWN_KEYS = ("seed", "record", "figures", "progress", "hydra.run.dir", "resume")
 
 
-# ---------------------------------------------------------------- metrics.csv -> arrays
-
-
-def read_metrics_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """{column: float array, one entry per row} of a metrics.csv; empty or non-numeric cells are NaN."""
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        rows = list(reader)
-        names = [n for n in (reader.fieldnames or []) if n]
-    table = {}
-    for name in names:
-        vals = []
-        for r in rows:
-            v = r.get(name)
-            try:
-                vals.append(float(v) if v not in (None, "") else math.nan)
-            except ValueError:
-                vals.append(math.nan)
-        table[name] = np.asarray(vals, dtype=float)
-    return table
+# ---------------------------------------------------------------- metrics.csv columns -> curves
+# a run's table: dgps.run.run_io.read_metrics_columns, {column: float array [rows]}, NaN for an
+# empty or text cell
 
 
 def n_rows(table: dict[str, np.ndarray]) -> int:
@@ -124,12 +109,6 @@ def worst_condition_curve(table: dict[str, np.ndarray]) -> np.ndarray | None:
     return worst
 
 
-def iterations_to(curve: np.ndarray, threshold: float) -> int | None:
-    """First iteration whose value is below `threshold` (NaN never is); None: never."""
-    hit = np.flatnonzero(np.asarray(curve, dtype=float) < threshold)  # NaN < x is False
-    return int(hit[0]) if len(hit) else None
-
-
 def _finite(v) -> bool:
     return v is not None and isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v)
 
@@ -147,13 +126,16 @@ def seed_stats(table: dict[str, np.ndarray], thresholds=THRESHOLDS) -> dict:
     later = sec[1:] if n > 1 else sec
     has_global, has_samples = np.isfinite(train).any(), np.isfinite(samples).any()
     has_worst = worst is not None and np.isfinite(worst).any()
+
+    def firsts(curve):  # the curves are indexed by iteration (by_iteration); "below" is strict
+        return {f"{t:.2f}": first_iteration_below(curve, t) for t in thresholds}
+
     return {
         "iterations": int(np.isfinite(table.get("iteration", np.arange(n_rows(table), dtype=float))).sum()),
         "reach": {
-            "global": {f"{t:.2f}": iterations_to(train, t) for t in thresholds} if has_global else None,
-            "samples": {f"{t:.2f}": iterations_to(samples, t) for t in thresholds} if has_samples else None,
-            "samples_every": ({f"{t:.2f}": iterations_to(worst, t) for t in thresholds}
-                              if has_worst else None),
+            "global": firsts(train) if has_global else None,
+            "samples": firsts(samples) if has_samples else None,
+            "samples_every": firsts(worst) if has_worst else None,
         },
         "final_dist_train": float(train[-1]) if n else math.nan,
         "final_dist_test": float(test[-1]) if n else math.nan,
@@ -163,16 +145,13 @@ def seed_stats(table: dict[str, np.ndarray], thresholds=THRESHOLDS) -> dict:
     }
 
 
-def t_interval(values, confidence: float = 0.95) -> dict:
-    """Mean and Student-t interval of the finite values: {n, mean, half, lo, hi} (half, lo, hi NaN for n < 2)."""
-    from scipy import stats
-
-    v = np.asarray([x for x in values if _finite(x)], dtype=float)
-    n = len(v)
-    mean = float(v.mean()) if n else math.nan
-    half = (float(stats.t.ppf(0.5 + confidence / 2, n - 1) * v.std(ddof=1) / math.sqrt(n))
-            if n >= 2 else math.nan)
-    return {"n": n, "mean": mean, "half": half, "lo": mean - half, "hi": mean + half}
+def seed_interval(values) -> dict:
+    """learning.json's interval over seeds of the finite values (`dgps.tools.stats.t_interval`, 95 %):
+    {n, mean, half, lo, hi}, NaN where undefined (mean for no value, the rest for fewer than two)."""
+    iv = t_interval(values)
+    mean = math.nan if iv.mean is None else iv.mean
+    half = math.nan if iv.half_width is None else iv.half_width
+    return {"n": iv.n, "mean": mean, "half": half, "lo": mean - half, "hi": mean + half}
 
 
 def count_reached(firsts) -> tuple[int, int]:
@@ -234,7 +213,7 @@ def summarize_variant(runs: list[RunResult], thresholds=THRESHOLDS) -> dict:
     return {
         "per_seed": per_seed,
         "failed": [r.seed for r in runs if r.status == "failed" or r.table is None],
-        "intervals": {k: t_interval(s[k] for s in st)
+        "intervals": {k: seed_interval(s[k] for s in st)
                       for k in ("final_dist_train", "final_dist_test", "sample_dist_train",
                                 "median_seconds_iteration")},
         # k of n seeds (a seed without values of a column where others have them: not reached);
@@ -573,7 +552,7 @@ def reusable(job: Job, requested: int | None) -> dict | None:
         except ValueError:
             return None
     try:
-        table = read_metrics_csv(metrics)
+        table = read_metrics_columns(metrics)
     except (OSError, csv.Error):
         return None
     return table if n_rows(table) >= requested else None
@@ -637,7 +616,7 @@ class Runner:
             return RunResult(job.seed, "failed", str(d), returncode=rc, wall_seconds=wall,
                              error=tail(d / "bench_stderr.txt") or tail(d / "bench_stdout.txt"))
         try:
-            table = read_metrics_csv(d / "metrics.csv")
+            table = read_metrics_columns(d / "metrics.csv")
         except (OSError, csv.Error) as e:
             return RunResult(job.seed, "failed", str(d), returncode=rc, wall_seconds=wall,
                              error=f"no readable metrics.csv ({e})")

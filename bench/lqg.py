@@ -2,7 +2,7 @@
 
     python -m bench.lqg [--device cpu] [--sizes 4,64,1024] [--threads 1] [--repeats 3]
 
-Problem (documented generator `dgps.lqg.testing.random_problem`, seed 0): the paper's planar size
+Problem (documented generator `tests.lqg_problems.random_problem`, seed 0): the paper's planar size
 M = 4, T = 500, dX = 12, dU = 3, float64; random stable time-varying dynamics, PSD costs (scaled by
 0.003), prior a random TVLG, good / bad the prior with perturbed gains and offsets (covariance
 2 I). At the eta-only (MDGPS) solution KL_bad is about 25 percent below xi, so omega and nu matter.
@@ -28,7 +28,7 @@ import torch
 
 from dgps.lqg import dualist_update, evaluate_multipliers
 from dgps.lqg.dual_reference import reference_update
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem  # the solver tests' generator: one planted problem for both
 
 ETA0 = [1.0, 1.5, 0.8, 1.2]
 OMEGA0 = [0.1, 0.05, 0.08, 0.1]
@@ -58,11 +58,13 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
     settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options); the
     loop's warm pair (omega_init, nu_init) is left out of options, see `loop_table`."""
     import dgps.algo.mdgps as mdgps
+    from dgps.algo.components import build
+    from dgps.run.callbacks import PhaseTimer
     from dgps.config import compose
     from dgps.policy.network import make_optimizer
 
     cfg = compose([f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"])
-    comp = mdgps.build(cfg)
+    comp = build(cfg)
     opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     gen = torch.Generator().manual_seed(0)
     st = mdgps.initial_state(comp)
@@ -76,7 +78,7 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
     mdgps.dualist_update = spy
     try:
         for _ in range(iterations):
-            st, _ = mdgps.iteration(comp, st, opt, gen, mdgps.PhaseTimer())
+            st, _ = mdgps.iteration(comp, st, opt, gen, PhaseTimer())
     finally:
         mdgps.dualist_update = real
     kw = captured["kw"]
@@ -104,7 +106,7 @@ def _timed(fn, repeats):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.lqg", description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", default="4,64,1024")
     ap.add_argument("--threads", type=int, default=1,

@@ -75,7 +75,7 @@ def timed_side_by_side(fns, device, repeats: int) -> list[float]:
 
 
 def states(robot, B: int, device, seed: int = 0):
-    from physics.testing import interior_states
+    from tests.physics_problems import interior_states
 
     q, qd, tau = interior_states(robot, B, seed, torque_fraction=0.5)
     return q.to(device), qd.to(device), tau.to(device)
@@ -87,7 +87,7 @@ def fd_linearize(dyn, q, qd, tau, eps: float = 1e-6):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.physics", description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--batch", default="24,1024", help="comma-separated batch sizes")
     ap.add_argument("--horizon", type=int, default=500)

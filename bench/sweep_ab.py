@@ -46,7 +46,7 @@ def _load_variant(path: str, tag: str, tmp: str):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.sweep_ab", description=__doc__.split("\n")[0])
     ap.add_argument("variants", nargs="*")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--omega", type=float, default=0.05, help="omega of every candidate")

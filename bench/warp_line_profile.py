@@ -62,13 +62,15 @@ def _workload_tvlg_rollout():
     import warp as wp
 
     from dgps.task.rollout_kernels import build
-    from dgps.task.sampling import linear_gaussian_offset, simulate_linear_gaussian
-    from dgps.task.reaching import planar3_task
+    from dgps.task.rollout_kernels import simulate_linear_gaussian
+    from dgps.task.sampling import linear_gaussian_offset
+    from dgps.config import compose
+    from dgps.task.reaching import ReachingTask
     from physics import ArmDynamics
     from robots import load_robot
 
     sim = ArmDynamics(load_robot("planar3"))
-    task = planar3_task(sim.robot).with_fk(sim.ee_pose, "cpu")
+    task = ReachingTask.from_config(compose(["task=planar3"]).task, sim.robot).with_fk(sim.ee_pose, "cpu")
     B, T = 24, 500
     tgt, obs = task.condition_frames(torch.arange(B) % len(task.conditions), torch.float64, "cpu")
     g = torch.Generator().manual_seed(0)
@@ -90,7 +92,7 @@ def _workload_linearize():
     import warp as wp
 
     from physics import ArmDynamics
-    from physics.testing import interior_states
+    from tests.physics_problems import interior_states
     from robots import load_robot
 
     robot = load_robot(os.environ.get("WLP_ROBOT", "planar3"))
@@ -210,7 +212,7 @@ def report(perf_data: str, info_path: str, top: int) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.warp_line_profile", description=__doc__.split("\n")[0])
     ap.add_argument("workload", choices=sorted(WORKLOADS))
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--top", type=int, default=25)

@@ -1,17 +1,24 @@
 """Typed configuration: the schema Hydra's YAML (conf/) is merged into, and its validation.
 
 OmegaConf checks types against these dataclasses; `validate` checks ranges and relations, then
-`validate_task` loads the robot and checks the conditions against it (lengths, joint limits, reach,
-an obstacle already overlapping the arm). Every failure raises `ConfigError` with one line naming
-the field, the value and what is allowed. `resume_config` rebuilds the config of a run being
-resumed (its checkpointed config, with only RUN_CONTROL_FIELDS taken from the new one).
-The command line's keys are checked against this schema by `dgps.run.cli_keys`.
+`validate_task` loads the robot and checks the task against it (planar or spatial features, the
+conditions' lengths, the cost's per-feature weights, joint limits, reach, an obstacle already
+overlapping the arm). These two are the only validation of a config: `dgps.task.reaching` and
+`dgps.task.cost` take the typed `TaskConfig` / `CostConfig` as validated here. Every failure
+raises `ConfigError` with one line naming the field, the value and what is allowed.
+`resume_config` rebuilds the config of a run being resumed (its checkpointed config, with only
+RUN_CONTROL_FIELDS taken from the new one). The command line's keys are checked against this
+schema by `dgps.run.cli_keys`.
 
 One source of values: conf/'s YAML sets every field; the dataclasses here hold only the types
 (every leaf field is `MISSING`, so a value conf/ forgot is an error, never a silent second
 default). Code outside a Hydra app (tests, tools, benchmarks) gets its config from the YAML with
-`compose(overrides)`; tests/test_config.py fails if a field gets a Python default that the YAML
-also sets.
+`compose(overrides)` (a task's: `compose(["task=arm7"]).task`); tests/test_config.py fails if a
+field gets a Python default that the YAML also sets.
+
+Layering: this module is the bottom of dgps; it imports nothing of dgps. `validate_task` imports
+the robot registry (`robots`) and the distance (`physics.distance`) where it needs them, which
+import nothing of dgps either (tests/test_import_cycles.py).
 """
 from __future__ import annotations
 
@@ -89,9 +96,7 @@ class TaskConfig:
     name: str = MISSING
     robot: str = MISSING  # a robot of robots/urdf/ by name, or a path to a .urdf file
     # planar (x, y, yaw) or spatial (position, rotation) task features. None (conf/task's value)
-    # decides from the robot: planar when every joint axis is along z. None, not a string "auto": a
-    # checkpoint written before this field existed holds no value for it, which must compare equal
-    # for the run to resume (dgps.algo.mdgps._check_resumable)
+    # decides from the robot: planar when every joint axis is along z (`planar_features`)
     planar: Optional[bool] = MISSING
     dt: float = MISSING
     substeps: int = MISSING
@@ -211,12 +216,6 @@ class Config:
 # (accel, like device, picks implementations: the same numbers to rounding)
 RUN_CONTROL_FIELDS = ("iterations", "device", "accel", "record", "spawn_viewer", "record_stride", "figures", "progress",
                       "checkpoint_every", "resume", "pipeline", "supervised_worker")
-# fields added after checkpoints were written that act only where another field selects them
-# (dynamics.numdiff_eps: dynamics.kind=numdiff, which no older checkpoint holds) or that have a
-# value meaning what older runs did (ABSENT_MEANS): a checkpoint without one resumes
-# (dgps.run.runner._check_resumable), with that value where there is one
-ABSENT_MEANS = {"task.policy.min_var": 0.0, "task.policy.precision_clip": 0.0, "task.rotation": "log"}
-INERT_WHEN_ABSENT = ("dynamics.numdiff_eps", *ABSENT_MEANS)
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
@@ -233,20 +232,6 @@ def compose_dict(overrides: Iterable[str] = (), config_name: str = "config") -> 
         return hydra_compose(config_name=config_name, overrides=list(overrides))
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         return hydra_compose(config_name=config_name, overrides=list(overrides))
-
-
-@functools.lru_cache(maxsize=None)
-def _composed_container(overrides: tuple[str, ...]) -> dict:
-    return OmegaConf.to_container(compose_dict(overrides), resolve=True)  # type: ignore[return-value]
-
-
-def composed_values(overrides: Iterable[str] = ()) -> dict:
-    """conf/ composed with `overrides` as plain dicts and lists, untyped and unvalidated (a fresh
-    copy each call; the composition is cached): the values library code builds its defaults from
-    (`dgps.task.reaching.planar3_task_config`, `dgps.task.cost.planar3_cost_config`, ...)."""
-    import copy
-
-    return copy.deepcopy(_composed_container(tuple(overrides)))
 
 
 def compose(overrides: Iterable[str] = (), check_task: bool = True) -> Config:
@@ -297,32 +282,35 @@ def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def resume_config(new: Config, saved: dict, explicit: Iterable[str] = ()) -> Config:
-    """The config of a resumed run: the checkpoint's `saved` config (a dict, as `asdict(Config)`) with
+    """The config of a resumed run: the checkpoint's `saved` config (a dict, as `asdict(Config)`, of
+    a checkpoint of this version's format: `dgps.run.checkpoint.load_for_resume`) with
     RUN_CONTROL_FIELDS from `new`. `explicit`: keys given on the command line ('samples', 'algo',
     'task.policy.lr', ...); one that would change any other field of the run is a ConfigError."""
-    # a field the checkpoint predates takes the new config's value (conf/'s; `_check_resumable`
-    # still refuses it unless it is None or in INERT_WHEN_ABSENT)
     old_flat, new_flat = flatten(saved), flatten(asdict(new))
-    # a field the checkpoint predates that has a value meaning "as older runs did" takes that value,
-    # not conf/'s (arm7's default rotation features changed: a run started with rotation vectors
-    # continues with them)
-    legacy = OmegaConf.create()
-    for k, v in ABSENT_MEANS.items():
-        if k not in old_flat:
-            OmegaConf.update(legacy, k, v, force_add=True)
-    merged = OmegaConf.merge(OmegaConf.create(asdict(new)), saved, legacy,
-                             {k: getattr(new, k) for k in RUN_CONTROL_FIELDS})
+    merged = OmegaConf.merge(saved, {k: getattr(new, k) for k in RUN_CONTROL_FIELDS})
     for e in explicit:
         e = e.lstrip("+~")
         if e.split(".")[0] in RUN_CONTROL_FIELDS or e.startswith("hydra"):
             continue
         for k in sorted(new_flat):
-            if ((k == e or k.startswith(e + ".")) and new_flat[k] != old_flat.get(k)
-                    and not (k in INERT_WHEN_ABSENT and k not in old_flat)):
+            if (k == e or k.startswith(e + ".")) and new_flat[k] != old_flat.get(k):
                 raise ConfigError(f"config error: {k} = {new_flat[k]!r}: this run was started with {k} = "
                                   f"{old_flat.get(k)!r}; a resumed run keeps its config (only "
                                   f"{', '.join(RUN_CONTROL_FIELDS[:-1])} may change)")
     return to_typed(merged)
+
+
+def chi_rel_max(kl_tol: float) -> float:
+    """The largest algo.chi_rel that can act under the dual solver's relative tolerance kl_tol:
+    1 / (1 + kl_tol). The solver counts KL(p || g) <= chi (1 + kl_tol) as met, so a relative good
+    bound binds only where chi_rel (1 + kl_tol) < 1 (dgps.algo.dualist_bounds)."""
+    return 1.0 / (1.0 + kl_tol)
+
+
+def xi_rel_min(kl_tol: float) -> float:
+    """The smallest algo.xi_rel that can act under the solver's relative tolerance kl_tol:
+    1 / (1 - kl_tol) (KL(p || b) >= xi (1 - kl_tol) counts as met)."""
+    return 1.0 / (1.0 - kl_tol)
 
 
 def _fail(name: str, value: Any, allowed: str) -> None:
@@ -433,8 +421,6 @@ def validate(c: Config) -> None:
         _fail("algo.kl_tol", a.kl_tol, "must be in (0, 0.5]")
     if a.dualist_bounds in ("relative", "adaptive"):
         # within the solver's tolerance the plain MDGPS step already meets a relative bound
-        from dgps.algo.dualist_bounds import chi_rel_max, xi_rel_min
-
         if a.use_good and not a.chi_rel < chi_rel_max(a.kl_tol):
             _fail("algo.chi_rel", a.chi_rel, f"must be < {chi_rel_max(a.kl_tol):.4f} with algo.dualist_bounds="
                   f"{a.dualist_bounds} (1 / (1 + algo.kl_tol = {a.kl_tol:g}, the solver's KL tolerance): "
@@ -514,44 +500,94 @@ def _load_robot(name: str):
         _fail("task.robot", name, f"cannot be loaded: {msg}")
 
 
+# ---------------------------------------------------------------------------- the task and its robot
+# What the task's fields mean for a given robot. Here, below dgps.task, because `validate_task` needs
+# it to judge the conditions as `dgps.task.reaching.ReachingTask.from_config` will read them; the
+# task uses the same function. The robot's own geometry (robots.planar) answers the rest.
+def planar_features(t: TaskConfig, robot: Any) -> bool:
+    """Whether the task has planar features (x, y, yaw): task.planar, or where it is null (None),
+    whether the robot moves in a horizontal plane. `validate_task` refuses true for a robot that
+    does not (the planar features would drop its height and tilt)."""
+    from robots.planar import moves_in_horizontal_plane  # local: robots loads torch
+
+    return moves_in_horizontal_plane(robot) if t.planar is None else t.planar
+
+
+def _pose_dim(planar: bool, rotation: str) -> int:
+    """Pose features per g (and per o): planar x, y, yaw; spatial a position and a rotation vector
+    (rotation=log) or the 9 entries of R - I (matrix), as `dgps.task.cost.StateLayout.pose_dim`."""
+    return 3 if planar else 3 + (9 if rotation == "matrix" else 3)
+
+
+def _check_lengths(name: str, cond: ConditionConfig, n: int, planar: bool) -> None:
+    """A condition's q0 [n], target (planar: x, y, yaw; spatial: x, y, z, roll, pitch, yaw) and
+    obstacle (planar: x, y; spatial: x, y, z) lengths."""
+    if len(cond.q0) != n:
+        _fail(f"{name}.q0", cond.q0, f"expected {n} joint angles (deg), got {len(cond.q0)}")
+    if planar:
+        if len(cond.target) != 3:
+            _fail(f"{name}.target", cond.target, f"expected [x, y, yaw_deg], got {cond.target}")
+        if len(cond.obstacle) != 2:
+            _fail(f"{name}.obstacle", cond.obstacle, f"expected [x, y], got {cond.obstacle}")
+    else:
+        if len(cond.target) != 6:
+            _fail(f"{name}.target", cond.target, f"expected [x, y, z, roll, pitch, yaw] (deg), got {cond.target}")
+        if len(cond.obstacle) != 3:
+            _fail(f"{name}.obstacle", cond.obstacle, f"expected [x, y, z], got {cond.obstacle}")
+
+
 def validate_task(c: Config) -> None:
-    """Checks that need the robot: condition lengths, finite values, joint limits, reach, initial overlap."""
-    # local: torch, the task module and the Warp-backed distance only when a config is checked
+    """Checks that need the robot: finite condition values, planar or spatial features, the
+    conditions' lengths, the cost's g_weights length, joint limits, reach, initial overlap. The
+    task (`dgps.task.reaching.ReachingTask.from_config`) takes a config checked here as it is."""
+    # local: torch and the Warp-backed distance only when a config is checked against its robot
     import torch
 
-    from dgps.task.reaching import ReachingTask
     from physics.distance import CylinderObstacle, signed_distance_links
+    from robots.planar import moves_in_horizontal_plane, plane_height
 
     t = c.task
     robot = _load_robot(t.robot)
-    for split in ("train", "test"):
-        for i, cond in enumerate(getattr(t, split)):
-            for f in ("q0", "target", "obstacle"):
-                vals = getattr(cond, f)
-                if any(not math.isfinite(v) for v in vals):
-                    _fail(f"task.{split}[{i}].{f}", vals, "values must be finite")
-    try:
-        task = ReachingTask.from_config(t, robot)
-    except ValueError as e:
-        _fail_from_task(str(e), t)
-    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in (robot.joint_lower, robot.joint_upper))
+    conditions = [(split, i, cond) for split in ("train", "test") for i, cond in enumerate(getattr(t, split))]
+    for split, i, cond in conditions:
+        for f in ("q0", "target", "obstacle"):
+            vals = getattr(cond, f)
+            if any(not math.isfinite(v) for v in vals):
+                _fail(f"task.{split}[{i}].{f}", vals, "values must be finite")
+    if t.planar and not moves_in_horizontal_plane(robot):
+        _fail("task.planar", t.planar, "the robot's end effector does not move in a horizontal plane (its joint "
+              "axes are not all along z); use null (decide from the robot) or false")
+    planar = planar_features(t, robot)
+    n = robot.n_joints
+    for split, i, cond in conditions:
+        _check_lengths(f"task.{split}[{i}]", cond, n, planar)
+    if planar and n != 3:
+        _fail("task.robot", t.robot, f"a planar task needs 3 joints, got {n} (task.planar=false: spatial features)")
+    p = _pose_dim(planar, t.rotation)
+    if t.cost.g_weights is not None and len(t.cost.g_weights) != p:
+        _fail("task.cost.g_weights", t.cost.g_weights, f"expected {p} values, got {len(t.cost.g_weights)}")
+    f64 = torch.float64
+    lo, hi = (torch.as_tensor(v, dtype=f64) for v in (robot.joint_lower, robot.joint_upper))
     reach, base = _reach(robot)
-    for i, cond in enumerate(task.conditions):
-        split, j = ("train", i) if i < task.n_train else ("test", i - task.n_train)
+    z = plane_height(robot) if planar else None
+    for split, j, cond in conditions:
         name = f"task.{split}[{j}]"
-        q0 = cond.q0
+        q0 = torch.tensor(cond.q0, dtype=f64) * (math.pi / 180)
         if bool(((q0 < lo - 1e-9) | (q0 > hi + 1e-9)).any()):
-            _fail(f"{name}.q0", getattr(t, split)[j].q0,
+            _fail(f"{name}.q0", cond.q0,
                   f"outside the joint limits [{', '.join(f'{math.degrees(a):.1f}..{math.degrees(b):.1f}' for a, b in zip(lo.tolist(), hi.tolist()))}] deg")
-        dist = float((cond.target_position - base).norm())
+        # positions in the base frame, as the task places them (planar: in the arm's plane)
+        target = torch.tensor([*cond.target[:2], z] if planar else cond.target[:3], dtype=f64)
+        dist = float((target - base).norm())
         if dist > reach:
-            _fail(f"{name}.target", getattr(t, split)[j].target,
+            _fail(f"{name}.target", cond.target,
                   f"out of reach: {dist:.3f} m from the first joint, the arm reaches {reach:.3f} m")
         if robot.collision_shapes:
-            ob = CylinderObstacle(cond.obstacle_position.numpy(), t.obstacle_radius, t.obstacle_height)
+            centre = torch.tensor([*cond.obstacle, z] if planar else cond.obstacle, dtype=f64)
+            ob = CylinderObstacle(centre.numpy(), t.obstacle_radius, t.obstacle_height)
             d = float(signed_distance_links(robot, q0[None], ob).min())
             if d <= 0:
-                _fail(f"{name}.obstacle", getattr(t, split)[j].obstacle,
+                _fail(f"{name}.obstacle", cond.obstacle,
                       f"overlaps the arm at its initial joints q0 (signed distance {d:.3f} m); move it away")
 
 
@@ -564,26 +600,3 @@ def _reach(robot) -> tuple[float, Any]:
     reach = float(sum(offs) + np.linalg.norm(robot.ee_offset[:3, 3]))
     base = torch.as_tensor(robot.joint_origin[0][:3, 3], dtype=torch.float64)
     return reach, base
-
-
-def _fail_from_task(msg: str, t: TaskConfig) -> None:
-    """ReachingTask's 'train[0].q0: expected 3 ...' / 'CostConfig.g_weights: ...' -> a ConfigError
-    naming task.train[0].q0 / task.cost.g_weights with its value."""
-    head, _, rest = msg.partition(": ")
-    value: Any = None
-    if head.startswith(("train[", "test[")):
-        field_name = f"task.{head}"
-        try:
-            split, rest_name = head.split("[", 1)
-            idx, attr = rest_name.split("].", 1)
-            value = getattr(getattr(t, split)[int(idx)], attr)
-        except (ValueError, IndexError, AttributeError):
-            value = head
-    elif head.startswith("CostConfig."):
-        attr = head.split(".", 1)[1]
-        field_name, value = f"task.cost.{attr}", getattr(t.cost, attr, None)
-    elif hasattr(t, head):
-        field_name, value = f"task.{head}", getattr(t, head)
-    else:
-        field_name, value, rest = "task", t.name, msg
-    raise ConfigError(f"config error: {field_name} = {value!r}: {rest or msg}")

@@ -4,7 +4,7 @@
 
 Loads the run's config (<run dir>/config_resolved.yaml, through `dgps.config.to_typed`) and the
 network saved after iteration N (<run dir>/checkpoints/policy_iterNNN.pt; default the latest),
-builds the components with `dgps.algo.mdgps.build` and rolls the policy out from each condition of the
+builds the components with `dgps.algo.components.build` and rolls the policy out from each condition of the
 chosen splits (default train and test):
 
 - always one noise-free rollout per condition, exactly `dgps.algo.mdgps.sample_global`'s;
@@ -22,7 +22,8 @@ eval.json (rows, per-condition and per-split summaries) and eval.csv (rows) into
 <run dir>/eval_iterNNN/); when the run records (`record`), also eval.rrd, a Rerun recording of
 the rollouts (the policy blue, noisy rollouts grey, as `dgps.run.recording` draws them).
 
-Exit status: 0 done; 2 a user error (one line on stderr naming the argument and what is allowed).
+Exit status: 0 done (and for -h / --help, which prints this text); 2 a user error (one line on
+stderr naming the argument and what is allowed).
 """
 from __future__ import annotations
 
@@ -40,11 +41,13 @@ from omegaconf import OmegaConf
 
 from dgps.config import Config, ConfigError, compose_dict, to_typed
 from dgps.run.console import quiet_warp
-from dgps.algo.mdgps import build, final_distance, noisy_policy_rollouts, sample_global
+from dgps.algo.components import build
+from dgps.algo.mdgps import sample_global
 from dgps.run.runner import arm_points
 from dgps.run.recording import RolloutRecorder
 from dgps.run.run_io import RESOLVED_CONFIG_NAME, atomic_write_bytes
-from dgps.task.sampling import Rollouts
+from dgps.task.rollout_result import Rollouts
+from dgps.task.sampling import final_distance, noisy_policy_rollouts
 
 SPLITS = ("train", "test")
 # the `iteration` index of the evaluation's noise in `noise_seed(seed, iteration, condition,
@@ -96,6 +99,16 @@ def parse_conditions(text: str) -> tuple[str, ...]:
     if not parts or any(p not in SPLITS for p in parts) or len(set(parts)) != len(parts):
         _fail("conditions", text, "allowed: train, test or train,test")
     return tuple(s for s in SPLITS if s in parts)
+
+
+def help_text() -> str:
+    """What -h / --help prints: the usage line, then this module's docstring (the options' meaning).
+    Not argparse: the key=value options keep their one-line errors (`EvalError`)."""
+    return f"{USAGE}\n\n{__doc__.strip()}"
+
+
+def wants_help(argv: list[str]) -> bool:
+    return any(a in ("-h", "--help") for a in argv)
 
 
 def parse_args(argv: list[str]) -> EvalArgs:
@@ -164,7 +177,7 @@ def load_run_config(run_dir: Path) -> Config:
 
 
 def load_policy_state(path: Path) -> dict:
-    """The state_dict `mdgps.run` saved (weights, x_mean, x_std, standardized, action_cov)."""
+    """The state_dict `dgps.run.runner.run` saved (weights, x_mean, x_std, standardized, action_cov)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - a truncated or foreign file is a user error
@@ -175,7 +188,7 @@ def load_policy_state(path: Path) -> dict:
 
 
 def build_for_eval(cfg: Config, policy_state: dict):
-    """`dgps.algo.mdgps.build` of the run's config with the saved network loaded (in eval mode).
+    """`dgps.algo.components.build` of the run's config with the saved network loaded (in eval mode).
 
     Built without the loop's pipeline and supervised worker (run-control fields: they change no
     number), so no child process starts for an evaluation."""
@@ -264,7 +277,7 @@ class Evaluation:
     # for the recording: the joint paths q [C, 1, T+1, n] and [C, K, T+1, n]
     policy_q: torch.Tensor | None = None
     noisy_q: torch.Tensor | None = None
-    comp: object | None = None  # the built components (dgps.algo.mdgps.Components), for the recording
+    comp: object | None = None  # the built components (dgps.algo.components.Components), for the recording
 
 
 ROW_FIELDS = ("condition", "split", "index", "rollout", "sample", "final_distance_m", "safe_distance_cost",
@@ -436,9 +449,13 @@ def format_table(ev: Evaluation) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status (0, or 2 after one line on stderr)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if wants_help(argv):
+        print(help_text())
+        return 0
     quiet_warp()
     try:
-        args = parse_args(sys.argv[1:] if argv is None else list(argv))
+        args = parse_args(argv)
         ev, cfg = run_evaluation(args)
     except ConfigError as e:  # EvalError, or the run's config failing today's validation
         print(str(e), file=sys.stderr)

@@ -1,14 +1,16 @@
 """Entry point: `python -m dgps.train task=planar3 algo=dmdgps dynamics=fitted seed=0` (or `dgps-train`).
 
-Hydra composes conf/config.yaml; dgps.config validates it; dgps.algo.mdgps.run trains and writes the run
+Hydra composes conf/config.yaml; dgps.config validates it; dgps.run.runner.run trains and writes the run
 directory (resolved config, metrics.csv, checkpoints/, rollouts.rrd, figures/).
 
 Resume: `python -m dgps.train resume=<run dir>` (or running again with the same hydra.run.dir)
 continues from <run dir>/checkpoints/last.pt with the run's own config; only the run-control fields
 (iterations, device, record, figures, progress, ...; `dgps.config.RUN_CONTROL_FIELDS`) may be changed
-on the command line. The continuation's recording goes to rollouts.resume<k>.rrd. `resume=` runs
-Hydra in <run dir> itself (`_resume_in_place`): the session's log is appended to <run dir>/train.log
-and no other run directory is created.
+on the command line. A checkpoint written by a version with another checkpoint format
+(`dgps.run.checkpoint.CHECKPOINT_FORMAT`) is refused: start a new run. The continuation's
+recording goes to rollouts.resume<k>.rrd. `resume=` runs Hydra in <run dir> itself
+(`_resume_in_place`): the session's log is appended to <run dir>/train.log and no other run
+directory is created.
 
 Run directory: one live run at a time. The run holds an exclusive lock on <run dir>/.lock
 (`dgps.run.run_io.lock_run_dir`) from before it writes anything there until it exits; a second run
@@ -127,7 +129,7 @@ def prepare(cfg: DictConfig):
     from hydra.core.hydra_config import HydraConfig
 
     from dgps.config import ConfigError, resume_config, to_typed
-    from dgps.run.runner import load_for_resume
+    from dgps.run.checkpoint import load_for_resume
 
     typed = to_typed(cfg)
     if typed.resume:
@@ -139,9 +141,8 @@ def prepare(cfg: DictConfig):
         run_dir = Path(HydraConfig.get().runtime.output_dir)
     last = run_dir / "checkpoints" / "last.pt"
     if last.is_file():
-        ck = load_for_resume(last)
-        if "config" in ck:
-            typed = resume_config(typed, ck["config"], _explicit_keys())
+        ck = load_for_resume(last)  # refuses a checkpoint of another format (dgps.run.checkpoint)
+        typed = resume_config(typed, ck["config"], _explicit_keys())
     return typed, run_dir
 
 
@@ -295,7 +296,7 @@ def _train(typed, run_dir: Path):
     """Write the resolved config and run the loop; user and numerical errors exit 2 and 3."""
     from dgps.config import ConfigError
     from dgps.run.finite import NonFiniteError
-    from dgps.algo.mdgps import run
+    from dgps.run.runner import run
     from dgps.run.run_io import write_resolved_config
 
     write_resolved_config(run_dir, typed)

@@ -76,7 +76,7 @@ def plot(results, out: Path) -> Path:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m physics.demo", description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--seconds", type=float, default=6.0)
     p.add_argument("--out", type=Path, default=Path("runs/demo"))

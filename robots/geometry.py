@@ -5,10 +5,13 @@ distance between its hemisphere centres (URDF <capsule>, fcl.Capsule and trimesh
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import trimesh
 
-from .robot import CollisionShape, Robot
+if TYPE_CHECKING:  # annotations only: robots.robot imports this module where a Robot draws itself
+    from .robot import CollisionShape, Robot
 
 
 def shape_mesh(shape: CollisionShape, sections: int = 24) -> trimesh.Trimesh:

@@ -6,12 +6,16 @@ metric). Points: the loop's phase names ("sampling", "dynamics_fit", "cost_expan
 "pbar_fit", "good_bad", "step_size", "dual_solve", "supervised", "evaluation", "logging"), reached
 at the start of the phase, plus "metrics_write" (after metrics.csv got the row), "checkpoint_write"
 (the checkpoint's temporary file is written and synced, the rename to last.pt not yet done) and
-"checkpointed" (after the rename). ",step=S" moves the kill inside the phase, to control step S
-of the rollout running in it (sampling or evaluation: truly mid-sampling). An optional
-",signal=TERM" (or INT) sends that signal instead, to test the graceful stop.
+"checkpointed" (after the rename). ",after=rollout" moves the kill inside the phase, to the moment
+its rollout has been computed and its samples are not yet returned (sampling or evaluation: truly
+mid-sampling). An optional ",signal=TERM" (or INT) sends that signal instead, to test the graceful
+stop.
 
-The kill is a `dgps.run.runner.RunObserver` (`KillObserver`) passed to `dgps.run.runner.run`; then this
-runs `dgps.train`'s command line as `python -m dgps.train` does. Production code holds no test hook.
+The kill is a `dgps.run.callbacks.RunCallback` (`KillCallback`) passed to `dgps.run.runner.run`,
+and, for ",after=rollout", a wrapper of the run's rollout engine (`KillingRollouts` around
+`comp.accel.rollouts`, which `dgps.run.accel` builds from `dgps.task.rollouts.ENGINES`); then
+this runs `dgps.train`'s command line as `python -m dgps.train` does. Production code holds
+no test hook.
 """
 from __future__ import annotations
 
@@ -20,25 +24,29 @@ import os
 import signal
 import threading
 
-from dgps.run.runner import RunObserver
+from dgps.run.callbacks import RunCallback
 
 KILL_ENV = "DGPS_TEST_KILL_AT"
+AFTER = ("rollout",)  # the points inside a phase (after=...)
 
 
 def parse_kill_spec(spec: str) -> dict[str, str]:
-    """'iteration=K,phase=NAME[,step=S][,signal=KILL|TERM|INT]' -> its fields (ValueError if malformed)."""
+    """'iteration=K,phase=NAME[,after=rollout][,signal=KILL|TERM|INT]' -> its fields (ValueError if malformed)."""
     out = {}
     for part in spec.split(","):
         if "=" not in part:
-            raise ValueError(f"{KILL_ENV}: expected 'iteration=K,phase=NAME[,signal=KILL|TERM|INT]', got {spec!r}")
+            raise ValueError(f"{KILL_ENV}: expected 'iteration=K,phase=NAME[,after=rollout][,signal=KILL|TERM|INT]', "
+                             f"got {spec!r}")
         k, v = part.split("=", 1)
         out[k.strip()] = v.strip()
     if "iteration" not in out or "phase" not in out:
         raise ValueError(f"{KILL_ENV}: needs iteration= and phase=, got {spec!r}")
+    if "after" in out and out["after"] not in AFTER:
+        raise ValueError(f"{KILL_ENV}: after= takes {', '.join(AFTER)}, got {spec!r}")
     return out
 
 
-class KillObserver(RunObserver):
+class KillCallback(RunCallback):
     """Sends this process a signal (SIGKILL by default) once, at the point `spec` names."""
 
     def __init__(self, spec: str, kill=None):
@@ -55,18 +63,19 @@ class KillObserver(RunObserver):
 
     def _at(self, point: str, k: int) -> None:
         h = self.h
-        if not self.fired and "step" not in h and h["phase"] == point and int(h["iteration"]) == int(k):
+        if not self.fired and "after" not in h and h["phase"] == point and int(h["iteration"]) == int(k):
             self._fire()
 
     def phase_started(self, name: str, k: int) -> None:
         self._where.iteration, self._where.phase = int(k), name
         self._at(name, k)
 
-    def step(self, t: int) -> None:
+    def rollout_done(self) -> None:
+        """A rollout finished in this thread (`KillingRollouts`): the point after=rollout of its phase."""
         h = self.h
         it, phase = getattr(self._where, "iteration", None), getattr(self._where, "phase", None)
-        if "step" not in h or self.fired or h["phase"] != phase or it is None \
-                or int(h["iteration"]) != it or int(h["step"]) != t:
+        if h.get("after") != "rollout" or self.fired or h["phase"] != phase or it is None \
+                or int(h["iteration"]) != it:
             return
         self._fire()
 
@@ -80,13 +89,40 @@ class KillObserver(RunObserver):
         self._at("checkpointed", k)
 
 
+class KillingRollouts:
+    """A `dgps.task.rollouts.RolloutEngine` that runs `engine` and tells `killer` once each rollout
+    is computed, before its result goes back to the sampling code."""
+
+    def __init__(self, engine, killer: KillCallback):
+        self.engine, self.killer = engine, killer
+        self.name = engine.name  # `Accel.warp_fk` reads it
+
+    def _done(self, ro):
+        self.killer.rollout_done()
+        return ro
+
+    def linear_gaussian(self, *args, **kwargs):
+        return self._done(self.engine.linear_gaussian(*args, **kwargs))
+
+    def controlled(self, *args, **kwargs):
+        return self._done(self.engine.controlled(*args, **kwargs))
+
+    def network(self, *args, **kwargs):
+        return self._done(self.engine.network(*args, **kwargs))
+
+
 def main() -> None:
     import dgps.run.runner
+    import dgps.task.rollouts
     import dgps.train
 
     spec = os.environ.get(KILL_ENV)
     if spec:
-        dgps.run.runner.run = functools.partial(dgps.run.runner.run, observer=KillObserver(spec))
+        killer = KillCallback(spec)
+        dgps.run.runner.run = functools.partial(dgps.run.runner.run, callbacks=[killer])
+        engines = dgps.task.rollouts.ENGINES  # what dgps.run.accel.accel_for builds the run's engine from
+        for name, cls in list(engines.items()):
+            engines[name] = functools.partial(lambda cls: KillingRollouts(cls(), killer), cls)
     dgps.train.cli()
 
 

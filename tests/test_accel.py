@@ -72,7 +72,7 @@ def test_sweep_backends_agree_on_a_problem_and_its_subsets():
     root's arrays there). Tolerance: the same float64 arithmetic summed in other orders (1e-9,
     as tests/test_lqg_fused.py)."""
     from dgps.lqg.dual import _Problem
-    from dgps.lqg.testing import random_problem
+    from tests.lqg_problems import random_problem
 
     prob = random_problem(M=3, T=20, dX=4, dU=2, seed=1)
     z = torch.full((3,), 5.0, dtype=torch.float64)
@@ -100,8 +100,8 @@ def test_expected_cost_implementations_agree():
     tests/test_lqg_forward.py)."""
     from dgps.lqg.backends import expected_cost_backend
     from dgps.lqg.forward import laplace_expected_cost
-    from dgps.lqg.testing import random_problem
-    from dgps.algo.mdgps import laplace_costs
+    from tests.lqg_problems import random_problem
+    from dgps.lqg.backends import laplace_costs
 
     dyn, cost, prior, good, _ = random_problem(M=3, T=15, dX=5, dU=2, seed=2)
     assert expected_cost_backend("torch") is laplace_expected_cost
@@ -179,7 +179,7 @@ def test_paper_dual_scheme_and_dualist_update_agree():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def comp():
-    from dgps.algo.mdgps import build
+    from dgps.algo.components import build
 
     return build(small_config("pipeline=false"))
 
@@ -199,9 +199,9 @@ def test_rollout_engines_agree(comp):
     order and two FKs that agree to 1e-12 (tests/test_robots.py): 1e-11 for the linear-Gaussian
     and torch controllers; the network runs in float32 (the kernel sums each product in order,
     torch in its own blocks), and its rounding carries into the states: 1e-5."""
-    from dgps.algo.mdgps import _initial_joint_state, initial_state
+    from dgps.algo.mdgps import initial_state
     from dgps.task.rollouts import KernelRollouts, StepRollouts
-    from dgps.task.sampling import linear_gaussian_offset
+    from dgps.task.sampling import initial_joint_state, linear_gaussian_offset
 
     ref_task = comp.task.with_fk(None, "cpu")  # pytorch-kinematics: what accel=none builds
     steps, kernels = StepRollouts(), KernelRollouts()
@@ -212,11 +212,11 @@ def test_rollout_engines_agree(comp):
     K = rep(local.K)
     offset = linear_gaussian_offset(rep(local.k), rep(local.chol),
                                     torch.randn(len(ids), T, local.dU, generator=g, dtype=torch.float64))
-    q0, qd0 = _initial_joint_state(comp, comp.train_ids, N)
+    q0, qd0 = initial_joint_state(comp, comp.train_ids, N)
     _assert_rollouts_close(steps.linear_gaussian(comp.sim, ref_task, ids, q0, qd0, K, offset),
                            kernels.linear_gaussian(comp.sim, comp.task, ids, q0, qd0, K, offset), 1e-11)
     all_ids = torch.arange(len(comp.task.conditions))
-    q1, qd1 = _initial_joint_state(comp, all_ids, 1)
+    q1, qd1 = initial_joint_state(comp, all_ids, 1)
     shift = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
     act = lambda t, x: -0.05 * x[:, :3] + shift  # noqa: E731
     _assert_rollouts_close(steps.controlled(comp.sim, ref_task, all_ids, q1, qd1, T, act),
@@ -278,7 +278,7 @@ def test_accel_none_runs_the_loop_with_the_default_metrics(tmp_path):
     in other orders, the network's float32 rounding in the rollouts); after two iterations the
     largest difference seen is about 1e-7, so 1e-5 leaves room and still catches a wrong piece
     (a different sweep, cost or rollout moves the metrics at 1e-2 or more)."""
-    from dgps.algo.mdgps import run
+    from dgps.run.runner import run
 
     run(small_config(*TINY, base=[]), tmp_path / "cpu")
     p = subprocess.run([sys.executable, "-m", "dgps.train", "accel=none", *TINY,

@@ -12,6 +12,8 @@ import pytest
 from scipy import stats
 
 from bench import learning as L
+from dgps.run.run_io import read_metrics_columns
+from dgps.tools.stats import first_iteration_below
 
 
 def write_metrics(path, columns: dict[str, list]):
@@ -31,13 +33,13 @@ def run_table(tmp_path, name, **cols):
     n = max(len(v) for v in cols.values())
     cols = {"iteration": list(range(n)), **cols}
     cols.setdefault("seconds_iteration", [5.0] + [1.0] * (n - 1))
-    return L.read_metrics_csv(write_metrics(tmp_path / name / "metrics.csv", cols))
+    return read_metrics_columns(write_metrics(tmp_path / name / "metrics.csv", cols))
 
 
 def test_read_metrics_empty_cells_are_nan_and_absent_columns_are_all_nan(tmp_path):
     p = write_metrics(tmp_path / "metrics.csv", {"iteration": [0, 1, 2], "final_dist_train": [0.5, None, 0.2],
                                                  "fallback_c0": ["none", "cap", "none"]})
-    t = L.read_metrics_csv(p)
+    t = read_metrics_columns(p)
     np.testing.assert_array_equal(t["iteration"], [0, 1, 2])
     assert t["final_dist_train"][0] == 0.5 and math.isnan(t["final_dist_train"][1])
     assert np.isnan(t["fallback_c0"]).all()  # text columns do not break the reader
@@ -54,8 +56,8 @@ def test_iterations_to_threshold_first_index_never_and_nan_cells(tmp_path):
     assert s["final_dist_train"] == 0.06 and math.isnan(s["final_dist_test"])
     assert s["iterations"] == 5
     assert s["median_seconds_iteration"] == 1.0  # iteration 0 (5 s: compiling) is left out
-    assert L.iterations_to(np.array([np.nan, 0.2, 0.11]), 0.10) is None
-    assert L.iterations_to(np.array([0.2, 0.1, 0.0999]), 0.10) == 2  # strictly below
+    assert first_iteration_below(np.array([np.nan, 0.2, 0.11]), 0.10) is None
+    assert first_iteration_below(np.array([0.2, 0.1, 0.0999]), 0.10) == 2  # strictly below
 
 
 def test_seed_without_any_value_of_a_column_has_no_thresholds(tmp_path):
@@ -85,21 +87,21 @@ def test_every_condition_reaches_only_when_the_worst_one_does(tmp_path):
 
 def test_by_iteration_places_rows_by_their_iteration_number(tmp_path):
     p = write_metrics(tmp_path / "m.csv", {"iteration": [0, 1, 3], "final_dist_train": [0.3, 0.2, 0.04]})
-    c = L.by_iteration(L.read_metrics_csv(p), "final_dist_train")
+    c = L.by_iteration(read_metrics_columns(p), "final_dist_train")
     assert len(c) == 4 and math.isnan(c[2]) and c[3] == 0.04
-    assert L.iterations_to(c, 0.05) == 3
+    assert first_iteration_below(c, 0.05) == 3
 
 
 def test_t_interval_matches_scipy():
     vals = [0.12, 0.2, 0.41, 0.15, float("nan")]
-    iv = L.t_interval(vals)
+    iv = L.seed_interval(vals)
     v = np.array(vals[:4])
     lo, hi = stats.t.interval(0.95, len(v) - 1, loc=v.mean(), scale=stats.sem(v))
     assert iv["n"] == 4 and iv["mean"] == pytest.approx(v.mean())
     assert iv["lo"] == pytest.approx(lo, rel=1e-12) and iv["hi"] == pytest.approx(hi, rel=1e-12)
-    one = L.t_interval([0.3])
+    one = L.seed_interval([0.3])
     assert one["n"] == 1 and one["mean"] == 0.3 and math.isnan(one["half"])
-    assert L.t_interval([])["n"] == 0
+    assert L.seed_interval([])["n"] == 0
 
 
 def three_seeds(tmp_path, name="cur", fail=None):

@@ -60,12 +60,18 @@ def test_every_schema_leaf_is_missing_and_every_section_is_a_schema_class():
     assert _leaf_defaults() == {}
     for cls in _section_classes():
         assert cls.__module__ == "dgps.config", cls
-    # the task and cost modules' own config types hold no values either (they come from conf/)
-    from dgps.task.cost import CostConfig as RuntimeCostConfig
-    from dgps.task.reaching import TaskConfig as RuntimeTaskConfig
+    # one schema: the task and the cost take dgps.config's TaskConfig / CostConfig, defining no
+    # config type (and no second set of values) of their own
+    import inspect
 
-    for cls in (RuntimeCostConfig, RuntimeTaskConfig):
-        assert _leaf_defaults(cls) == {}, cls
+    import dgps.task.cost
+    import dgps.task.reaching
+
+    for module in (dgps.task.cost, dgps.task.reaching):
+        own = [n for n, obj in vars(module).items() if inspect.isclass(obj) and obj.__module__ == module.__name__
+               and n.endswith("Config")]
+        assert not own, (module.__name__, own)
+    assert dgps.task.reaching.TaskConfig is schema.TaskConfig and dgps.task.cost.CostConfig is schema.CostConfig
     # the fitted model's own hyperparameters: those conf/ sets have no default there
     from dgps.dynamics.fitted import FittedDynamicsConfig
 
@@ -142,19 +148,30 @@ def test_cli_rejects_bad_value_without_traceback(tmp_path):
 
 
 @pytest.mark.parametrize("task", ["planar3", "arm7"])
-def test_yaml_task_matches_the_task_module_defaults(task):
-    """conf/task/*.yaml and dgps.task.reaching's programmatic defaults are two spellings of one task: keep them equal."""
-    from dgps.task.reaching import arm7_task_config, planar3_task_config
+def test_the_task_is_built_from_the_yaml_values(task):
+    """conf/task/*.yaml is the one place a task's values live: the ReachingTask built from the
+    composed config holds them, converted (degrees to radians, the planar conditions in the arm's plane)."""
+    import math
+
+    import torch
+
+    from dgps.task.reaching import ReachingTask
 
     c = to_typed(compose_cfg([f"task={task}"])).task
-    ref = planar3_task_config() if task == "planar3" else arm7_task_config()
-    assert c.robot == ref.robot
+    ref = ReachingTask.from_config(c)
+    assert ref.name == c.name and ref.robot.name == c.robot
     assert c.obstacle_radius == ref.obstacle_radius and c.obstacle_height == ref.obstacle_height
+    assert ref.planar == (task == "planar3") and (ref.yaw, ref.rotation) == (c.yaw, c.rotation)
     for got, want in ((c.train, ref.train), (c.test, ref.test)):
-        assert [(list(x.q0), list(x.target), list(x.obstacle)) for x in got] == \
-               [(list(map(float, x.q0)), list(map(float, x.target)), list(map(float, x.obstacle))) for x in want]
+        assert len(got) == len(want) >= 1
+        for x, cond in zip(got, want):
+            assert cond.q0.tolist() == (torch.tensor(x.q0, dtype=torch.float64) * (math.pi / 180)).tolist()
+            n_pos = 2 if ref.planar else 3
+            assert cond.target_position[:n_pos].tolist() == list(x.target[:n_pos])
+            assert cond.obstacle_position[:n_pos].tolist() == list(x.obstacle[:n_pos])
+    assert ref.cost.config is c.cost
     for w in ("kind", "w1", "w2", "w3", "w4", "w5", "w6", "w7", "gamma1", "gamma2", "d_safe"):
-        assert getattr(c.cost, w) == getattr(ref.cost, w), w
+        assert getattr(ref.cost.config, w) == getattr(c.cost, w), w
 
 
 @pytest.mark.parametrize("task,final", [("planar3", (1.0e4, 50.0, 2.0e6)), ("arm7", (300.0, 300.0, 500.0))])

@@ -1,10 +1,13 @@
 """The reaching cost (eq. 14) and its expansions against closed forms and float64 finite differences."""
+import functools
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 
-from dgps.task.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
+from dgps.config import ConfigError, compose
+from dgps.task.cost import ReachingCost, StateLayout
 from dgps.dynamics.central_differences import central_jacobian
 
 F64 = torch.float64
@@ -13,9 +16,15 @@ ARM = StateLayout(7, False)
 R_OBS, H_OBS = 0.05, 0.4
 
 
+@functools.cache
+def _paper_cost(planar: bool):
+    """The paper's costs, from conf/: planar3's with preset=paper (w4 = 10, unit |g|^2 weights),
+    arm7's Lorentzian one."""
+    return compose(["task=planar3", "preset=paper"] if planar else ["task=arm7"]).task.cost
+
+
 def _cost(layout=PLANAR, **kw):
-    cfg = planar3_cost_config(**kw) if layout.planar else arm7_cost_config(**kw)
-    return ReachingCost(cfg, layout, R_OBS, H_OBS)
+    return ReachingCost(replace(_paper_cost(layout.planar), **kw), layout, R_OBS, H_OBS)
 
 
 def _points(layout, M, N, T, seed, o_dist=None):
@@ -288,20 +297,22 @@ def test_bad_input_raises_value_error():
     bad[0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
         cost.evaluate(bad, u)
-    with pytest.raises(ValueError, match="kind"):
-        CostConfig.from_dict({"kind": "huber"})
-    with pytest.raises(ValueError, match="w6"):
-        CostConfig.from_dict({"w6": -1.0})
-    with pytest.raises(ValueError, match="g_weights"):
-        _cost(PLANAR, g_weights=[1.0, 1.0])
-    with pytest.raises(ValueError, match="unknown"):
-        CostConfig.from_dict({"w8": 1.0})
-    assert CostConfig.from_dict({"w6": 3.0, "kind": "lorentzian"}).w6 == 3.0
+    # the cost's settings are checked by the one validator (dgps.config), naming the field
+    with pytest.raises(ConfigError, match="task.cost.kind"):
+        compose(["task.cost.kind=huber"])
+    with pytest.raises(ConfigError, match="task.cost.w6"):
+        compose(["task.cost.w6=-1.0"])
+    with pytest.raises(ConfigError, match=r"task.cost.g_weights = \[1.0, 1.0\]: expected 3 values"):
+        compose(["task.cost.g_weights=[1.0,1.0]"])
+    with pytest.raises(ConfigError, match=r"task.cost.w8: Key 'w8' not in 'CostConfig'"):
+        compose(["+task.cost.w8=1.0"])
+    c = compose(["task.cost.w6=3.0", "task.cost.kind=lorentzian"]).task.cost
+    assert c.w6 == 3.0 and c.kind == "lorentzian"
 
 
 @pytest.mark.slow
 def test_expansion_at_paper_size_runs():
-    # timing is reported by `python -m dgps.task.cost`; this only checks the full-size call works
+    # timing is reported by `python -m bench.cost`; this only checks the full-size call works
     cost = _cost(PLANAR)
     x, u = _points(PLANAR, 4, 6, 500, seed=12)
     qc = cost.expand(x, u)

@@ -12,7 +12,8 @@ import torch
 from omegaconf import OmegaConf
 
 from dgps.config import ConfigError, compose
-from dgps.task.reaching import ReachingTask, moves_in_horizontal_plane
+from robots.planar import moves_in_horizontal_plane
+from dgps.task.reaching import ReachingTask
 from robots import load_robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,9 +94,10 @@ def test_planar_is_read_off_the_joint_axes():
 
 def test_task_planar_forces_the_features_or_is_refused(tmp_path):
     # planar3 forced spatial: its conditions must then be 6-D targets and 3-D obstacles
-    spatial = {"q0": [-90.0, 20.0, 2.0], "target": [0.369, 0.651, 0.0, 0.0, 0.0, 83.9],
-               "obstacle": [0.655, -0.058, 0.0]}
-    task = ReachingTask.from_config({"robot": "planar3", "planar": False, "train": [spatial]})
+    spatial = "{q0:[-90.0,20.0,2.0],target:[0.369,0.651,0.0,0.0,0.0,83.9],obstacle:[0.655,-0.058,0.0]}"
+    # (planar3's |g|^2 weights are its 3 planar features': unit weights for the 6 spatial ones)
+    cfg = _compose(["task.planar=false", f"task.train=[{spatial}]", "task.test=[]", "task.cost.g_weights=null"])
+    task = ReachingTask.from_config(cfg.task)
     assert not task.planar and task.dX == 2 * 3 + 12
     with pytest.raises(ConfigError, match=r"task\.planar = True: .*not move in a horizontal plane"):
         _compose(["task=arm7", "task.planar=true"])

@@ -4,8 +4,8 @@ import torch
 
 from dgps.tools.diagnostics import controller_check, imitation_check, main, model_check, sign_flip_rate
 from dgps.lqg import LinearGaussianPolicy
-from dgps.lqg.testing import random_problem
-from dgps.task.samples import SampleBatch
+from tests.lqg_problems import random_problem
+from dgps.task.sampling import SampleBatch
 
 
 def _simulate(dyn, pol, N: int, seed: int = 0) -> torch.Tensor:

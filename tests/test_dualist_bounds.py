@@ -13,8 +13,8 @@ from dgps.algo.dualist_bounds import (GAP_MIN_BAD, GAP_MIN_GOOD, BoundState, ada
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.lqg.dual import KL_TOL
 from dgps.lqg.kl import kl_divergence
-from dgps.lqg.testing import random_problem
-from dgps.algo.mdgps import run
+from tests.lqg_problems import random_problem
+from dgps.run.runner import run
 from tests.loop_helpers import small_config
 
 F64 = torch.float64
@@ -257,7 +257,7 @@ def test_adaptive_state_survives_resume(tmp_path):
 
 def test_recentred_local_passes_through_the_sample_and_keeps_the_gains():
     from dgps.algo.good_bad import recentred_local
-    from dgps.task.samples import SampleBatch
+    from dgps.task.sampling import SampleBatch
 
     dyn, _, prior, _, _ = random_problem(M=2, T=15, dX=4, dU=2, seed=4)
     g = torch.Generator().manual_seed(0)

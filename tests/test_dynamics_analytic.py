@@ -4,7 +4,9 @@ import torch
 
 from dgps.tools.compare_linearization import compare, one_step_error
 from dgps.dynamics.analytic import AnalyticDynamics
-from dgps.algo.mdgps import build, initial_state, sample_local
+from dgps.algo.components import build
+from dgps.algo.mdgps import initial_state
+from dgps.task.sampling import sample_local
 from dgps.dynamics.central_differences import central_jacobian
 from tests.loop_helpers import small_config
 

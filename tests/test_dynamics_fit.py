@@ -4,7 +4,7 @@ import torch
 
 from dgps.dynamics.fitted import (FittedDynamics, condition_gaussian, fit_initial_state, fitted_config,
                                niw_joint_posterior)
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 DT = torch.float64
 M, T, dX, dU = 2, 5, 3, 2

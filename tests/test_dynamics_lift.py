@@ -5,9 +5,10 @@ import torch
 from dgps.dynamics.fitted import FittedDynamics, fitted_config
 from dgps.dynamics.joint_lift import JointSpaceFittedDynamics
 from dgps.lqg.forward import state_marginals
-from dgps.algo.mdgps import build, initial_state, sample_local
+from dgps.algo.components import build
+from dgps.algo.mdgps import initial_state
 from dgps.dynamics.central_differences import central_jacobian
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch, sample_local
 from tests.loop_helpers import small_config
 
 

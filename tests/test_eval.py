@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """(run dir, config, metrics rows) of a tiny 2-iteration run, as dgps.train would leave it."""
-    from dgps.algo.mdgps import run
+    from dgps.run.runner import run
 
     d = tmp_path_factory.mktemp("run")
     cfg = small_config("record=false", "figures=false")
@@ -43,7 +43,8 @@ def rollouts(result, kind):
 
 def sample_global_of(cfg, policy_file):
     """The loop's own noise-free evaluation of a saved network: (rollouts, final distances [C])."""
-    from dgps.algo.mdgps import build, sample_global
+    from dgps.algo.components import build
+    from dgps.algo.mdgps import sample_global
 
     comp = build(replace(cfg, supervised_worker=False))
     comp.policy.load_state_dict(torch.load(policy_file))

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from dgps.algo.good_bad import drop_worst_mask, fit_trajectory_distribution, rank_samples, select_good_bad
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 DT = torch.float64
 

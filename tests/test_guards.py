@@ -7,10 +7,11 @@ import math
 import pytest
 import torch
 
-from dgps.run.finite import NonFiniteError, clean_metrics, find_nonfinite, mean_expansion_over_usable
+from dgps.run.finite import NonFiniteError, clean_metrics, find_nonfinite
+from dgps.task.cost import mean_expansion_over_usable
 from dgps.run.run_io import MetricsTable, load_checkpoint, read_metrics, save_checkpoint
-from dgps.task.samples import SampleBatch
-from dgps.task.sampling import rollout
+from dgps.task.rollouts import rollout
+from dgps.task.sampling import SampleBatch
 from tests.loop_helpers import small_config
 
 
@@ -84,35 +85,53 @@ def test_checkpoint_refuses_nonfinite_state_and_keeps_the_old_one(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["last.pt"]  # no temporary file left
 
 
-def test_kill_observer_fires_once_at_its_point_and_rejects_bad_spec():
+def test_kill_callback_fires_once_at_its_point_and_rejects_bad_spec():
     import signal
 
-    from tests.crash_entry import KillObserver
+    from tests.crash_entry import KillCallback, KillingRollouts
 
     with pytest.raises(ValueError, match="DGPS_TEST_KILL_AT"):
-        KillObserver("phase=sampling")
+        KillCallback("phase=sampling")
+    with pytest.raises(ValueError, match="DGPS_TEST_KILL_AT"):
+        KillCallback("iteration=1,phase=sampling,after=step")  # no such point inside a phase
     sent = []
-    obs = KillObserver("iteration=5,phase=sampling", kill=sent.append)
+    obs = KillCallback("iteration=5,phase=sampling", kill=sent.append)
     obs.phase_started("sampling", 0)  # other iteration: no-op
     obs.phase_started("dual_solve", 5)  # other phase: no-op
-    obs.step(0)
+    obs.rollout_done()
     assert sent == []
     obs.phase_started("sampling", 5)
     obs.phase_started("sampling", 5)  # once only
     assert sent == [signal.SIGKILL]
     sent.clear()
-    obs = KillObserver("iteration=1,phase=evaluation,step=3,signal=TERM", kill=sent.append)
+
+    class Engine:  # a rollout engine that records what it computed
+        name = "kernels"
+        computed = []
+
+        def network(self, *args):
+            self.computed.append(args)
+            return "rollouts"
+
+    obs = KillCallback("iteration=1,phase=evaluation,after=rollout,signal=TERM",
+                       kill=lambda sig: sent.append((sig, len(Engine.computed))))
+    engine = KillingRollouts(Engine(), obs)
+    assert engine.name == "kernels"
+    obs.phase_started("evaluation", 0)
+    assert engine.network(0) == "rollouts"  # a rollout of another iteration's phase: no-op
+    obs.phase_started("sampling", 1)
+    engine.network(1)  # of another phase: no-op
     obs.phase_started("evaluation", 1)  # the phase start itself is not the point
-    obs.step(2)
     assert sent == []
-    obs.step(3)
-    obs.step(3)
-    assert sent == [signal.SIGTERM]
-    obs = KillObserver("iteration=0,phase=checkpoint_write", kill=sent.append)
+    assert engine.network(2) == "rollouts"  # the kill comes once the rollout is computed, before it is returned
+    engine.network(3)
+    assert sent == [(signal.SIGTERM, 3)]  # once only
+    sent.clear()
+    obs = KillCallback("iteration=0,phase=checkpoint_write", kill=sent.append)
     obs.metrics_written(0)
     obs.checkpointed(0)
     obs.checkpoint_written(0)
-    assert sent == [signal.SIGTERM, signal.SIGKILL]
+    assert sent == [signal.SIGKILL]
 
 
 def test_cost_expansion_over_usable_samples_only():
@@ -174,7 +193,7 @@ def blowup(monkeypatch):
 def test_blown_up_samples_are_excluded_counted_and_the_run_finishes(tmp_path, blowup, caplog):
     cfg = small_config("iterations=3", "record=false", "figures=false", "horizon=30", "samples=3")
     with caplog.at_level(logging.WARNING):
-        from dgps.algo.mdgps import run
+        from dgps.run.runner import run
 
         rows = run(cfg, tmp_path)
     assert len(rows) == 3
@@ -199,6 +218,7 @@ def test_blown_up_samples_are_excluded_counted_and_the_run_finishes(tmp_path, bl
 
 def test_nonfinite_supervised_step_is_rolled_back(tmp_path, monkeypatch):
     import dgps.algo.mdgps as mdgps
+    from dgps.run.runner import run
 
     orig = mdgps.supervised_update
     n = {"calls": 0}
@@ -213,7 +233,7 @@ def test_nonfinite_supervised_step_is_rolled_back(tmp_path, monkeypatch):
 
     monkeypatch.setattr(mdgps, "supervised_update", poisoned)
     cfg = small_config("iterations=3", "record=false", "figures=false")
-    rows = mdgps.run(cfg, tmp_path)
+    rows = run(cfg, tmp_path)
     assert [r["policy_update_ok"] for r in rows] == [1, 0, 1]
     ck = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert find_nonfinite(ck) == []
@@ -242,7 +262,7 @@ def test_a_failure_in_the_pipeline_thread_surfaces_in_its_own_iteration(tmp_path
     pipeline runs it ahead during iteration 0; the error must still come from iteration 1, after
     iteration 0's checkpoint, with the model as it was (as with pipeline=false)."""
     from dgps.dynamics.fitted import FittedDynamics
-    from dgps.algo.mdgps import run
+    from dgps.run.runner import run
 
     orig, seen = FittedDynamics.update, []
 

@@ -7,7 +7,7 @@ from dgps.dynamics.fitted import FittedDynamics, fitted_config
 from dgps.dynamics.joint_lift import JointSpaceFittedDynamics
 from dgps.dynamics.numdiff import NumDiffDynamics
 from dgps.algo.interfaces import DynamicsModel, Simulator, Task, WarpSimulator, missing_members, protocol_members
-from dgps.algo.mdgps import build
+from dgps.algo.components import build
 from tests.loop_helpers import small_config
 
 

@@ -6,7 +6,11 @@ import pytest
 import torch
 
 from dgps.lqg.kl import kl_divergence
-from dgps.algo.mdgps import PhaseTimer, build, initial_state, iteration, run, sample_local
+from dgps.algo.components import build
+from dgps.algo.mdgps import initial_state, iteration
+from dgps.run.callbacks import PhaseTimer
+from dgps.run.runner import run
+from dgps.task.sampling import sample_local
 from dgps.policy.network import make_optimizer, supervised_targets
 from tests.loop_helpers import small_config
 
@@ -96,7 +100,8 @@ def test_paper_preset_restores_the_paper_values_for_both_tasks():
 
 
 def test_on_policy_samples_are_the_network_plus_its_scaled_exploration_noise():
-    from dgps.algo.mdgps import sample_global, sample_policy
+    from dgps.algo.mdgps import sample_global
+    from dgps.task.sampling import sample_policy
     from dgps.task.noise import exploration_noise
 
     comp = build(small_config("algo.sample_from=global", "task.sample_action=commanded"))

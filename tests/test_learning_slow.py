@@ -20,7 +20,7 @@ import csv
 
 import pytest
 
-from dgps.algo.mdgps import run
+from dgps.run.runner import run
 from tests.loop_helpers import small_config
 
 PAPER_SIZE = ["horizon=500", "samples=6", "task.policy.iterations=5000", "task.policy.batch_size=128",

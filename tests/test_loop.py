@@ -4,7 +4,10 @@ import csv
 import pytest
 import torch
 
-from dgps.algo.mdgps import build, initial_state, run, sample_local
+from dgps.algo.components import build
+from dgps.algo.mdgps import initial_state
+from dgps.run.runner import run
+from dgps.task.sampling import sample_local
 from dgps.run.recording import read_summary
 from tests.loop_helpers import small_config
 
@@ -86,8 +89,8 @@ def test_whole_loop_runs_on_cuda(tmp_path, dynamics):
 def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():
     # the step-size rule evaluates up to five (policy, dynamics, cost) triples at once
     from dgps.lqg import expected_cost, forward_pass
-    from dgps.lqg.testing import random_problem
-    from dgps.algo.mdgps import laplace_costs
+    from tests.lqg_problems import random_problem
+    from dgps.lqg.backends import laplace_costs
 
     probs = [random_problem(M=M, T=7, dX=3, dU=2, seed=s) for M, s in ((2, 0), (3, 1), (2, 2))]
     triples = [(prior, dyn, cost) for dyn, cost, prior, _good, _bad in probs]

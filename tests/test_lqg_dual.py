@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dgps.lqg import dualist_update, evaluate_multipliers, kl_divergence
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 TOL = 0.1
@@ -189,7 +189,7 @@ def test_cuda_matches_cpu():
 
 def test_cap_fallback_maximizes_dual_within_caps():
     """An unreachable chi: "cap" keeps omega at its cap (the dual keeps rising in omega), finite, feasible=False."""
-    from dgps.lqg.testing import random_problem
+    from tests.lqg_problems import random_problem
 
     dyn, cost, prior, good, _ = random_problem(M=2, T=8, dX=3, dU=2, seed=11)
     chi = torch.tensor([1e-6, 1e-6], dtype=torch.float64)  # no distribution is that close to good
@@ -207,7 +207,7 @@ def test_cap_fallback_maximizes_dual_within_caps():
 
 def test_cap_fallback_batched_equals_one_at_a_time_and_satisfies_box_kkt():
     """Mixed batch: conditions stop at different rounds; each result is that of its own solve."""
-    from dgps.lqg.testing import random_problem
+    from tests.lqg_problems import random_problem
 
     dyn, cost, prior, good, bad = random_problem(M=3, T=8, dX=3, dU=2, seed=5)
     chi = torch.tensor([1e-6, 1e-6, 1e-6], dtype=torch.float64)

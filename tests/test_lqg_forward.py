@@ -5,7 +5,7 @@ import torch
 
 from dgps.lqg import expected_cost, forward_pass
 from dgps.lqg.backends import policy_expected_cost
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 @pytest.mark.parametrize("seed,dX,dU", [(0, 5, 2), (1, 6, 3), (2, 4, 1)])

@@ -4,7 +4,7 @@ import torch
 
 from dgps.lqg import dualist_update, evaluate_multipliers
 from dgps.lqg import fused
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 def _candidates(M, C, seed):

@@ -5,7 +5,7 @@ import torch
 
 from dgps.lqg import (LinearGaussianPolicy, expected_cost, forward_pass, kl_divergence,
                       kl_divergence_per_t, policy_log_density_quadratic)
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 

@@ -3,7 +3,7 @@ limit, and the dual gradient (Danskin) equal to the KLs by finite differences.""
 import torch
 
 from dgps.lqg import evaluate_multipliers, kl_divergence
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 PROB = dict(M=2, T=30, dX=4, dU=2, seed=21, good_shift=0.3, bad_shift=0.3, cost_scale=0.01)

@@ -5,7 +5,7 @@ import torch
 from dgps.lqg import QuadraticCost, backward_pass
 from dgps.lqg.backward import backward_pass_batched, stack_terms
 from dgps.lqg.kl import policy_log_density_quadratic
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dgps.lqg import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 
 

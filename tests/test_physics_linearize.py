@@ -9,7 +9,7 @@ import torch
 
 from dgps.dynamics.central_differences import step_jacobians
 from physics import ArmDynamics
-from physics.testing import interior_states
+from tests.physics_problems import interior_states
 from robots import load_robot
 
 F64 = torch.float64

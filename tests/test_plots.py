@@ -215,7 +215,7 @@ def test_t_interval_against_monte_carlo():
     rng = np.random.default_rng(1)
     hits = 0
     for _ in range(2000):
-        ci = plots.t_interval(rng.normal(3.0, 2.0, size=4))["ci95"]
+        ci = plots.interval_entry(rng.normal(3.0, 2.0, size=4))["ci95"]
         hits += ci[0] <= 3.0 <= ci[1]
     assert 0.93 < hits / 2000 < 0.97
 

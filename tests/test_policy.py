@@ -6,7 +6,7 @@ from dgps.policy.linearize import fit_linear_gaussian, linearize_policy
 from dgps.lqg import LinearGaussianPolicy
 from dgps.policy.network import (GlobalPolicy, closed_form_covariance, eq13_loss, supervised_step,
                          supervised_targets)
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 DT = torch.float64
 

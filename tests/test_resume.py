@@ -1,7 +1,8 @@
 """Crash safety: runs killed (SIGKILL) mid-sampling, mid-solve, mid-checkpoint-write and after the
 metrics write, or stopped by SIGTERM, resume to metrics and weights bitwise equal to an uninterrupted
 run of the same seed (CPU); the pipelined loop equals the sequential one. Kill points come from
-DGPS_TEST_KILL_AT, read by the test entry point tests/crash_entry.py (an observer of `dgps.run.runner.run`)."""
+DGPS_TEST_KILL_AT, read by the test entry point tests/crash_entry.py (a callback of `dgps.run.runner.run`
+and a wrapper of its rollout engine)."""
 import csv
 import os
 import signal
@@ -27,7 +28,7 @@ def train(run_dir, *extra, kill=None, env_extra=None):
     if kill:
         env["DGPS_TEST_KILL_AT"] = kill
     env.update(env_extra or {})
-    entry = "tests.crash_entry" if kill else "dgps.train"  # the kill points are the test entry's observer
+    entry = "tests.crash_entry" if kill else "dgps.train"  # the kill points are the test entry's callback
     return subprocess.run([sys.executable, "-m", entry, *ARGS, *extra, f"hydra.run.dir={run_dir}"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
 
@@ -71,9 +72,9 @@ def killed(p):
 def test_sigkill_at_several_points_then_resume_is_bitwise_identical(reference, tmp_path):
     d = tmp_path / "run"
     ck = d / "checkpoints" / "last.pt"
-    # mid-sampling: control step 10 of iteration 2's rollouts, which the pipeline thread runs
-    # beside iteration 1's supervised step (before iteration 1's checkpoint)
-    p = train(d, kill="iteration=2,phase=sampling,step=10")
+    # mid-sampling: iteration 2's rollouts computed, their samples not yet returned; the pipeline
+    # thread runs them beside iteration 1's supervised step (before iteration 1's checkpoint)
+    p = train(d, kill="iteration=2,phase=sampling,after=rollout")
     assert killed(p), p.stderr[-2000:]
     assert load_checkpoint(ck)["iteration"] == 1 and len(metrics(d)) == 1
     # mid-solve: iteration 1 entering the dual solve
@@ -115,7 +116,7 @@ def test_sigterm_stops_after_a_consistent_checkpoint_and_resume_dir_continues(re
 
 
 def test_resume_in_process_keeps_the_first_recording(tmp_path):
-    from dgps.algo.mdgps import run
+    from dgps.run.runner import run
     from dgps.run.recording import read_summary
     from tests.loop_helpers import small_config
 
@@ -129,8 +130,8 @@ def test_resume_in_process_keeps_the_first_recording(tmp_path):
 
 def test_linear_gaussian_objects_roundtrip_bitwise_with_cached_factors():
     from dgps.lqg import dualist_update
-    from dgps.lqg.testing import random_problem
-    from dgps.algo.mdgps import _lg_dict, _lg_obj
+    from tests.lqg_problems import random_problem
+    from dgps.run.checkpoint import _lg_dict, _lg_obj
 
     dyn, cost, prior, good, bad = random_problem(2, 6, 3, 2, seed=3)
     pol = dualist_update(dyn, cost, prior, good, bad, eps=1.0, chi=3.0, xi=5.0).policy

@@ -1,7 +1,7 @@
 """The rollout kernels (dgps.task.rollout_kernels): the task's features written for Warp, the fused
 linear-Gaussian rollout (`simulate_linear_gaussian`) and the per-step feature rollout
 (`simulate_features`) against the torch features (`ReachingTask.pose_state_fn`,
-`rotation_log`) and the torch loop (`dgps.task.sampling.simulate`)."""
+`rotation_log`) and the torch loop (`dgps.task.rollouts.simulate`)."""
 import dataclasses
 import math
 
@@ -10,10 +10,11 @@ import torch
 import warp as wp
 
 from dgps.policy.network import GlobalPolicy
-from dgps.task.rollout_kernels import build
-from dgps.task.sampling import (linear_gaussian_action, simulate, simulate_features, simulate_linear_gaussian,
-                           simulate_mlp)
-from dgps.task.reaching import arm7_task, planar3_task, rotation_log
+from dgps.task.rollout_kernels import build, simulate_features, simulate_linear_gaussian, simulate_mlp
+from dgps.task.rollouts import simulate
+from dgps.task.sampling import linear_gaussian_action
+from dgps.config import compose
+from dgps.task.reaching import ReachingTask, rotation_log
 from physics import ArmDynamics
 from robots import load_robot
 
@@ -23,8 +24,9 @@ TOL = dict(rtol=1e-12, atol=1e-12)
 
 def _setup(name, B, seed=0, device="cpu"):
     """name: a robot, or "arm7_matrix" (arm7 with task.rotation = "matrix")."""
-    sim = ArmDynamics(load_robot(name.removesuffix("_matrix")), device=device)
-    task = (planar3_task if name == "planar3" else arm7_task)(sim.robot).with_fk(sim.ee_pose, device)
+    robot = name.removesuffix("_matrix")
+    sim = ArmDynamics(load_robot(robot), device=device)
+    task = ReachingTask.from_config(compose([f"task={robot}"]).task, sim.robot).with_fk(sim.ee_pose, device)
     if name.endswith("_matrix"):
         task = dataclasses.replace(task, rotation="matrix")
     tgt, obs = task.condition_frames(torch.arange(B) % len(task.conditions), F64, device)
@@ -125,7 +127,7 @@ def test_network_rollout_kernel_flags_failures_and_rejects_bad_layers():
 
 
 def _warp_features(sim, task, frames, q, qd):
-    from dgps.task.sampling import _frames_wp, _kernels
+    from dgps.task.rollout_kernels import _frames_wp, _kernels
 
     kern = _kernels(sim, frames)
     x = q.new_empty(q.shape[0], kern.dX)

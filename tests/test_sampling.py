@@ -1,14 +1,16 @@
-"""Closed-loop rollouts: `physics.ArmDynamics.closed_loop` and `dgps.task.sampling.simulate` (the loop's
+"""Closed-loop rollouts: `physics.ArmDynamics.closed_loop` and `dgps.task.rollouts.simulate` (the loop's
 fast path) against the step-by-step references (`ArmDynamics.rollout` with a callback, and
-`dgps.task.sampling.rollout` over `ArmDynamics.step` and `ReachingTask.state`)."""
+`dgps.task.rollouts.rollout` over `ArmDynamics.step` and `ReachingTask.state`)."""
 import math
 
 import pytest
 import torch
 
 from dgps.policy.network import GlobalPolicy
-from dgps.task.sampling import linear_gaussian_action, rollout, simulate
-from dgps.task.reaching import arm7_task, planar3_task
+from dgps.task.rollouts import rollout, simulate
+from dgps.task.sampling import linear_gaussian_action
+from dgps.config import compose
+from dgps.task.reaching import ReachingTask
 from physics import ArmDynamics
 from robots import load_robot
 
@@ -80,9 +82,8 @@ def test_closed_loop_rejects_bad_controller_output_and_horizon():
 @pytest.mark.parametrize("name", ["planar3", "arm7"])
 @pytest.mark.parametrize("controller", ["linear_gaussian", "network"])
 def test_simulate_equals_reference_rollout(name, controller):
-    task_fn = planar3_task if name == "planar3" else arm7_task
     sim = ArmDynamics(load_robot(name))
-    task = task_fn(sim.robot).with_fk(sim.ee_pose, "cpu")
+    task = ReachingTask.from_config(compose([f"task={name}"]).task, sim.robot).with_fk(sim.ee_pose, "cpu")
     n, B, T = sim.n, 6, 15
     cond = torch.arange(B) % len(task.conditions)
     tgt, obs = task.condition_frames(cond, F64, "cpu")

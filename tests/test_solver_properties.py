@@ -1,6 +1,6 @@
 """Property-based tests (hypothesis) of the LQG solver on random valid problems.
 
-Inputs: `dgps.lqg.testing.random_problem` (stable dynamics, convex cost, SPD covariances) with random
+Inputs: `tests.lqg_problems.random_problem` (stable dynamics, convex cost, SPD covariances) with random
 sizes, seeds, distances of the good/bad distributions and cost scales. Properties: every output is
 finite, covariances are positive definite (Cholesky succeeds), KL >= 0 (and KL(p||p) = 0), and the
 multipliers respect their caps; D = eta + omega - nu <= 0 is reported infeasible, never a NaN.
@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dgps.lqg import dualist_update, evaluate_multipliers, forward_pass, kl_divergence
-from dgps.lqg.testing import random_problem
+from tests.lqg_problems import random_problem
 
 SETTINGS = dict(max_examples=30, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])

@@ -1,6 +1,7 @@
 import torch
 
-from dgps.algo.step_size import adapted_dualist_bounds, update_step_mult
+from dgps.algo.dualist_bounds import adapted_dualist_bounds
+from dgps.algo.step_size import update_step_mult
 
 
 def t(*v):

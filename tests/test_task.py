@@ -5,25 +5,29 @@ from dataclasses import replace
 import pytest
 import torch
 
+from dgps.config import ConditionConfig, compose, validate, validate_task
 from dgps.dynamics.central_differences import central_jacobian
-from dgps.task.reaching import (ConditionConfig, ReachingTask, arm7_task, planar3_task, planar3_task_config,
-                       rotation_log,
-                       rpy_matrix, so3_left_jacobian_inv, wrap_angle)
+from dgps.task.reaching import ReachingTask, rotation_log, rpy_matrix, so3_left_jacobian_inv, wrap_angle
 
 F64 = torch.float64
 L1, L2, L3 = 0.335, 0.27, 0.195  # docs/design.md section 4.1
 
 
+def _task_config(name, *overrides):
+    """conf/task/<name>.yaml's task (with `overrides`), composed and validated."""
+    return compose([f"task={name}", *overrides]).task
+
+
 @pytest.fixture(scope="module")
 def planar():
-    return planar3_task()
+    return ReachingTask.from_config(_task_config("planar3"))
 
 
 @pytest.fixture(scope="module")
 def arm():
     """arm7 with rotation vectors (task.rotation=log), the features most tests here check;
     arm7's default, "matrix", is tested by name."""
-    return replace(arm7_task(), rotation="log")
+    return ReachingTask.from_config(_task_config("arm7", "task.rotation=log"))
 
 
 def _planar_chain(q):
@@ -164,9 +168,7 @@ def test_planar_state_matches_closed_form_fk(planar):
     torch.testing.assert_close(x[:, 11], q.sum(-1), rtol=0, atol=1e-12)
     assert (x[:, 8] < -math.pi).any()  # the sample spread crosses the cut a wrapped yaw would have
     # "wrapped": equal to the closed form modulo 2 pi and inside (-pi, pi]
-    cfg = planar3_task_config()
-    cfg.yaw = "wrapped"
-    xw = ReachingTask.from_config(cfg).state(q, qd, 2)
+    xw = ReachingTask.from_config(_task_config("planar3", "task.yaw=wrapped")).state(q, qd, 2)
     torch.testing.assert_close(xw[:, :8], x[:, :8], rtol=0, atol=0)
     for col, ref in ((8, yaw - tyaw), (11, yaw)):
         diff = xw[:, col] - ref
@@ -200,9 +202,7 @@ def test_planar_yaw_error_wraps_across_pi_only_when_wrapped(planar):
     tgt = torch.eye(4, dtype=F64)
     tgt[:3, :3] = rpy_matrix(torch.tensor([0.0, 0.0, math.radians(170.0)], dtype=F64))
     q = torch.tensor([[math.radians(-170.0), 0.0, 0.0]], dtype=F64)
-    cfg = planar3_task_config()
-    cfg.yaw = "wrapped"
-    wrapped = ReachingTask.from_config(cfg)
+    wrapped = ReachingTask.from_config(_task_config("planar3", "task.yaw=wrapped"))
     for task, err in ((wrapped, 20.0), (planar, -340.0)):
         x = task.state(q, torch.zeros_like(q), target=tgt, obstacle=torch.zeros(3, dtype=F64))
         assert abs(x[0, 8].item() - math.radians(err)) < 1e-12
@@ -282,27 +282,25 @@ def test_batched_conditions_and_shapes(planar):
     torch.testing.assert_close(J[2], planar.state_jacobian(q[2], qd[2], 2))
 
 
-def test_config_from_plain_dict_and_errors(planar):
-    cfg = {"robot": "planar3", "obstacle_radius": 0.05, "obstacle_height": 0.4, "dt": 0.03,
-           "train": [{"q0": [-90, 20, 2], "target": [0.369, 0.651, 83.9], "obstacle": [0.655, -0.058]}],
-           "test": [], "cost": {"w6": 10.0}}
+def test_config_with_replaced_fields_and_errors(planar):
+    """A task config (dgps.config.TaskConfig) with fields replaced is built as it is; a bad one is
+    refused by the one validator (dgps.config.validate / validate_task), naming the field."""
+    c = compose()
+    one = ConditionConfig([-90, 20, 2], [0.369, 0.651, 83.9], [0.655, -0.058])  # ints, as a user may write them
+    cfg = replace(c.task, train=[one], test=[], cost=replace(c.task.cost, w6=10.0))
     t = ReachingTask.from_config(cfg, robot=planar.robot)
     assert t.n_train == 1 and t.cost.config.w6 == 10.0 and t.cost.config.w1 == 1.0e4
     torch.testing.assert_close(t.conditions[0].target_pose, planar.conditions[0].target_pose)
-    # the project's Hydra schema (dgps.config.TaskConfig) is accepted as is
-    from dgps import config as schema
-
-    sc = replace(schema.compose().task,
-                 train=[schema.ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
+    sc = replace(c.task, train=[ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
     assert ReachingTask.from_config(sc, robot=planar.robot).n_train == 1
-    bad = replace(planar3_task_config(), train=[ConditionConfig([-90.0, 20.0], [0.3, 0.6, 80.0], [0.6, 0.0])])
+    bad = replace(c, task=replace(c.task, train=[ConditionConfig([-90.0, 20.0], [0.3, 0.6, 80.0], [0.6, 0.0])]))
     with pytest.raises(ValueError, match=r"train\[0\]\.q0"):
-        ReachingTask.from_config(bad, robot=planar.robot)
-    bad = replace(planar3_task_config(), train=[ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6], [0.6, 0.0])])
+        validate_task(bad)
+    bad = replace(c, task=replace(c.task, train=[ConditionConfig([-90.0, 20.0, 2.0], [0.3, 0.6], [0.6, 0.0])]))
     with pytest.raises(ValueError, match=r"train\[0\]\.target"):
-        ReachingTask.from_config(bad, robot=planar.robot)
+        validate_task(bad)
     with pytest.raises(ValueError, match="train"):
-        ReachingTask.from_config(replace(planar3_task_config(), train=[]), robot=planar.robot)
+        validate(replace(c, task=replace(c.task, train=[])))
     q = torch.zeros(2, 3, dtype=F64)
     with pytest.raises(ValueError, match="condition"):
         planar.state(q, q, 7)

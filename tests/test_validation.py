@@ -40,16 +40,37 @@ def resume_changed(tmp):
 
 
 def corrupt_checkpoint(tmp):
-    from dgps.run.runner import load_for_resume
+    from dgps.run.checkpoint import load_for_resume
 
     (tmp / "last.pt").write_bytes(b"not a checkpoint")
     return load_for_resume(tmp / "last.pt")
 
 
+def _checkpoint_of_format(path, fmt):
+    """A minimal checkpoint file at `path` whose "format" is `fmt` (None: no format key, as the
+    first checkpoints had), with the current config."""
+    from dataclasses import asdict
+
+    from dgps.run.run_io import save_checkpoint
+
+    ck = {"iteration": 1, "policy": {}, "config": asdict(to_typed(compose_cfg([])))}
+    if fmt is not None:
+        ck["format"] = fmt
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, ck)
+    return path
+
+
+def old_format_checkpoint(tmp):
+    from dgps.run.checkpoint import load_for_resume
+
+    return load_for_resume(_checkpoint_of_format(tmp / "last.pt", 2))
+
+
 def checkpoint_of_other_run(tmp):
     from dataclasses import asdict
 
-    from dgps.algo.mdgps import _check_resumable
+    from dgps.run.checkpoint import _check_resumable
 
     ck = {"config": asdict(to_typed(compose_cfg(["algo=mdgps"])))}
     return _check_resumable(to_typed(compose_cfg(["algo=dmdgps"])), ck, tmp / "last.pt")
@@ -60,7 +81,7 @@ def lib(fn):
 
 
 def _rollout_bad_q0():
-    from dgps.task.sampling import rollout
+    from dgps.task.rollouts import rollout
 
     rollout(lambda q, qd, u: (q, qd), lambda q, qd: q, torch.zeros(3), torch.zeros(3), 2, lambda t, x: x)
 
@@ -85,7 +106,7 @@ def _dynamics_bad_cov():
 
 
 def _samples_bad_cost():
-    from dgps.task.samples import SampleBatch
+    from dgps.task.sampling import SampleBatch
 
     SampleBatch(torch.zeros(2, 3, 5, 4), torch.zeros(2, 3, 5, 2), torch.zeros(2, 3, 4))
 
@@ -99,7 +120,7 @@ def _supervised_bad_target():
 
 def _dual_no_eps():
     from dgps.lqg import dualist_update
-    from dgps.lqg.testing import random_problem
+    from tests.lqg_problems import random_problem
 
     dyn, cost, prior, _, _ = random_problem(1, 3, 2, 1)
     dualist_update(dyn, cost, prior)
@@ -153,6 +174,8 @@ CASES = [
     ("w6-negative", cfg("task.cost.w6=-1"), ["task.cost.w6"]),
     ("resume-changes-field", resume_changed, ["samples", "4", "6"]),
     ("resume-corrupt-checkpoint", corrupt_checkpoint, ["resume", "not a readable checkpoint"]),
+    ("resume-old-format", old_format_checkpoint, ["resume", "last.pt", "has format 2", "reads format 3",
+                                                  "start a new run"]),
     ("resume-other-run", checkpoint_of_other_run, ["algo.", "checkpoint"]),
     ("shape-rollout-q0", lib(_rollout_bad_q0), ["q0"]),
     ("shape-action-k", lib(_action_bad_k), ["k", "[B, T, dU]"]),
@@ -205,32 +228,51 @@ def test_cli_one_line_exit_2(tmp_path, args, field):
     assert len(lines) == 1 and field in lines[0] and "Traceback" not in p.stderr, p.stderr
 
 
-def test_a_checkpoint_from_before_a_field_resumes_and_takes_conf_values(tmp_path):
-    """A checkpoint's config written before dynamics.numdiff_eps and task.policy.min_var existed (and one lacking a field
-    the schema has no default for) still resumes: the missing field takes conf/'s value and, being
-    inert unless dynamics.kind=numdiff, is not a difference."""
+@pytest.mark.parametrize("fmt", [None, 1, 2, 4, "3"])
+def test_a_checkpoint_of_another_format_is_refused_naming_file_format_and_what_to_do(tmp_path, fmt):
+    """No reading of older checkpoints: a format other than CHECKPOINT_FORMAT is one ConfigError line."""
+    from dgps.run.checkpoint import CHECKPOINT_FORMAT, load_for_resume
+
+    assert CHECKPOINT_FORMAT == 3
+    path = _checkpoint_of_format(tmp_path / "checkpoints" / "last.pt", fmt)
+    with pytest.raises(ConfigError) as e:
+        load_for_resume(path)
+    msg = str(e.value)
+    found = "no format number" if fmt is None else f"format {fmt!r}"
+    assert msg == (f"config error: resume: the checkpoint {str(path)!r} has {found}; this version reads format 3 "
+                   "only: start a new run (another run directory) instead of resuming this one")
+    # this version's own format loads
+    assert load_for_resume(_checkpoint_of_format(tmp_path / "new.pt", CHECKPOINT_FORMAT))["iteration"] == 1
+
+
+def test_cli_refuses_a_checkpoint_of_another_format_in_one_line(tmp_path):
+    run_dir = tmp_path / "run"
+    _checkpoint_of_format(run_dir / "checkpoints" / "last.pt", 2)
+    env = dict(os.environ, HYDRA_FULL_ERROR="0")
+    p = subprocess.run([sys.executable, "-m", "dgps.train", f"resume={run_dir}"],
+                       capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "has format 2" in lines[0] and "start a new run" in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_a_resumed_run_keeps_its_checkpointed_config_but_the_run_control_fields(tmp_path):
+    """resume_config: the checkpoint's config, with only RUN_CONTROL_FIELDS from the new one;
+    _check_resumable: a checkpoint continues only the run it came from."""
     from dataclasses import asdict
 
-    from dgps.algo.mdgps import _check_resumable
+    from dgps.run.checkpoint import _check_resumable
 
-    new = to_typed(compose_cfg(["iterations=5"]))
-    saved = asdict(to_typed(compose_cfg([])))
-    del saved["dynamics"]["numdiff_eps"]
-    del saved["task"]["policy"]["min_var"]  # added later too; its default 0 is what older runs did
-    del saved["task"]["policy"]["precision_clip"]  # likewise
-    del saved["task"]["rotation"]  # likewise (log)
-    resumed = resume_config(new, saved, ["iterations"])
-    assert resumed.dynamics.numdiff_eps == new.dynamics.numdiff_eps and resumed.iterations == 5
-    assert resumed.task.policy.min_var == 0.0
-    # a field whose absence means what older runs did takes that value, whatever conf/ says now
-    newer = to_typed(compose_cfg(["task.rotation=matrix", "task.policy.precision_clip=2"]))
-    r2 = resume_config(newer, saved, ["iterations"])
-    assert r2.task.rotation == "log" and r2.task.policy.precision_clip == 0.0
-    # also when its group is named on the command line (`make sweep-arm7` passes task=arm7)
-    assert resume_config(new, saved, ["task", "dynamics"]).task.policy.min_var == 0.0
+    saved = asdict(to_typed(compose_cfg(["seed=4"])))
+    new = to_typed(compose_cfg(["iterations=5", "progress=false", "seed=9"]))
+    resumed = resume_config(new, saved, ["iterations", "progress"])
+    assert resumed.iterations == 5 and resumed.progress is False and resumed.seed == 4
+    assert {k: v for k, v in asdict(resumed).items() if k not in ("iterations", "progress")} == \
+           {k: v for k, v in saved.items() if k not in ("iterations", "progress")}
     _check_resumable(resumed, {"config": saved}, tmp_path / "last.pt")  # no ConfigError
-    # a field that does act still refuses, as before
-    saved_other = asdict(to_typed(compose_cfg(["algo.chi=0.5"])))
+    # a field that changes the numbers refuses
+    saved_other = asdict(to_typed(compose_cfg(["seed=4", "algo.chi=0.5"])))
     with pytest.raises(ConfigError, match="algo.chi"):
         _check_resumable(resumed, {"config": saved_other}, tmp_path / "last.pt")
 

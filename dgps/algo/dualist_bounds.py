@@ -11,7 +11,7 @@ constraint is slack and nu = 0. `constraint_scales` splits the KLs into those pa
 Schemes (`algo.dualist_bounds`):
 - "fixed": chi T and xi T (the authors' literal values; `preset=paper`).
 - "authors_scaled": the authors' scaling of the fixed bounds by the step multiplier and the cost
-  ratio of b to p (dgps.algo.step_size.adapted_dualist_bounds).
+  ratio of b to p (`adapted_dualist_bounds`).
 - "relative": bounds relative to where the plain MDGPS step (the same eps, no good or bad)
   would end, p_plain, so that they bind by construction: chi_i = chi_rel KL(p_plain || g_i)
   (chi_rel < 1: the dualist update must end that much closer to g than MDGPS would) and
@@ -37,7 +37,7 @@ from dgps.lqg import LinearGaussianDynamics, LinearGaussianPolicy
 from dgps.lqg.dual import KL_TOL
 from dgps.lqg.forward import state_marginals
 from dgps.lqg.kl import kl_divergence, kl_pieces
-from dgps.algo.step_size import adapted_dualist_bounds
+from dgps.config import chi_rel_max, xi_rel_min  # there: the config's check of chi_rel / xi_rel uses them too
 
 __all__ = ["SCHEMES", "BoundState", "dualist_bounds", "adapt_relative_bounds", "constraint_activity",
            "constraint_scales", "chi_rel_max", "xi_rel_min", "gap_floors"]
@@ -52,24 +52,14 @@ SCHEMES = ("fixed", "authors_scaled", "relative", "adaptive")
 # 1 the update is the plain MDGPS step, reported "met" (the 0.95 / 1.05 sweep in RESULTS.md).
 
 
-def chi_rel_max(tol: float = KL_TOL) -> float:
-    """The largest chi_rel that can act under the solver's relative tolerance tol: 1 / (1 + tol)."""
-    return 1.0 / (1.0 + tol)
-
-
-def xi_rel_min(tol: float = KL_TOL) -> float:
-    """The smallest xi_rel that can act under the solver's relative tolerance tol: 1 / (1 - tol)."""
-    return 1.0 / (1.0 - tol)
-
-
 def gap_floors(tol: float = KL_TOL) -> tuple[float, float]:
     """The adaptive scheme's smallest gaps (1 - chi_rel, xi_rel - 1) under tolerance tol: 0.01
     beyond where the constraint stops acting, so that it keeps acting and can widen again."""
     return 1.0 - chi_rel_max(tol) + 0.01, xi_rel_min(tol) - 1.0 + 0.01
 
 
-CHI_REL_MAX = chi_rel_max()
-XI_REL_MIN = xi_rel_min()
+CHI_REL_MAX = chi_rel_max(KL_TOL)
+XI_REL_MIN = xi_rel_min(KL_TOL)
 # gap limits of the adaptive scheme at the default tolerance: 1 - chi_rel in [GAP_MIN_GOOD,
 # GAP_MAX_GOOD], xi_rel - 1 in [GAP_MIN_BAD, GAP_MAX_BAD]
 GAP_MIN_GOOD, GAP_MIN_BAD = gap_floors()
@@ -126,6 +116,27 @@ def adapt_relative_bounds(state: BoundState, cost_now: torch.Tensor, factor: flo
     good_gap = step(1.0 - state.chi_rel, state.good_active, floor_good, GAP_MAX_GOOD)
     bad_gap = step(state.xi_rel - 1.0, state.bad_active, floor_bad, GAP_MAX_BAD)
     return BoundState(1.0 - good_gap, 1.0 + bad_gap, cost_now)
+
+
+def adapted_dualist_bounds(
+    chi: torch.Tensor,
+    xi: torch.Tensor,
+    step_mult: torch.Tensor,
+    cost_bad: torch.Tensor,
+    cost_current: torch.Tensor,
+    xi_ratio_range: tuple[float, float] = (0.1, 10.0),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The authors' scaling of the dualist bounds (an option, off by default).
+
+    chi_i <- chi * clip(5 step_mult_i, 0.1, 10): a larger trust region for pbar also allows more
+    distance from the good distribution; xi_i <- xi * clip(cost_bad / cost_current, ...): the worse
+    the bad distribution is compared with the current controller, the further away we must stay.
+    """
+    chi_i = chi * torch.clamp(5.0 * step_mult, 0.1, 10.0)
+    ratio = cost_bad / torch.where(cost_current.abs() > 1e-12, cost_current, torch.full_like(cost_current, 1e-12))
+    ratio = torch.where(torch.isfinite(ratio), ratio, torch.ones_like(ratio))
+    xi_i = xi * torch.clamp(ratio, *xi_ratio_range)
+    return chi_i, xi_i
 
 
 def dualist_bounds(scheme: str, *, T: int, chi: float, xi: float, reference: LinearGaussianPolicy,

@@ -13,7 +13,7 @@ import torch
 
 from dgps.policy.linearize import fit_linear_gaussian
 from dgps.lqg import LinearGaussianPolicy
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 __all__ = ["rank_samples", "select_good_bad", "drop_worst_mask", "fit_trajectory_distribution", "fit_good_bad",
            "recentred_local", "GOOD_BAD_MODELS"]

@@ -1,12 +1,12 @@
 """What the loop needs of its three exchangeable parts: the dynamics model, the task and the simulator.
 
 Structural types (`typing.Protocol`): any class with these members fits, no inheritance needed.
-`dgps.algo.mdgps.Components` is typed with them; tests/test_interfaces.py checks that the project's
+`dgps.algo.components.Components` is typed with them; tests/test_interfaces.py checks that the project's
 classes satisfy them (`runtime_checkable` isinstance, which checks that the members exist).
 
 - `DynamicsModel`: `dgps.dynamics.fitted.FittedDynamics`, `dgps.dynamics.joint_lift.JointSpaceFittedDynamics`,
   `dgps.dynamics.analytic.AnalyticDynamics`, `dgps.dynamics.numdiff.NumDiffDynamics`; chosen by
-  `dynamics.kind` in `dgps.algo.mdgps.build`.
+  `dynamics.kind` in `dgps.algo.components.build`.
 - `Task`: `dgps.task.reaching.ReachingTask` (conditions, the state map x = phi(q, qd) and its Jacobian, the cost).
 - `Simulator`: `physics.ArmDynamics` (batched steps, closed-loop rollouts, step Jacobians, the
   end-effector pose). `WarpSimulator` adds the hooks through which `dgps.task.rollout_kernels` fuses
@@ -14,12 +14,12 @@ classes satisfy them (`runtime_checkable` isinstance, which checks that the memb
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Optional, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Optional, Protocol, runtime_checkable
 
 import torch
 
 from dgps.lqg import LinearGaussianDynamics
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 __all__ = ["DynamicsModel", "Task", "Simulator", "WarpSimulator", "protocol_members", "missing_members"]
 

@@ -11,16 +11,15 @@ from __future__ import annotations
 import torch
 
 from dgps.algo.dualist_bounds import constraint_activity
+from dgps.task.sampling import final_distance
 
 
 def iteration_metrics(comp, k: int, samples, ro, step, sol, sl_loss: float, dist: torch.Tensor | None) -> dict:
-    """The row of iteration k: comp the run's `dgps.algo.mdgps.Components`; samples the SampleBatch
+    """The row of iteration k: comp the run's `dgps.algo.components.Components`; samples the SampleBatch
     [M, N, T, ...] and ro its rollouts [M*N, ...]; step the `StepSize` of step 7 and sol the
     `LocalSolve` of step 8 (per-condition tensors [M]); sl_loss the supervised loss and dist the
     final end-effector distances [C] of step 10's evaluation (train then test conditions; None
     without a global policy)."""
-    from dgps.algo.mdgps import final_distance  # local: dgps.algo.mdgps imports this module (cycle)
-
     cfg, task = comp.cfg, comp.task
     M = task.n_train
     res, ok, chi, xi, gb = sol.res, sol.ok, sol.chi, sol.xi, sol.good_bad

@@ -31,24 +31,3 @@ def update_step_mult(
     updated = torch.clamp(new_mult * step_mult, min_step_mult, max_step_mult)
     ok = torch.isfinite(updated)
     return torch.where(ok, updated, step_mult), predicted, actual
-
-
-def adapted_dualist_bounds(
-    chi: torch.Tensor,
-    xi: torch.Tensor,
-    step_mult: torch.Tensor,
-    cost_bad: torch.Tensor,
-    cost_current: torch.Tensor,
-    xi_ratio_range: tuple[float, float] = (0.1, 10.0),
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The authors' scaling of the dualist bounds (an option, off by default).
-
-    chi_i <- chi * clip(5 step_mult_i, 0.1, 10): a larger trust region for pbar also allows more
-    distance from the good distribution; xi_i <- xi * clip(cost_bad / cost_current, ...): the worse
-    the bad distribution is compared with the current controller, the further away we must stay.
-    """
-    chi_i = chi * torch.clamp(5.0 * step_mult, 0.1, 10.0)
-    ratio = cost_bad / torch.where(cost_current.abs() > 1e-12, cost_current, torch.full_like(cost_current, 1e-12))
-    ratio = torch.where(torch.isfinite(ratio), ratio, torch.ones_like(ratio))
-    xi_i = xi * torch.clamp(ratio, *xi_ratio_range)
-    return chi_i, xi_i

@@ -25,7 +25,7 @@ from typing import Callable, Optional
 import torch
 
 from dgps.lqg import LinearGaussianDynamics
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 # (q [B, n], qd [B, n], condition index [B]) -> d phi / d s [B, dX, 2n]
 StateJacobianFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]

@@ -15,15 +15,14 @@ forward pass).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Any
 
 import torch
 
-from dgps.config import composed_values
+from dgps.config import compose
 from dgps.dynamics.gmm import GMM, fit_gmm, moment_match, safe_cholesky
 from dgps.lqg import LinearGaussianDynamics
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 # elements of one [m, S, D, D] temporary of the posterior (64 MB in float64): conditions per block
 _POSTERIOR_BLOCK_ELEMS = 1 << 23
@@ -83,7 +82,7 @@ class FittedDynamicsConfig:
 def fitted_config(dynamics: Any = None, seed: int = 0, **overrides: Any) -> FittedDynamicsConfig:
     """The fitted model's hyperparameters from a `dgps.config.DynamicsConfig` (None: conf/'s
     dynamics section), with `overrides` (any `FittedDynamicsConfig` field) on top."""
-    d = dynamics if dynamics is not None else SimpleNamespace(**composed_values()["dynamics"])
+    d = dynamics if dynamics is not None else compose(check_task=False).dynamics
     kw = dict(n_clusters=d.n_clusters, max_buffer_samples=d.max_buffer_samples, em_iters=d.em_iters,
               strength=d.prior_strength, reg=d.cov_floor, seed=seed)
     return FittedDynamicsConfig(**{**kw, **overrides})

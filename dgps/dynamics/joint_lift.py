@@ -30,7 +30,7 @@ import torch
 
 from dgps.dynamics.fitted import FittedDynamics, fit_initial_state
 from dgps.lqg import LinearGaussianDynamics
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 __all__ = ["JointSpaceFittedDynamics"]
 

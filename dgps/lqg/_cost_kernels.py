@@ -13,7 +13,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from dgps.lqg import _native
+import dgps.lqg._native as _native
 
 
 @functools.lru_cache(maxsize=None)

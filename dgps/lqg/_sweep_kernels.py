@@ -18,7 +18,8 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from dgps.lqg import _cost_kernels, _native
+import dgps.lqg._cost_kernels as _cost_kernels
+import dgps.lqg._native as _native
 
 
 @functools.lru_cache(maxsize=None)

@@ -6,8 +6,10 @@ reference and a Warp implementation beside it (docs/design.md, "Reference and ac
     expected cost   ExpectedCost (below)           forward.laplace_expected_cost     fused.warp_expected_cost
 
 The reference modules (backward.py, forward.py, kl.py, sweep.py) import no kernel; only this
-module and fused.py know that Warp exists. backend "auto" picks "warp" where it runs (float64 on
-the CPU or CUDA, warp-lang installed), else "torch".
+module and fused.py know that Warp exists (fused.py imports Warp itself only when a kernel runs,
+and nothing of this module: the dependency goes one way). backend "auto" picks "warp" where it
+runs (float64 on the CPU or CUDA, warp-lang installed), else "torch". `laplace_costs` batches the
+expected costs of several (policy, dynamics, cost) triples on either.
 """
 from __future__ import annotations
 
@@ -15,10 +17,13 @@ from typing import Protocol
 
 import torch
 
-from dgps.lqg.types import LinearGaussianDynamics, QuadraticCost
+from dgps.lqg.forward import laplace_expected_cost
+from dgps.lqg.fused import WarpSweep, available, warp_expected_cost
+from dgps.lqg.sweep import TorchSweep
+from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["BACKENDS", "ExpectedCost", "resolve_backend", "sweep_backend", "expected_cost_backend",
-           "policy_expected_cost"]
+           "policy_expected_cost", "laplace_costs"]
 
 BACKENDS = ("auto", "warp", "torch")
 
@@ -36,8 +41,6 @@ def resolve_backend(backend: str, like: torch.Tensor) -> str:
     naming `backend` for an unknown name, or "warp" where the kernels cannot run)."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
-    from dgps.lqg.fused import available
-
     ok = available(like.device, like.dtype)
     if backend == "warp" and not ok:
         raise ValueError(f"backend: 'warp' needs float64 on cpu or cuda, got {like.dtype} on "
@@ -48,12 +51,8 @@ def resolve_backend(backend: str, like: torch.Tensor) -> str:
 def sweep_backend(name: str):
     """The SweepBackend class of a resolved name ("torch" or "warp"); built from a problem."""
     if name == "torch":
-        from dgps.lqg.sweep import TorchSweep
-
         return TorchSweep
     if name == "warp":
-        from dgps.lqg.fused import WarpSweep
-
         return WarpSweep
     raise ValueError(f"backend: expected 'warp' or 'torch', got {name!r}")
 
@@ -61,12 +60,8 @@ def sweep_backend(name: str):
 def expected_cost_backend(name: str) -> ExpectedCost:
     """The ExpectedCost of a resolved name ("torch" or "warp")."""
     if name == "torch":
-        from dgps.lqg.forward import laplace_expected_cost
-
         return laplace_expected_cost
     if name == "warp":
-        from dgps.lqg.fused import warp_expected_cost
-
         return warp_expected_cost
     raise ValueError(f"backend: expected 'warp' or 'torch', got {name!r}")
 
@@ -83,3 +78,39 @@ def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
     if backend == "warp" and K.dtype != torch.float64:
         raise ValueError(f"backend: 'warp' needs float64, got {K.dtype}")
     return expected_cost_backend(resolve_backend(backend, K))(K, k, cov, dyn, cost)
+
+
+def laplace_costs(*triples: tuple[LinearGaussianPolicy, LinearGaussianDynamics, QuadraticCost], block: int = 64,
+                  backend: str = "auto") -> list[torch.Tensor]:
+    """Expected cost [M] of each (policy, dynamics, cost) triple, on the CPU (the step-size
+    bookkeeping lives there on every device).
+
+    backend "warp" (the default where Warp runs float64 on the device): each triple is one launch
+    of the Warp forward-pass kernel (`warp_expected_cost`). "torch": the triples' conditions are cut
+    into pieces and packed into blocks of at most `block` conditions, one torch forward
+    pass per block (its Python loop over t paid once per block; the state marginals alone are
+    ~3 MB per condition, the joint [x; u] covariance is never formed).
+    """
+    dev = triples[0][0].K.device
+    if resolve_backend(backend, triples[0][0].K) == "warp":
+        return [warp_expected_cost(pol.K, pol.k, pol.cov, dyn, cost).cpu() for pol, dyn, cost in triples]
+    pieces = [(i, m0, min(m0 + block, pol.M)) for i, (pol, _, _) in enumerate(triples)
+              for m0 in range(0, pol.M, block)]
+    blocks, cur, size = [], [], 0
+    for pc in pieces:
+        if cur and size + pc[2] - pc[1] > block:
+            blocks.append(cur)
+            cur, size = [], 0
+        cur.append(pc)
+        size += pc[2] - pc[1]
+    blocks.append(cur)
+    out = []
+    for blk in blocks:
+        def cat(j, names):
+            return [torch.cat([getattr(triples[i][j], n)[m0:m1].to(dev) for i, m0, m1 in blk])
+                    for n in names]
+        K, k, C = cat(0, ("K", "k", "cov"))
+        dyn = LinearGaussianDynamics(*cat(1, ("F", "f", "cov", "x0_mean", "x0_cov")), validate=False)
+        cost = QuadraticCost(*cat(2, ("L", "l", "c")), validate=False)
+        out.append(laplace_expected_cost(K, k, C, dyn, cost).cpu())
+    return list(torch.cat(out).split([pol.M for pol, _, _ in triples]))

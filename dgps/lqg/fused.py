@@ -66,9 +66,9 @@ class FusedSweep:
 
     def __init__(self, dyn: LinearGaussianDynamics, cost: QuadraticCost,
                  refs: list[LinearGaussianPolicy], stacked: torch.Tensor | None = None):
-        import warp as wp
+        import warp as wp  # local, as the kernel modules: `import dgps.lqg` stays free of Warp
 
-        from dgps.lqg import _sweep_kernels
+        import dgps.lqg._sweep_kernels as _sweep_kernels
 
         wp.init()
         self.M, self.T, self.dX, self.dU = dyn.M, dyn.T, dyn.dX, dyn.dU
@@ -228,7 +228,7 @@ def warp_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor, dyn:
     (tests/test_lqg_forward.py); non-finite inputs give non-finite costs."""
     import warp as wp
 
-    from dgps.lqg import _cost_kernels
+    import dgps.lqg._cost_kernels as _cost_kernels
 
     if K.dtype != torch.float64:
         raise ValueError(f"backend: 'warp' needs float64, got {K.dtype}")

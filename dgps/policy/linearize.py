@@ -20,7 +20,7 @@ from torch import nn
 
 from dgps.dynamics.gmm import safe_cholesky
 from dgps.lqg import LinearGaussianPolicy
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 
 __all__ = ["fit_linear_gaussian", "linearize_policy", "network_outputs", "network_jacobians"]
 

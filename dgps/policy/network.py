@@ -19,7 +19,7 @@ from torch import nn
 from dgps.algo.good_bad import drop_worst_mask
 from dgps.lqg import LinearGaussianPolicy
 from dgps.policy.packed_adam import layer_blocks, minibatches as _minibatches, packed_adam_loop
-from dgps.task.samples import SampleBatch
+from dgps.task.sampling import SampleBatch
 from dgps.policy.worker import WorkerExited
 
 __all__ = ["GlobalPolicy", "eq13_loss", "supervised_step", "closed_form_covariance",
@@ -79,7 +79,7 @@ class GlobalPolicy(nn.Module):
 
     def relu_mlp_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
         """[(W, b), ...] of the linear layers when the network is exactly Linear, ReLU, ...,
-        Linear in float32 (what the Warp rollout kernel evaluates, `dgps.task.sampling.simulate_mlp`);
+        Linear in float32 (what the Warp rollout kernel evaluates, `dgps.task.rollout_kernels.simulate_mlp`);
         None for anything else (a subclass's other layers, float64)."""
         mods = list(self.net)
         plain = (len(mods) % 2 == 1 and all(isinstance(m, nn.Linear) for m in mods[::2])

@@ -27,11 +27,11 @@ __all__ = ["Accel", "accel_for"]
 
 @dataclass(frozen=True)
 class Accel:
-    """The implementations one run uses (built once by `dgps.algo.mdgps.build`)."""
+    """The implementations one run uses (built once by `dgps.algo.components.build`)."""
 
     name: str
     sweep: str  # dualist_update's backend: "torch" | "warp"
-    expected_cost: str  # laplace_costs' backend: "torch" | "warp"
+    expected_cost: str  # dgps.lqg.backends.laplace_costs' backend: "torch" | "warp"
     rollouts: object  # a dgps.task.rollouts.RolloutEngine
     supervised: object  # a dgps.policy.network.SupervisedTrainer
 

@@ -3,9 +3,8 @@
 - `find_nonfinite(obj)`: paths of every NaN/Inf inside nested dicts/lists/tensors/floats, so a
   checkpoint or a network is refused *before* it is written (`NonFiniteError` names the path).
 - `clean_metrics(row)`: non-finite float metrics become None (an empty CSV cell), never NaN.
-- `mean_expansion_over_usable(cost, samples)`: the cost expansion averaged over usable samples only.
 
-The crash tests' fault injection is `tests/crash_entry.py` (a `dgps.run.runner.RunObserver`).
+The crash tests' fault injection is `tests/crash_entry.py` (a `dgps.run.callbacks.RunCallback`).
 """
 from __future__ import annotations
 
@@ -14,7 +13,6 @@ from typing import Any
 
 import torch
 
-from dgps.lqg import QuadraticCost
 
 class NonFiniteError(RuntimeError):
     """A NaN or Inf was about to reach the network, a checkpoint or the metrics."""
@@ -61,25 +59,3 @@ def clean_metrics(row: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
         else:
             clean[k] = v
     return clean, bad
-
-
-def mean_expansion_over_usable(cost_model: Any, samples: Any):
-    """Quadratic cost [M, T, ...] averaged over each condition's usable samples only.
-
-    cost_model: a `dgps.task.cost.ReachingCost`; samples: a `SampleBatch` [M, N, T, ...]. A failed
-    sample's frozen (zeroed) states would otherwise pull the expansion towards the origin. A
-    condition with no usable sample gets the plain mean (its update is then meaningless anyway and
-    the dynamics fit refuses it).
-    """
-    ok = samples.usable()  # [M, N]
-    if bool(ok.all()):
-        return cost_model.expand(samples.x, samples.u)
-    e = cost_model.expand(samples.x.nan_to_num(), samples.u.nan_to_num(), per_sample=True)
-    use = torch.where(ok.any(1, keepdim=True), ok, torch.ones_like(ok))  # [M, N]
-    w = use.to(e.L.dtype) / use.sum(1, keepdim=True)
-
-    def avg(t: torch.Tensor) -> torch.Tensor:  # [M, N, T, ...] -> [M, T, ...]
-        shape = (*use.shape, *([1] * (t.dim() - 2)))
-        return (w.view(shape) * torch.where(use.view(shape), t, torch.zeros_like(t))).sum(1)
-
-    return QuadraticCost(avg(e.L), avg(e.l), avg(e.c))

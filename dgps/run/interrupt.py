@@ -1,6 +1,6 @@
 """Ctrl-C outside the training loop: one line and exit 130, never a traceback.
 
-The loop has its own handler (`dgps.algo.mdgps._StopFlag`: the first SIGINT stops after the current
+The loop has its own handler (`dgps.run.runner._StopFlag`: the first SIGINT stops after the current
 iteration's checkpoint, a second raises KeyboardInterrupt). Around it, `dgps.train` uses this one:
 
 - during start-up (imports, Hydra's composition, config validation) Ctrl-C is deferred: the

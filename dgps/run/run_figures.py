@@ -27,7 +27,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import LogFormatter, MaxNLocator  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from dgps.run.run_io import RESOLVED_CONFIG_NAME, read_metrics  # noqa: E402
+from dgps.run.run_io import RESOLVED_CONFIG_NAME, metrics_columns, read_metrics  # noqa: E402
 
 LOG_SPAN = 20.0  # max / min above which a positive axis goes logarithmic
 LEGEND_SIZE = 9
@@ -47,27 +47,24 @@ _FRACTION_STYLE = {"good_active_frac": ("tab:green", "-"), "good_met_frac": ("ta
 
 
 class _Table:
-    """metrics.csv rows as columns; a missing column or a non-numeric cell reads as NaN."""
+    """metrics rows as columns (`dgps.run.run_io.metrics_columns`); a missing column, an empty or a
+    non-numeric cell reads as NaN."""
 
     def __init__(self, rows: list[dict]):
-        self.rows = rows
-        self.keys = set().union(*(r.keys() for r in rows)) if rows else set()
+        self.n = len(rows)
+        self.columns = metrics_columns(rows)
         self.it = self.col("iteration")
 
     def has(self, name: str) -> bool:
-        return name in self.keys
+        return name in self.columns
 
     def col(self, name: str) -> np.ndarray:
-        out = np.full(len(self.rows), np.nan)
-        for i, r in enumerate(self.rows):
-            try:
-                out[i] = float(r.get(name, np.nan))
-            except (TypeError, ValueError):
-                pass
-        return out
+        """Column `name` [n rows], a copy (NaN throughout where no row has it)."""
+        c = self.columns.get(name)
+        return np.full(self.n, np.nan) if c is None else c.copy()
 
     def conditions(self) -> list[int]:
-        found = {int(m[1]) for k in self.keys for m in [re.match(r"^kl_prior_c(\d+)$", k)] if m}
+        found = {int(m[1]) for k in self.columns for m in [re.match(r"^kl_prior_c(\d+)$", k)] if m}
         return sorted(found)
 
 

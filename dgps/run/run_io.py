@@ -1,5 +1,6 @@
-"""Run-directory I/O: the metrics table (CSV, one row per iteration), atomic checkpoints, the
-resolved config, the run directory's lock and the removal of a directory a failed start left empty.
+"""Run-directory I/O: the metrics table (CSV, one row per iteration) and its one reader (rows,
+`read_metrics`, or columns, `read_metrics_columns`), atomic checkpoints, the resolved config, the
+run directory's lock and the removal of a directory a failed start left empty.
 
 Every file is written to a temporary file in the same folder, fsynced, then renamed over the old
 one, so a run killed at any instant leaves either the previous or the new complete file (plus at
@@ -22,7 +23,10 @@ import math
 import os
 import secrets
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
+
+if TYPE_CHECKING:
+    import numpy as np
 
 # torch is imported where checkpoints are read or written, not here: dgps.train removes the
 # directory of a failed or interrupted start with this module, which must not wait for torch
@@ -148,6 +152,36 @@ def read_metrics(path: Path) -> list[dict[str, float | str]]:
                     row[k] = v
             out.append(row)
         return out
+
+
+def metrics_columns(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """The column view of metrics rows (`read_metrics`, or rows built by hand): {name: float64
+    array [n_rows]}, one entry per column of any row, in first-seen order. A cell is float(value)
+    where that is a number and NaN otherwise: empty (a metric that was not finite), missing from
+    its row, or text (fallback_c<i>, status_c<i>), so a text column reads as all NaN.
+
+    The one reader behind the per-run figures (`dgps.run.run_figures`), the sweep report
+    (`dgps.tools.sweep_report`) and the learning benchmark (`bench.learning`)."""
+    import numpy as np  # local: dgps.train imports this module at start-up, before it needs numpy
+
+    names: dict[str, None] = {}
+    for r in rows:
+        names.update(dict.fromkeys(k for k in r if k is not None))  # None: the surplus cells of a ragged row
+    table = {}
+    for name in names:
+        col = np.full(len(rows), np.nan)
+        for i, r in enumerate(rows):
+            try:
+                col[i] = float(r.get(name))
+            except (TypeError, ValueError):  # missing (None) or text
+                pass
+        table[name] = col
+    return table
+
+
+def read_metrics_columns(path: Path) -> dict[str, np.ndarray]:
+    """metrics.csv as columns: `metrics_columns(read_metrics(path))`; {} for a table without rows."""
+    return metrics_columns(read_metrics(path))
 
 
 def write_resolved_config(run_dir: Path, cfg) -> Path:

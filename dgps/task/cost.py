@@ -26,124 +26,21 @@ is (o_x, o_y, 0) in the arm's plane) or 3 components. Action u = joint torques (
 """
 from __future__ import annotations
 
-import argparse
 import math
-import time
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping, Optional
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
-from dgps.config import composed_values
+from dgps.config import CostConfig
 from dgps.lqg import QuadraticCost
 
 __all__ = [
-    "CostConfig",
     "StateLayout",
     "ReachingCost",
     "CostExpansion",
-    "planar3_cost_config",
-    "arm7_cost_config",
 ]
-
-_KINDS = ("sqrt", "lorentzian")
-_CURVATURES = ("auto", "exact", "psd", "majorize")
-_BACKENDS = ("analytic", "fcl")
-
-
-@dataclass
-class CostConfig:
-    """Weights of eq. 14. Hydra fills this from `conf/task`; `from_dict` takes any subset and the
-    rest from the paper's planar cost (`planar3_cost_config`, conf/task/planar3.yaml with preset=paper).
-
-    kind: "sqrt" | "lorentzian" (log instead of sqrt in the w1 and w4 terms).
-    w7_final: control weight at the final step (the paper has none: 0).
-    g_weights: per-component weights of |g|^2 (None: all 1).
-    hinge_length: length scale ell of the hinge's Gauss-Newton curvature w/ell n n' (None: d_safe;
-        0 or inf: no curvature). See `ReachingCost.expand`.
-    curvature: "exact" keeps the autograd Hessian of the smooth part, "psd" clips its negative
-        eigenvalues (needed for the non-convex Lorentzian), "majorize" replaces the rho term's
-        Hessian by that of its tangent quadratic upper bound, whose minimizer is the target
-        (see `ReachingCost.expand`), "auto" = exact for sqrt, psd for lorentzian.
-    distance: "analytic" (torch) or "fcl" (python-fcl through `physics.distance`).
-    """
-
-    kind: str
-    w1: float
-    w2: float
-    w3: float
-    w4: float
-    w5: float
-    w6: float
-    w7: float
-    gamma1: float
-    gamma2: float
-    d_safe: float
-    w7_final: float
-    g_weights: Optional[list]
-    hinge_length: Optional[float]
-    curvature: str
-    distance: str
-
-    def __post_init__(self) -> None:
-        if self.kind not in _KINDS:
-            raise ValueError(f"CostConfig.kind: expected one of {_KINDS}, got {self.kind!r}")
-        if self.curvature not in _CURVATURES:
-            raise ValueError(f"CostConfig.curvature: expected one of {_CURVATURES}, got {self.curvature!r}")
-        if self.distance not in _BACKENDS:
-            raise ValueError(f"CostConfig.distance: expected one of {_BACKENDS}, got {self.distance!r}")
-        for name in ("w1", "w2", "w3", "w4", "w5", "w6", "w7", "w7_final"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"CostConfig.{name}: expected a finite value >= 0, got {v}")
-        for name in ("gamma1", "gamma2", "d_safe"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"CostConfig.{name}: expected a finite value > 0, got {v}")
-        if self.hinge_length is not None and not float(self.hinge_length) >= 0:
-            raise ValueError(f"CostConfig.hinge_length: expected None or >= 0, got {self.hinge_length}")
-        if self.g_weights is not None:
-            w = [float(v) for v in self.g_weights]
-            if any(not (math.isfinite(v) and v >= 0) for v in w):
-                raise ValueError(f"CostConfig.g_weights: expected finite values >= 0, got {w}")
-            self.g_weights = w
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "CostConfig") -> "CostConfig":
-        if isinstance(d, CostConfig):
-            return d
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"CostConfig: unknown fields {sorted(unknown)}; expected a subset of {sorted(known)}")
-        kw = {**_yaml_cost(PAPER_PLANAR3_COST), **d} if known - set(d) else dict(d)
-        if kw.get("g_weights") is not None:
-            kw["g_weights"] = list(kw["g_weights"])
-        return cls(**kw)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-# the conf/ compositions whose task.cost the builders below return (conf/ holds the values)
-PAPER_PLANAR3_COST = ("task=planar3", "preset=paper")
-ARM7_COST = ("task=arm7",)
-
-
-def _yaml_cost(overrides: tuple[str, ...]) -> dict:
-    return composed_values(overrides)["task"]["cost"]
-
-
-def planar3_cost_config(**overrides: Any) -> CostConfig:
-    """The paper's planar cost (section V-A, docs/design.md section 4.4): conf/task/planar3.yaml's
-    with preset=paper (w4 = 10, unit |g|^2 weights)."""
-    return CostConfig.from_dict({**_yaml_cost(PAPER_PLANAR3_COST), **overrides})
-
-
-def arm7_cost_config(**overrides: Any) -> CostConfig:
-    """The paper's second experiment (Lorentzian rho, section V-B): conf/task/arm7.yaml's cost."""
-    return CostConfig.from_dict({**_yaml_cost(ARM7_COST), **overrides})
 
 
 @dataclass(frozen=True)
@@ -196,18 +93,25 @@ class CostExpansion:
 class ReachingCost:
     """Eq. 14 for a `StateLayout` and an obstacle cylinder of given radius and height.
 
+    `config`: the weights, a `dgps.config.CostConfig` as `dgps.config.validate` / `validate_task`
+    checked it (conf/task/*.yaml's task.cost; `dgps.config.compose(["task=arm7"]).task.cost`):
+    kind "sqrt" | "lorentzian" (log instead of sqrt in the w1 and w4 terms); w7_final the control
+    weight at the final step (the paper has none: 0); g_weights the per-component weights of
+    |g|^2 (None: all 1, the 9 entries of a rotation matrix's R - I 1/2 each); hinge_length the
+    length scale ell of the hinge's Gauss-Newton curvature w/ell n n' (None: d_safe; 0 or inf: no
+    curvature); curvature "exact" keeps the autograd Hessian of the smooth part, "psd" clips its
+    negative eigenvalues (needed for the non-convex Lorentzian), "majorize" replaces the rho
+    term's Hessian by that of its tangent quadratic upper bound, whose minimizer is the target,
+    "auto" = exact for sqrt, psd for lorentzian (see `expand`); distance "analytic" (torch) or
+    "fcl" (python-fcl through `physics.distance`).
+
     All methods are batched over leading dimensions and run in the dtype/device of their inputs
     (float64 recommended).
     """
 
-    def __init__(self, config: CostConfig | Mapping[str, Any], layout: StateLayout,
-                 obstacle_radius: float, obstacle_height: float):
-        self.config = CostConfig.from_dict(config)
+    def __init__(self, config: CostConfig, layout: StateLayout, obstacle_radius: float, obstacle_height: float):
+        self.config = config
         self.layout = layout
-        if not obstacle_radius > 0:
-            raise ValueError(f"obstacle_radius: expected > 0, got {obstacle_radius}")
-        if not obstacle_height > 0:
-            raise ValueError(f"obstacle_height: expected > 0, got {obstacle_height}")
         self.obstacle_radius = float(obstacle_radius)
         self.obstacle_height = float(obstacle_height)
         p = layout.pose_dim
@@ -215,8 +119,6 @@ class ReachingCost:
         # th^2 near the target, as the rotation vector's |phi|^2 = th^2
         gw = self.config.g_weights if self.config.g_weights is not None else (
             [1.0] * p if layout.planar or layout.rot_dim == 3 else [1.0] * 3 + [0.5] * layout.rot_dim)
-        if len(gw) != p:
-            raise ValueError(f"CostConfig.g_weights: expected {p} values, got {len(gw)}")
         self._g_weights = tuple(float(v) for v in gw)
         c = self.config
         self._hinge_k = 0.0
@@ -440,48 +342,23 @@ class ReachingCost:
         return blocks, c
 
 
-def _bench() -> None:
-    """`python -m dgps.task.cost [--device cuda]`: expansion and distance timings at the paper's size."""
-    ap = argparse.ArgumentParser(description=_bench.__doc__)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--M", type=int, default=4)
-    ap.add_argument("--N", type=int, default=6)
-    ap.add_argument("--T", type=int, default=500)
-    a = ap.parse_args()
-    dev = torch.device(a.device)
+def mean_expansion_over_usable(cost_model: Any, samples: Any):
+    """Quadratic cost [M, T, ...] averaged over each condition's usable samples only.
 
-    def timed(fn):
-        fn()  # warm-up (torch.func tracing, kernels)
-        ts = []
-        for _ in range(a.repeat):
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            fn()
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            ts.append(time.perf_counter() - t0)
-        return min(ts), sorted(ts)[len(ts) // 2]
+    cost_model: a `ReachingCost`; samples: a `SampleBatch` [M, N, T, ...]. A failed
+    sample's frozen (zeroed) states would otherwise pull the expansion towards the origin. A
+    condition with no usable sample gets the plain mean (its update is then meaningless anyway and
+    the dynamics fit refuses it).
+    """
+    ok = samples.usable()  # [M, N]
+    if bool(ok.all()):
+        return cost_model.expand(samples.x, samples.u)
+    e = cost_model.expand(samples.x.nan_to_num(), samples.u.nan_to_num(), per_sample=True)
+    use = torch.where(ok.any(1, keepdim=True), ok, torch.ones_like(ok))  # [M, N]
+    w = use.to(e.L.dtype) / use.sum(1, keepdim=True)
 
-    g = torch.Generator().manual_seed(0)
-    print(f"device {dev}, M={a.M} N={a.N} T={a.T} ({a.M * a.N * a.T} points), float64; min / median s")
-    for name, lay, cfg, r, h in (("planar3", StateLayout(3, True), planar3_cost_config(), 0.05, 0.4),
-                                 ("arm7", StateLayout(7, False), arm7_cost_config(), 0.06, 0.6)):
-        cost = ReachingCost(cfg, lay, r, h)
-        x = (0.2 * torch.randn(a.M, a.N, a.T, lay.dX, generator=g, dtype=torch.float64)).to(dev)
-        u = torch.randn(a.M, a.N, a.T, lay.dU, generator=g, dtype=torch.float64).to(dev)
-        for label, fn in (("expand (mean)", lambda: cost.expand(x, u)),
-                          ("expand (per sample)", lambda: cost.expand(x, u, per_sample=True)),
-                          ("total", lambda: cost.total(x, u)),
-                          ("distance analytic", lambda: cost.distance(x))):
-            tmin, tmed = timed(fn)
-            print(f"{name:8s} {label:22s} {tmin:8.4f} {tmed:8.4f}")
-        fcl_cost = ReachingCost(CostConfig.from_dict({**cfg.to_dict(), "distance": "fcl"}), lay, r, h)
-        t0 = time.perf_counter()
-        fcl_cost.distance(x)
-        print(f"{name:8s} {'distance fcl (once)':22s} {time.perf_counter() - t0:8.4f}")
+    def avg(t: torch.Tensor) -> torch.Tensor:  # [M, N, T, ...] -> [M, T, ...]
+        shape = (*use.shape, *([1] * (t.dim() - 2)))
+        return (w.view(shape) * torch.where(use.view(shape), t, torch.zeros_like(t))).sum(1)
 
-
-if __name__ == "__main__":
-    _bench()
+    return QuadraticCost(avg(e.L), avg(e.l), avg(e.c))

@@ -9,40 +9,34 @@ cylinder (yaw 0) centred at the obstacle position. The state (docs/design.md sec
         g = (p_ee - p_t, log(R_t' R_ee)),                     o = (p_ee - p_o, log(R_ee))
 
 (planar: a robot whose end effector moves in a horizontal plane, every joint axis along z, read off
-the model by `moves_in_horizontal_plane`, or as `task.planar` forces; spatial: any other) with
-positions in the base (world) frame; ee_yaw the continuous yaw0 + sum_i a_i q_i of the planar
+the model by `robots.planar.moves_in_horizontal_plane`, or as `task.planar` forces; spatial: any
+other) with positions in the base (world) frame; ee_yaw the continuous yaw0 + sum_i a_i q_i of the planar
 chain (`task.yaw = "unwrapped"`, the default; t_yaw in (-pi, pi]) or, with `task.yaw = "wrapped"`,
 atan2(R_10, R_00) and both yaw terms wrapped to (-pi, pi]; and log the rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix:
 the rotation error expressed in the target frame. Everything comes from the robot's forward
 kinematics (`robot.fk(q) -> [B, 4, 4]`, pytorch-kinematics), torch float64, differentiable.
 
-Configuration: `TaskConfig` / `ConditionConfig` (Hydra fills them; angles in degrees), or any
-mapping/object with the same fields (`dgps.config.TaskConfig` works as is). `planar3_task()` and
-`arm7_task()` build the defaults.
+Configuration: `dgps.config.TaskConfig` (angles in degrees), as Hydra fills it from conf/task/ and
+`dgps.config.validate_task` checks it against the robot; outside a Hydra app
+`ReachingTask.from_config(dgps.config.compose(["task=arm7"]).task)`.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional
+from typing import Any
 
 import torch
 
-from dgps.config import composed_values
-from dgps.task.cost import CostConfig, ReachingCost, StateLayout, arm7_cost_config, planar3_cost_config
+from dgps.config import ConditionConfig, CostConfig, TaskConfig, planar_features
+from robots.planar import plane_height
+from dgps.task.cost import ReachingCost, StateLayout
 
 __all__ = [
     "Condition",
-    "ConditionConfig",
-    "TaskConfig",
     "ReachingTask",
     "StateLayout",
-    "moves_in_horizontal_plane",
-    "planar3_task_config",
-    "arm7_task_config",
-    "planar3_task",
-    "arm7_task",
     "wrap_angle",
     "rotation_log",
     "rpy_matrix",
@@ -144,74 +138,7 @@ def _planar_yaw_line(robot: Any) -> tuple:
     return (yaw0, *(float(v) for v in a))
 
 
-def moves_in_horizontal_plane(robot: Any) -> bool:
-    """Whether the robot's end effector moves in a horizontal plane, as a planar arm's does: every
-    joint axis along +-z, so the EE Jacobian's rows vz, wx, wy vanish. Read off the model (at
-    q = 0 and random configurations, since one configuration can hide a tilted axis), not the
-    robot's name: a URDF given by path carries no name the task could trust."""
-    n = robot.n_joints
-    gen = torch.Generator().manual_seed(0)
-    q = torch.cat([torch.zeros(1, n, dtype=_F64),
-                   (torch.rand(8, n, generator=gen, dtype=_F64) * 2 - 1) * math.pi])
-    J = robot.ee_jacobian(q).to(_F64)
-    return bool(J[:, 2:5].abs().max() < 1e-9)
-
-
-def _resolve_planar(option: Any, robot: Any) -> bool:
-    """task.planar: None (auto) -> from the robot; True/False force the features (True is refused
-    for a robot whose end effector leaves the horizontal plane: the planar features would drop
-    its height and tilt)."""
-    if option is None:
-        return moves_in_horizontal_plane(robot)
-    if not isinstance(option, bool):
-        raise ValueError(f"planar: expected null (decide from the robot), true or false, got {option!r}")
-    if option and not moves_in_horizontal_plane(robot):
-        raise ValueError("planar: the robot's end effector does not move in a horizontal plane (its joint "
-                         "axes are not all along z); use null (decide from the robot) or false")
-    return option
-
-
-# ---------------------------------------------------------------------------- configs
-@dataclass
-class ConditionConfig:
-    """One condition, angles in degrees. planar3: target (x, y, yaw), obstacle (x, y);
-    arm7: target (x, y, z, roll, pitch, yaw) (URDF rpy), obstacle (x, y, z) = cylinder centre."""
-
-    q0: list = field(default_factory=list)
-    target: list = field(default_factory=list)
-    obstacle: list = field(default_factory=list)
-
-
-@dataclass
-class TaskConfig:
-    """The reaching task (docs/design.md section 4); `planar3_task_config` / `arm7_task_config`
-    fill it from conf/task/*.yaml, the one place its values live."""
-
-    robot: str
-    obstacle_radius: float
-    obstacle_height: float
-    train: list
-    test: list
-    cost: CostConfig
-    yaw: str
-    planar: Optional[bool]  # planar (x, y, yaw) or spatial features; None: from the robot
-    rotation: str  # spatial rotation features: "log" (rotation vectors) or "matrix" (R - I)
-
-
-def yaml_task_config(task: str, overrides: tuple = ()) -> TaskConfig:
-    """conf/task/<task>.yaml (with `overrides`, e.g. ('preset=paper',)) as a `TaskConfig`."""
-    t = composed_values((f"task={task}", *overrides))["task"]
-    conds = lambda cs: [ConditionConfig(list(c["q0"]), list(c["target"]), list(c["obstacle"])) for c in cs]  # noqa: E731
-    return TaskConfig(robot=t["robot"], obstacle_radius=t["obstacle_radius"], obstacle_height=t["obstacle_height"],
-                      train=conds(t["train"]), test=conds(t["test"]), cost=CostConfig.from_dict(t["cost"]),
-                      yaw=t["yaw"], planar=t["planar"], rotation=t["rotation"])
-
-
-def planar3_task_config() -> TaskConfig:
-    """The planar task with the project's defaults (conf/task/planar3.yaml)."""
-    return yaml_task_config("planar3")
-
-
+# ---------------------------------------------------------------------------- conditions
 # arm7's conditions (conf/task/arm7.yaml) were designed against robots/urdf/arm7.urdf (base = right
 # shoulder, x forward, y left, z up; hand at q0 about (0.425, -0.170, -0.289)). Each target pose is
 # the hand pose (position m, URDF rpy deg, rounded) of a joint configuration inside the limits; the
@@ -221,41 +148,6 @@ def planar3_task_config() -> TaskConfig:
 # configurations (rad), for reference: [0.65, -0.26, 0.15, 1.13, -1.56, -0.20, 0.02],
 # [0.75, -0.04, 0.47, 1.95, -0.24, 0.22, -0.02], [1.57, -0.29, -1.07, 0.37, 0.70, 0.51, -0.01],
 # [0.53, -0.02, 1.11, 1.42, -0.49, 0.22, 0.17], [0.58, -0.22, 0.63, 1.63, 1.65, 0.05, 0.16].
-def arm7_task_config() -> TaskConfig:
-    """The 7-DoF arm task: 4 training + 1 test conditions, Lorentzian cost (paper V-B; conf/task/arm7.yaml)."""
-    return yaml_task_config("arm7")
-
-
-def _lazy_planar3_values(cfg: Any):
-    """name -> conf/task/planar3.yaml's task.<name>, composed only when `cfg` lacks a field."""
-    _missing = object()
-
-    def value(name: str) -> Any:
-        if _get(cfg, name, _missing) is not _missing:
-            return None  # unused: cfg has it
-        return composed_values(("task=planar3",))["task"][name]
-
-    return value
-
-
-def _get(cfg: Any, name: str, default: Any = None) -> Any:
-    if isinstance(cfg, Mapping):
-        return cfg.get(name, default)
-    try:
-        return cfg[name]  # DictConfig
-    except (TypeError, KeyError, AttributeError):
-        pass
-    return getattr(cfg, name, default)
-
-
-def _as_list(v: Any, name: str) -> list:
-    try:
-        return [float(a) for a in v]
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a list of numbers, got {v!r}") from None
-
-
-# ---------------------------------------------------------------------------- conditions
 @dataclass(frozen=True, eq=False)
 class Condition:
     """q0 [n] rad, target_pose [4, 4], obstacle_pose [4, 4] (rotation identity); float64."""
@@ -280,26 +172,16 @@ def _pose(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     return T
 
 
-def _condition_from_config(c: Any, name: str, n: int, planar: bool, plane_z: float) -> Condition:
-    q0 = _as_list(_get(c, "q0"), f"{name}.q0")
-    tg = _as_list(_get(c, "target"), f"{name}.target")
-    ob = _as_list(_get(c, "obstacle"), f"{name}.obstacle")
-    if len(q0) != n:
-        raise ValueError(f"{name}.q0: expected {n} joint angles (deg), got {len(q0)}")
+def _condition_from_config(c: ConditionConfig, planar: bool, plane_z: float) -> Condition:
+    """A condition of a validated config (`dgps.config.validate_task` checked its lengths);
+    planar: target and obstacle in the arm's plane, at height plane_z."""
+    q0, tg, ob = list(c.q0), list(c.target), list(c.obstacle)
     q0t = torch.tensor(q0, dtype=_F64) * (math.pi / 180)
     if planar:
-        if len(tg) != 3:
-            raise ValueError(f"{name}.target: expected [x, y, yaw_deg], got {tg}")
-        if len(ob) != 2:
-            raise ValueError(f"{name}.obstacle: expected [x, y], got {ob}")
         R = rpy_matrix(torch.tensor([0.0, 0.0, math.radians(tg[2])], dtype=_F64))
         target = _pose(R, torch.tensor([tg[0], tg[1], plane_z], dtype=_F64))
         obstacle = _pose(torch.eye(3, dtype=_F64), torch.tensor([ob[0], ob[1], plane_z], dtype=_F64))
     else:
-        if len(tg) != 6:
-            raise ValueError(f"{name}.target: expected [x, y, z, roll, pitch, yaw] (deg), got {tg}")
-        if len(ob) != 3:
-            raise ValueError(f"{name}.obstacle: expected [x, y, z], got {ob}")
         R = rpy_matrix(torch.tensor(tg[3:], dtype=_F64) * (math.pi / 180))
         target = _pose(R, torch.tensor(tg[:3], dtype=_F64))
         obstacle = _pose(torch.eye(3, dtype=_F64), torch.tensor(ob, dtype=_F64))
@@ -335,18 +217,7 @@ class ReachingTask:
     cost: ReachingCost = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if not self.train:
-            raise ValueError("train: needs at least one condition")
-        n = self.robot.n_joints
-        if self.planar and n != 3:
-            raise ValueError(f"robot: a planar task needs 3 joints, got {n} (task.planar=false: spatial features)")
-        for c in self.conditions:
-            if tuple(c.q0.shape) != (n,):
-                raise ValueError(f"Condition.q0: expected shape [{n}], got {list(c.q0.shape)}")
-        if self.rotation not in ("log", "matrix"):
-            raise ValueError(f"task.rotation: expected 'log' or 'matrix', got {self.rotation!r}")
-        if self.yaw not in ("unwrapped", "wrapped"):
-            raise ValueError(f"task.yaw: expected 'unwrapped' or 'wrapped', got {self.yaw!r}")
+        # the fields' values were checked by dgps.config.validate / validate_task
         object.__setattr__(self, "_yaw_line", _planar_yaw_line(self.robot) if self.planar and
                            self.yaw == "unwrapped" else None)
         object.__setattr__(self, "cost", ReachingCost(self.cost_config, self.layout,
@@ -354,45 +225,19 @@ class ReachingTask:
 
     # ---------------------------------------------------------------- construction
     @classmethod
-    def from_config(cls, cfg: Any, robot: Any = None) -> "ReachingTask":
-        """From a `TaskConfig`, `dgps.config.TaskConfig`, DictConfig or dict (extra fields ignored).
-        `robot` defaults to `robots.load_robot(cfg.robot)`."""
-        # a field `cfg` lacks takes conf/task/planar3.yaml's value
-        base = _lazy_planar3_values(cfg)
-        rname = str(_get(cfg, "robot", base("robot")))
+    def from_config(cls, cfg: TaskConfig, robot: Any = None) -> "ReachingTask":
+        """From a validated `dgps.config.TaskConfig` (the loop's cfg.task, or
+        `dgps.config.compose([...]).task`). `robot` defaults to `robots.load_robot(cfg.robot)`."""
         if robot is None:
             from robots import load_robot
 
-            robot = load_robot(rname)
-        planar = _resolve_planar(_get(cfg, "planar"), robot)
-        n = robot.n_joints
-        radius = float(_get(cfg, "obstacle_radius", base("obstacle_radius")))
-        height = float(_get(cfg, "obstacle_height", base("obstacle_height")))
-        cost_cfg = _get(cfg, "cost")
-        if cost_cfg is None:
-            cost_cfg = planar3_cost_config() if planar else arm7_cost_config()
-        elif not isinstance(cost_cfg, CostConfig):
-            try:  # local: dgps.task.reaching works without omegaconf (a plain dict or dataclass config)
-                from omegaconf import OmegaConf
-
-                if OmegaConf.is_config(cost_cfg):
-                    cost_cfg = OmegaConf.to_container(cost_cfg, resolve=True)
-            except ImportError:
-                pass
-            if not isinstance(cost_cfg, Mapping):
-                cost_cfg = {f: getattr(cost_cfg, f) for f in CostConfig.__dataclass_fields__
-                            if hasattr(cost_cfg, f)}
-            cost_cfg = CostConfig.from_dict(cost_cfg)
-        plane_z = 0.0
-        if planar:  # the arm's plane: EE height (constant for vertical joint axes)
-            plane_z = float(robot.fk(torch.zeros(1, n, dtype=_F64))[0, 2, 3])
-        train = tuple(_condition_from_config(c, f"train[{i}]", n, planar, plane_z)
-                      for i, c in enumerate(_get(cfg, "train", []) or []))
-        test = tuple(_condition_from_config(c, f"test[{i}]", n, planar, plane_z)
-                     for i, c in enumerate(_get(cfg, "test", []) or []))
-        return cls(robot, train, test, radius, height, cost_cfg, planar,
-                   name=str(_get(cfg, "name", rname) or rname), yaw=str(_get(cfg, "yaw", base("yaw"))),
-                   rotation=str(_get(cfg, "rotation", base("rotation"))))
+            robot = load_robot(cfg.robot)
+        planar = planar_features(cfg, robot)
+        plane_z = plane_height(robot) if planar else 0.0
+        train = tuple(_condition_from_config(c, planar, plane_z) for c in cfg.train)
+        test = tuple(_condition_from_config(c, planar, plane_z) for c in cfg.test)
+        return cls(robot, train, test, float(cfg.obstacle_radius), float(cfg.obstacle_height), cfg.cost, planar,
+                   name=cfg.name or cfg.robot, yaw=cfg.yaw, rotation=cfg.rotation)
 
     # ---------------------------------------------------------------- sizes
     @property
@@ -613,17 +458,3 @@ class ReachingTask:
         """x0 [dX] of a condition (q0, zero velocity)."""
         q0 = self.conditions[condition].q0[None]
         return self.state(q0, torch.zeros_like(q0), condition)[0]
-
-
-def planar3_task(robot: Any = None, **cost_overrides: Any) -> ReachingTask:
-    """The paper's planar task (docs/design.md section 4.2): 4 training + 1 test conditions."""
-    cfg = planar3_task_config()
-    cfg.cost = planar3_cost_config(**cost_overrides)
-    return ReachingTask.from_config(cfg, robot)
-
-
-def arm7_task(robot: Any = None, **cost_overrides: Any) -> ReachingTask:
-    """The 7-DoF arm task (see `arm7_task_config`)."""
-    cfg = arm7_task_config()
-    cfg.cost = arm7_cost_config(**cost_overrides)
-    return ReachingTask.from_config(cfg, robot)

@@ -1,10 +1,13 @@
-"""Warp kernels for closed-loop rollouts with the reaching task's state features inside.
+"""Warp kernels for closed-loop rollouts with the reaching task's state features inside, and their
+launch wrappers (`simulate_linear_gaussian`, `simulate_features`, `simulate_mlp`: checked torch
+tensors in, `dgps.task.rollout_result.Rollouts` out), which `dgps.task.rollouts.KernelRollouts` runs.
 
-The torch rollout loop (`dgps.task.sampling.simulate`) spends most of each control step on small torch
+The torch rollout loop (`dgps.task.rollouts.simulate`) spends most of each control step on small torch
 ops: the features x = [q, qd, g, o] of the EE pose and the controller. Here the features are
 computed next to the physics, so a rollout of a time-varying linear-Gaussian controller is one
-launch for the whole horizon (`tvlg_rollout_kernel`), and a rollout of the network needs one
-launch per step and the network's forward pass only (`features_step_kernel`).
+launch for the whole horizon (`tvlg_rollout_kernel`, `simulate_linear_gaussian`), and a rollout of
+the network needs one launch per step and the network's forward pass only (`features_step_kernel`,
+`simulate_features`), or, for a ReLU network, one launch for the horizon (`build_mlp`, `simulate_mlp`).
 
 The features are those of `ReachingTask._pose_features` (dgps/task/reaching.py), written again for Warp:
 planar (p - p_target, yaw - yaw_target, p - p_obstacle, yaw) with the continuous yaw yaw0 + a.q,
@@ -19,10 +22,15 @@ import functools
 import hashlib
 import math
 from types import SimpleNamespace
+from typing import Callable
 
+import torch
 import warp as wp
 
+from dgps.task.rollout_result import Rollouts, masked
 from physics import _kernels as physics_kernels
+
+ActionFn = Callable[[int, torch.Tensor], torch.Tensor]
 
 
 def _yaw_tag(yaw_line) -> str:
@@ -382,3 +390,158 @@ def build_mlp(n: int, scalar, planar: bool, widths: tuple, yaw_line: tuple | Non
         fail_step[b] = fail
 
     return SimpleNamespace(base=base, widths=tuple(widths), mlp_rollout_kernel=mlp_rollout_kernel)
+
+
+# ----------------------------------------------------------------------------------------------
+# the launch wrappers: checked torch tensors in, `Rollouts` out
+# ----------------------------------------------------------------------------------------------
+def _frames_wp(sim, frames: dict, B: int):
+    """The Warp arrays of `ReachingTask.feature_frames` (checked against the batch and the sim)."""
+    k = sim.kernels
+    shapes = {"target_pos": (B, 3), "target_rot_t": (B, 3, 3), "target_yaw": (B,), "obstacle_pos": (B, 3)}
+    types = {"target_pos": k.vec3, "target_rot_t": k.mat33, "target_yaw": k.scalar, "obstacle_pos": k.vec3}
+    out = []
+    for name, shape in shapes.items():
+        t = frames[name]
+        if tuple(t.shape) != shape:
+            raise ValueError(f"frames[{name!r}]: expected shape {list(shape)}, got {list(t.shape)}")
+        t = t.to(sim.device, sim.dtype).contiguous()
+        out.append((t, wp.from_torch(t, dtype=types[name])))
+    return out
+
+
+def _checked_start(sim, q0: torch.Tensor, qd0: torch.Tensor, horizon=None):
+    """q0, qd0 [B, n] validated by the simulator (dtype, device, shape, finite); horizon, if
+    given, an int >= 1. Returns (q0, qd0, B, n)."""
+    q0 = sim.check_state("q0", q0)
+    qd0 = sim.check_state("qd0", qd0, q0.shape[0])
+    if horizon is not None and not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon: must be an int >= 1, got {horizon!r}")
+    return q0, qd0, q0.shape[0], q0.shape[1]
+
+
+def _whole_horizon_buffers(q0, qd0, T: int, dX: int):
+    """Outputs of a whole-horizon rollout kernel: q, qd [B, T+1, n] (row 0 = q0, qd0), x [B, T, dX],
+    u [B, T, n], fail [B] int32 (-1)."""
+    B, n = q0.shape
+    q = q0.new_empty(B, T + 1, n)
+    qd = q0.new_empty(B, T + 1, n)
+    q[:, 0], qd[:, 0] = q0, qd0
+    fail = torch.full((B,), -1, dtype=torch.int32, device=q0.device)
+    return q, qd, q0.new_empty(B, T, dX), q0.new_empty(B, T, n), fail
+
+
+def _kernels(sim, frames: dict):
+    return build(sim.n, sim.warp_scalar, bool(frames["planar"]), frames.get("yaw_line"),
+                 frames.get("rotation", "log") == "matrix")
+
+
+def simulate_linear_gaussian(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, K: torch.Tensor,
+                             offset: torch.Tensor) -> Rollouts:
+    """`dgps.task.rollouts.simulate` of u_t = K_t x_t + offset_t with the reaching task's features,
+    in one Warp launch for the whole horizon (`tvlg_rollout_kernel`): no torch op per step. The
+    same rollouts as `simulate` with `task.pose_state_fn` and `dgps.task.sampling.linear_gaussian_action`
+    (to rounding: the features and K_t x_t are summed in another order), the same failure flags
+    and masked rows.
+
+    frames: `ReachingTask.feature_frames` of the B elements; q0, qd0 [B, n]; K [B, T, n, dX];
+    offset [B, T, n] (k_t + chol(C_t) noise_t)."""
+    q0, qd0, B, n = _checked_start(sim, q0, qd0)
+    kern = _kernels(sim, frames)
+    dX = kern.dX
+    if K.dim() != 4 or tuple(K.shape[::2]) != (B, n) or K.shape[3] != dX \
+            or tuple(offset.shape) != (B, K.shape[1], n):
+        raise ValueError(f"K, offset: expected [B, T, n, dX] = [{B}, T, {n}, {dX}] and [{B}, T, {n}], got "
+                         f"{list(K.shape)} and {list(offset.shape)}")
+    T = K.shape[1]
+    K = K.to(sim.device, sim.dtype).contiguous()
+    offset = offset.to(sim.device, sim.dtype).contiguous()
+    q, qd, x, u, fail = _whole_horizon_buffers(q0, qd0, T, dX)
+    fr = _frames_wp(sim, frames, B)
+    vec = sim.kernels.vecn
+    with sim.stream():
+        wp.launch(kern.tvlg_rollout_kernel, dim=B,
+                  inputs=[sim.warp_model, sim.kernels.scalar(sim.h), sim.substeps, T,
+                          wp.from_torch(K, dtype=kern.matux), wp.from_torch(offset, dtype=vec), *(w for _, w in fr)],
+                  outputs=[wp.from_torch(q, dtype=vec), wp.from_torch(qd, dtype=vec),
+                           wp.from_torch(x, dtype=kern.vecx), wp.from_torch(u, dtype=vec), wp.from_torch(fail)],
+                  device=sim.warp_device)
+    return masked(x, u, q, qd, fail.long())
+
+
+def simulate_features(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+                      action: ActionFn) -> Rollouts:
+    """`dgps.task.rollouts.simulate` with the reaching task's features computed in the step's Warp launch: per step
+    only action(t, x [B, dX]) -> u [B, n] runs in torch (the global policy's forward pass). The
+    same rollouts as `simulate` with `task.pose_state_fn` (to rounding), flags and masked rows."""
+    q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
+    kern = _kernels(sim, frames)
+    T, vec = horizon, sim.kernels.vecn
+    q_tm = q0.new_empty(T + 1, B, n)
+    qd_tm = q0.new_empty(T + 1, B, n)
+    x_tm = q0.new_empty(T + 1, B, kern.dX)
+    u_tm = q0.new_zeros(T, B, n)
+    q_tm[0], qd_tm[0] = q0, qd0
+    fail = torch.full((B,), -1, dtype=torch.int32, device=sim.device)
+    fr = [w for _, w in _frames_wp(sim, frames, B)]
+    with sim.stream():
+        wp.launch(kern.features_kernel, dim=B,
+                  inputs=[sim.warp_model, wp.from_torch(q0, dtype=vec), wp.from_torch(qd0, dtype=vec), *fr],
+                  outputs=[wp.from_torch(x_tm[0], dtype=kern.vecx)], device=sim.warp_device)
+        cmd = wp.launch(kern.features_step_kernel, dim=B,
+                        inputs=[sim.warp_model, 0, sim.kernels.scalar(sim.h), sim.substeps,
+                                wp.from_torch(u_tm, dtype=vec), *fr],
+                        outputs=[wp.from_torch(q_tm, dtype=vec), wp.from_torch(qd_tm, dtype=vec),
+                                 wp.from_torch(x_tm, dtype=kern.vecx), wp.from_torch(fail)],
+                        device=sim.warp_device, record_cmd=True)
+        for t in range(T):
+            u = action(t, x_tm[t])
+            if t == 0 and (not isinstance(u, torch.Tensor) or tuple(u.shape) != (B, n)):
+                raise ValueError(f"action output must be a tensor [B, n] = [{B}, {n}], got "
+                                 f"{getattr(u, 'shape', type(u).__name__)}")
+            u_tm[t].copy_(u)
+            cmd.set_param_by_name("t", t)
+            cmd.launch()
+    t_major = lambda a: a.transpose(0, 1).contiguous()  # noqa: E731
+    return masked(t_major(x_tm[:T]), t_major(u_tm), t_major(q_tm), t_major(qd_tm), fail.long())
+
+
+def simulate_mlp(sim, frames: dict, q0: torch.Tensor, qd0: torch.Tensor, horizon: int,
+                 layers: list[tuple[torch.Tensor, torch.Tensor]], x_mean: torch.Tensor,
+                 x_std: torch.Tensor) -> Rollouts:
+    """`dgps.task.rollouts.simulate` of u_t = net(x_t) for a ReLU network in float32, in one Warp
+    launch for the whole horizon (`build_mlp`): net(x) = L_k(relu(... relu(L_1((x - x_mean) /
+    x_std)))), layers = [(W [out, in], b [out]), ...] as in torch's Linear, the input rounded to
+    float32 and the output widened to the sim's dtype, as `GlobalPolicy.forward` then `.to()`.
+    The same rollouts as `simulate_features` with that network to float32 rounding (the kernel
+    sums each product in order, torch's matrix product in its own blocks)."""
+    q0, qd0, B, n = _checked_start(sim, q0, qd0, horizon)
+    if not 1 <= len(layers) <= MAX_LAYERS:
+        raise ValueError(f"layers: expected 1 to {MAX_LAYERS} (W, b) pairs, got {len(layers)}")
+    widths = [layers[0][0].shape[1]] + [W.shape[0] for W, _ in layers]
+    for i, (W, b) in enumerate(layers):
+        if W.dim() != 2 or W.shape[1] != widths[i] or tuple(b.shape) != (W.shape[0],):
+            raise ValueError(f"layers[{i}]: expected W [out, {widths[i]}] and b [out], got "
+                             f"{list(W.shape)} and {list(b.shape)}")
+    kern = build_mlp(n, sim.warp_scalar, bool(frames["planar"]), tuple(widths), frames.get("yaw_line"),
+                     frames.get("rotation", "log") == "matrix")
+    dX = kern.base.dX
+    if tuple(x_mean.shape) != (dX,) or tuple(x_std.shape) != (dX,):
+        raise ValueError(f"x_mean, x_std: expected [{dX}], got {list(x_mean.shape)} and {list(x_std.shape)}")
+    f32 = lambda t: t.detach().to(sim.device, torch.float32).contiguous()  # noqa: E731
+    args = [f32(x_mean), f32(x_std)]
+    dummy = torch.zeros(1, 1, dtype=torch.float32, device=sim.device)
+    for i in range(MAX_LAYERS):
+        W, b = layers[i] if i < len(layers) else (dummy, dummy[0])
+        args += [f32(W), f32(b)]
+    T, vec = horizon, sim.kernels.vecn
+    q, qd, x, u, fail = _whole_horizon_buffers(q0, qd0, T, dX)
+    with sim.stream():
+        wp.launch(kern.mlp_rollout_kernel, dim=B,
+                  inputs=[sim.warp_model, sim.kernels.scalar(sim.h), sim.substeps, T,
+                          *(w for _, w in _frames_wp(sim, frames, B)), *(wp.from_torch(a) for a in args)],
+                  outputs=[wp.from_torch(q, dtype=vec), wp.from_torch(qd, dtype=vec),
+                           wp.from_torch(x, dtype=kern.base.vecx), wp.from_torch(u, dtype=vec),
+                           wp.from_torch(fail)],
+                  device=sim.warp_device)
+    return masked(x, u, q, qd, fail.long())

@@ -1,30 +1,34 @@
 """Fitted and finite-difference against analytic linearization on the same samples:
-`python -m dgps.tools.compare_linearization task=planar3 [samples=6 horizon=500 seed=0]`.
+`python -m dgps.tools.compare_linearization [--out DIR] task=planar3 [samples=6 horizon=500 seed=0]`.
 
 Collects samples from the initial controller, fits `dynamics=fitted` (GMM + NIW),
 `dynamics=analytic` (the simulator's exact Jacobians) and `dynamics=numdiff` (central differences
 of the simulator's step, `dynamics.numdiff_eps`) on them, and reports per time step the relative
 errors ||F_fit - F_an||_F / ||F_an||_F and ||F_nd - F_an||_F / ||F_an||_F and the one-step
 prediction error of each model on held-out samples (drawn with other noise). Writes
-comparison.csv and comparison.png into the Hydra run directory.
+comparison.csv, comparison.png and the config (config_resolved.yaml) into --out, by default
+runs/<date>/<time>_<task>_<algo>_<dynamics>_s<seed> as dgps.train names a run directory.
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import logging
 import sys
+from datetime import datetime
 from pathlib import Path
 
-import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig
 
-from dgps.config import CONF_DIR, ConfigError, to_typed
+from dgps.config import ConfigError, compose
+from dgps.run.run_io import write_resolved_config
 from dgps.dynamics.analytic import AnalyticDynamics
 from dgps.dynamics.numdiff import NumDiffDynamics
-from dgps.algo.mdgps import build, initial_state, sample_local
+from dgps.algo.components import build
+from dgps.algo.mdgps import initial_state
+from dgps.task.sampling import sample_local
 
 log = logging.getLogger("dgps.tools.compare_linearization")
 
@@ -105,19 +109,45 @@ def report(res: dict[str, np.ndarray], out_dir: Path, rows: int = 10) -> None:
     plt.close(fig)
 
 
-@hydra.main(config_path=str(CONF_DIR), config_name="config", version_base=None)
-def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
+def default_out(cfg) -> Path:
+    """runs/<date>/<time>_<task>_<algo>_<dynamics>_s<seed>: the folder the tool wrote into when it
+    was a Hydra app (conf/config.yaml's hydra.run.dir), relative to the working directory."""
+    now = datetime.now()
+    return (Path("runs") / f"{now:%Y-%m-%d}"
+            / f"{now:%H-%M-%S}_{cfg.task.name}_{cfg.algo.name}_{cfg.dynamics.kind}_s{cfg.seed}")
 
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m dgps.tools.compare_linearization", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("overrides", nargs="*", metavar="key=value",
+                    help="Hydra overrides of dgps.train's config (conf/), e.g. task=arm7 samples=6 horizon=500 "
+                         "seed=0 dynamics.numdiff_eps=1e-5 dynamics.analytic_task_rows=delta; the samples are "
+                         "fitted with every dynamics model whatever dynamics= says")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default runs/<date>/<time>_<task>_<algo>_<dynamics>_s<seed>)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    hydra_keys = [o for o in a.overrides if o.lstrip("+~").startswith(("hydra.", "hydra/"))]
+    if hydra_keys:  # compose() would drop them without a word
+        ap.error(f"{hydra_keys[0]!r}: this tool composes conf/ without a Hydra run; give the output folder "
+                 "with --out")
     try:
-        typed = to_typed(cfg)
+        cfg = compose(a.overrides)
     except ConfigError as e:
         print(str(e), file=sys.stderr)
-        sys.exit(2)
-    out = Path(HydraConfig.get().runtime.output_dir)
-    report(compare(typed), out)
+        return 2
+    out = a.out if a.out is not None else default_out(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    write_resolved_config(out, cfg)  # before compare(), which sets dynamics.kind = fitted
+    report(compare(cfg), out)
     print(f"wrote {out / 'comparison.csv'} and {out / 'comparison.png'}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

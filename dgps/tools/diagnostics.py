@@ -24,6 +24,8 @@ import sys
 import torch
 
 from dgps.algo import mdgps
+from dgps.algo.components import build
+from dgps.run.callbacks import PhaseTimer
 from dgps.config import ConfigError, compose
 from dgps.lqg.forward import state_marginals
 from dgps.policy.network import GlobalPolicy, make_optimizer, supervised_step, supervised_targets
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(str(e), file=sys.stderr)
         return 2
-    comp = mdgps.build(cfg)
+    comp = build(cfg)
     opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     st = mdgps.initial_state(comp)
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
     out = None
     for _ in range(args.iterations):
         drew = st.local
-        st, out = mdgps.iteration(comp, st, opt, gen, mdgps.PhaseTimer())
+        st, out = mdgps.iteration(comp, st, opt, gen, PhaseTimer())
         m, s = out["metrics"], out["samples"]
         mc = model_check(drew, st.prev["dyn"], s, n)
         cc = controller_check(st.local, s, comp.robot.torque_limit)

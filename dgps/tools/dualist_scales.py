@@ -9,7 +9,7 @@ chi T, xi T and the trust region eps. docs/design.md section 3.10 derives the nu
 """
 from __future__ import annotations
 
-import sys
+import argparse
 
 import torch
 
@@ -17,7 +17,9 @@ from dgps.config import compose
 from dgps.algo.dualist_bounds import constraint_scales
 from dgps.algo.good_bad import fit_good_bad, recentred_local, select_good_bad
 from dgps.lqg import dualist_update
-from dgps.algo.mdgps import PhaseTimer, build, collect, initial_state
+from dgps.algo.components import build
+from dgps.algo.mdgps import collect, initial_state
+from dgps.run.callbacks import PhaseTimer
 
 __all__ = ["scales", "main"]
 
@@ -45,8 +47,17 @@ def scales(cfg) -> tuple[list[tuple[str, dict[str, float]]], dict[str, float]]:
     return rows, {"chi_T": a.chi * T, "xi_T": a.xi * T, "eps": eps}
 
 
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m dgps.tools.dualist_scales", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("overrides", nargs="*", metavar="key=value",
+                    help="Hydra overrides of dgps.train's config (conf/), e.g. task=arm7 bounds=authors "
+                         "samples=6 horizon=500 seed=0; record, figures and progress are off")
+    return ap
+
+
 def main(argv: list[str] | None = None) -> int:
-    overrides = list(sys.argv[1:] if argv is None else argv)
+    overrides = build_parser().parse_args(argv).overrides
     cfg = compose(["record=false", "figures=false", "progress=false", *overrides])
     torch.set_num_threads(max(1, int(cfg.threads)))
     rows, b = scales(cfg)

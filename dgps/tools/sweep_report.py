@@ -28,9 +28,7 @@ Conventions (also in summary.json["conventions"]):
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
 import re
 import sys
 from dataclasses import dataclass, field
@@ -38,6 +36,9 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from dgps.run.run_io import metrics_columns, read_metrics
+from dgps.tools.stats import first_iteration_below, t_half_width, t_interval
 
 THRESHOLD_M = 0.1
 THRESHOLD_PRECISE_M = 0.05  # the learning targets' tighter threshold (bench.learning)
@@ -120,30 +121,6 @@ def variant_name(algo: str, drop_worst: int, samples: int | None, bounds: str = 
 # ---------------------------------------------------------------- reading
 
 
-def read_columns(path: Path) -> tuple[dict[str, np.ndarray], int]:
-    """metrics.csv -> numeric columns (non-numeric ones, e.g. fallback_c*, dropped; empty -> NaN)."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    cols: dict[str, np.ndarray] = {}
-    if not rows:
-        return cols, 0
-    for name in rows[0]:
-        vals = []
-        for r in rows:
-            v = r.get(name)
-            if v is None or v == "":
-                vals.append(math.nan)
-                continue
-            try:
-                vals.append(float(v))
-            except ValueError:
-                vals = None
-                break
-        if vals is not None:
-            cols[name] = np.asarray(vals, dtype=np.float64)
-    return cols, len(rows)
-
-
 def _bound_scheme(algo: dict) -> str:
     """algo.dualist_bounds, with the factors for the relative and adaptive schemes (their
     variants differ only there): "relative 0.95/1.05" is chi_rel / xi_rel."""
@@ -186,11 +163,11 @@ def load_runs(sweep: Path) -> tuple[list[Run], list[dict]]:
     for mpath in sorted(sweep.rglob("metrics.csv")):
         run_dir = mpath.parent
         ident = _identity(run_dir)
-        cols, n = read_columns(mpath)
-        if n == 0:
+        rows = read_metrics(mpath)
+        if not rows:
             excluded.append({"dir": str(run_dir), "reason": "metrics.csv has no rows"})
             continue
-        runs.append(Run(path=run_dir, columns=cols, n_rows=n, **ident))
+        runs.append(Run(path=run_dir, columns=metrics_columns(rows), n_rows=len(rows), **ident))
     if not runs:
         raise ValueError(f"no runs in {sweep}: expected folders with metrics.csv "
                          "(and config_resolved.yaml), e.g. from `python -m dgps.train --multirun`")
@@ -221,38 +198,21 @@ def group_runs(runs: list[Run], drop_incomplete: bool = False) -> list[Group]:
 # ---------------------------------------------------------------- statistics
 
 
-def t_interval(values) -> dict:
-    """Mean and 95 % Student-t interval over seeds of a 1-D sample (NaN entries dropped)."""
-    from scipy import stats
-
-    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
-    n = int(x.size)
-    if n == 0:
-        return {"mean": None, "ci95": None, "half_width": None, "std": None, "n": 0}
-    mean = float(x.mean())
-    if n == 1:
-        return {"mean": mean, "ci95": None, "half_width": None, "std": None, "n": 1}
-    s = float(x.std(ddof=1))
-    hw = float(stats.t.ppf(0.975, n - 1) * s / math.sqrt(n))
-    return {"mean": mean, "ci95": [mean - hw, mean + hw], "half_width": hw, "std": s, "n": n}
+def interval_entry(values) -> dict:
+    """summary.json's statistics of a 1-D sample over seeds (None, NaN dropped): mean, the 95 %
+    Student-t interval `ci95` and its `half_width`, the std (ddof 1), n; null where undefined."""
+    iv = t_interval(values)
+    ci = None if iv.half_width is None else [iv.lo, iv.hi]
+    return {"mean": iv.mean, "ci95": ci, "half_width": iv.half_width, "std": iv.std, "n": iv.n}
 
 
 def band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """[S, T] -> (mean [T], half width [T] or None for S = 1) of the Student-t interval."""
-    from scipy import stats
-
     mean = np.nanmean(curves, axis=0)
     s = curves.shape[0]
     if s < 2:
         return mean, None
-    hw = stats.t.ppf(0.975, s - 1) * np.nanstd(curves, axis=0, ddof=1) / math.sqrt(s)
-    return mean, hw
-
-
-def first_within(iteration: np.ndarray, dist: np.ndarray, thr: float = THRESHOLD_M) -> int | None:
-    """First `iteration` value with dist <= thr; None when never reached."""
-    hit = np.nonzero(dist <= thr)[0]
-    return int(iteration[hit[0]]) if hit.size else None
+    return mean, t_half_width(np.nanstd(curves, axis=0, ddof=1), s)
 
 
 def _finite(v: float) -> float | None:
@@ -268,6 +228,10 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
 
     it = get("iteration")
     it = np.arange(n) if it is None else it
+
+    def iters_within(dist, thr):  # the `iteration` value of the first row within thr (thr itself counts)
+        return first_iteration_below(dist, thr, iterations=it, inclusive=True)
+
     out: dict[str, float | int | None] = {}
     safe, touch = get("safe_cost_total"), get("n_touch")
     out["cum_safe_cost"] = _finite(np.sum(safe)) if safe is not None else None
@@ -277,13 +241,13 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
     out["n_touch_total"] = _finite(np.sum(touch)) if touch is not None else None
     for split in ("train", "test"):
         d = get(f"final_dist_{split}")
-        out[f"iters_to_0.1_{split}"] = first_within(it, d) if d is not None else None
+        out[f"iters_to_0.1_{split}"] = iters_within(d, THRESHOLD_M) if d is not None else None
         out[f"final_dist_{split}"] = _finite(d[-1]) if d is not None else None
     # learning speed as a paired quantity: a run that never gets there counts as n iterations
     # (a lower bound: it would have needed at least one more), so that no seed drops out of the pair
     d = get("final_dist_train")
     hits = {"0.1": out["iters_to_0.1_train"],
-            "0.05": first_within(it, d, THRESHOLD_PRECISE_M) if d is not None else None}
+            "0.05": iters_within(d, THRESHOLD_PRECISE_M) if d is not None else None}
     for thr, hit in hits.items():
         out[f"iters_to_{thr}_train_censored"] = None if d is None else (n if hit is None else hit)
     sec = get("seconds_iteration")
@@ -307,7 +271,7 @@ def summarize_group(g: Group) -> dict:
     metrics = {}
     for m in METRICS:
         vals = [p[m] for p in per_run]
-        entry = t_interval(vals)
+        entry = interval_entry(vals)
         entry["values"] = vals
         if m.startswith("iters_to"):
             has_col = f"final_dist_{m.rsplit('_', 1)[1]}" in g.runs[0].columns
@@ -319,7 +283,7 @@ def summarize_group(g: Group) -> dict:
     for name in ACTIVITY:
         curves = g.curve(name, n)
         if curves is not None:
-            activity[name] = t_interval(np.nanmean(curves, axis=1).tolist())
+            activity[name] = interval_entry(np.nanmean(curves, axis=1).tolist())
     return {"task": g.task, "variant": g.variant, "dynamics": g.dynamics,
             "seeds": [r.seed for r in g.runs], "n_seeds": len(g.runs), "n_iterations": n,
             "max_iterations": max(r.n_rows for r in g.runs), "truncated_runs": g.truncated,
