@@ -175,7 +175,8 @@ def test_the_config_is_the_bottom_of_dgps():
     neither: every part of dgps may import it. Below it only the robot and the physics packages."""
     graph = import_graph(ROOT, PACKAGES)
     assert not [m for m in graph["dgps.config"] if m.split(".")[0] == "dgps"], graph["dgps.config"]
-    assert set(graph["dgps.config"]) <= {"robots", "physics.distance"}
+    below = {m for m in graph["dgps.config"] if m != "robots" and not m.startswith("robots.")}
+    assert below <= {"physics.distance"}, below
 
 
 def test_the_graph_sees_every_package_and_its_imports():
