@@ -354,3 +354,38 @@ def test_majorized_model_is_tangent_upper_bound_with_minimum_at_target(layout, k
     lr = (ref.L[..., gs, :] @ z0[..., None])[..., 0] - (ref.L[..., gs, gs] @ x[..., gs, None])[..., 0] + ref.l[..., gs]
     if kind == "sqrt" and layout.planar:
         assert (torch.linalg.solve(Lr, -lr).norm(dim=-1) > 3 * x[..., gs].norm(dim=-1)).any()
+
+
+def _checksum(t: torch.Tensor) -> float:
+    """A fixed linear functional of every entry: sum_i cos(i) t_i (one number that any change moves)."""
+    f = t.flatten()
+    return float((f * torch.cos(torch.arange(f.numel(), dtype=F64))).sum())
+
+
+def test_default_planar3_cost_is_unchanged():
+    # stored from the code before target_kind/safe_kind existed (git fa47c4e, conf/task/planar3.yaml's
+    # cost, no preset): the default kinds (rho, signed_distance, no value quirk) must reproduce it
+    cost = ReachingCost(compose(["task=planar3"]).task.cost, PLANAR, R_OBS, H_OBS)
+    g = torch.Generator().manual_seed(20260)
+    x = 0.3 * torch.randn(2, 2, 5, PLANAR.dX, generator=g, dtype=F64)
+    u = torch.randn(2, 2, 5, PLANAR.dU, generator=g, dtype=F64)
+    x[..., PLANAR.o_pos_slice] *= 0.5  # some points inside the hinge
+    traj = [423.3027728725406, 158.68682694938272, 1065.7225934330784, 940.5855908094015, 8149.752496988525,
+            941.1417967047881, 595.5026920036718, 161.65673515232282, 214.9998626035472, 109745.27089257196,
+            471.4808971930558, 416.5077421283748, 481.5010401068626, 693.1306252509817, 160035.66721587564,
+            233.95078407227555, 1058.0827853446617, 244.861987035513, 270.1989429129658, 5711.1589550434355]
+    safe = [0.1615967106963403, 0.17854646193488688, 0.14086791484362932, 0.16981636787707177]
+    c = [566.4311039015466, 9.452656139784524e-07, 521.8510454341612, 540.5657948434392, 1.8480153300970414e-06,
+         436.80280431256136, 2.518957341984946e-07, 9.278995452250071e-07, 6.976824161525047e-07, 544362.0079131383,
+         643.4074837136275, 617.8486187409369, 3.1153339167113724e-07, 579.0124866723424, 501548.6907184694,
+         6.411679577071798e-07, 503.0664132394876, 585.0653313110613, 529.2385099221389, 2.6339169032496557e-06]
+    tight = dict(rtol=1e-13, atol=1e-18)
+    torch.testing.assert_close(cost.evaluate_trajectory(x, u).flatten(), torch.tensor(traj, dtype=F64), **tight)
+    torch.testing.assert_close(cost.safe_distance_cost(x).flatten(), torch.tensor(safe, dtype=F64), **tight)
+    e = cost.expand(x, u, per_sample=True)
+    torch.testing.assert_close(e.c.flatten(), torch.tensor(c, dtype=F64), rtol=1e-13, atol=1e-12)
+    q = cost.expand(x, u)
+    for got, ref in ((_checksum(e.L), 9933483.107862044), (_checksum(e.l), 1213466.0127718523),
+                     (_checksum(q.L), 5780937.725243704), (_checksum(q.l), 1625523.5480486003),
+                     (_checksum(q.c), -405502.71073890565)):
+        assert abs(got - ref) <= 1e-12 * abs(ref), (got, ref)

@@ -19,6 +19,27 @@ no per-condition data. Both backends are `physics.distance.signed_distance`: "an
 vectorized closed form for a finite cylinder, the default: ~1 ms for 12000 points) or "fcl"
 (python-fcl point by point, ~0.1 s per 1000 points); tests check they agree.
 
+The authors' kinds (task=planar3_authors; docs/authors_scenario.md 2.1, 2.2), chosen by
+`target_kind` and `safe_kind`:
+
+- target_kind "l1l2", their `evall1l2term` on g, with wp = l1l2_weights:
+      weight_t [0.5 l2 sum_k wp_k g_k^2 + l1 sqrt(alpha + sum_k (wp_k g_k)^2)]
+  (wp enters the quadratic linearly and the root squared), weight_t = l1l2_stage_weight at every
+  step and l1l2_stage_weight + l1l2_final_weight at T-1. Their final term, zero-weighted before T-1,
+  still evaluates to l1 sqrt(alpha) there: each step t < T-1 carries the constant
+  l1l2_final_weight l1 sqrt(alpha) (no gradient; it shifts every cost value alike). Curvature:
+  "auto" keeps the exact Hessian, weight_t [l1 (diag(wp^2)/r - (wp^2 g)(wp^2 g)'/r^3) + l2 diag(wp)],
+  r the root: the authors' LQR uses it, and it is PSD (the root is the norm of (sqrt(alpha), wp g),
+  convex), so no projection is needed; "majorize" gives the tangent upper bound as for rho = sqrt.
+- safe_kind "per_axis", their `CostSafeDistance`: h_t = per_axis_slope sum_{i in x, y}
+  max(0, s - |o_i|), s = per_axis_distance, about the obstacle's centre (o's x and y), weighted w6
+  (w3 at T-1), linear with no curvature.
+- safe_value_every_step (either safe kind): their ramps multiply the safe term's gradient only, so
+  the value of their final term is added at every step. Here each step's safe VALUE is w3 h_t (with
+  w3 = their 2e6 + 2e3: the final and the stage weight), its gradient w6 h_t' (w3 at T-1): samples'
+  costs, the good/bad ranking and the expansions' c (Laplace costs) carry w3 h_t at every step, the
+  expansions' l and L only w6 (w3 at T-1).
+
 State layout (`StateLayout`): x = [q (n), qd (n), g (p), o (p)] with p = 3 (planar: x, y, yaw) or
 p = 6 (spatial: position, rotation vector) or 12 (spatial with task.rotation = "matrix": position,
 the 9 entries of R_rel - I); the positions of o are its first 2 (planar, the point
@@ -103,7 +124,8 @@ class ReachingCost:
     negative eigenvalues (needed for the non-convex Lorentzian), "majorize" replaces the rho
     term's Hessian by that of its tangent quadratic upper bound, whose minimizer is the target,
     "auto" = exact for sqrt, psd for lorentzian (see `expand`); distance "analytic" (torch) or
-    "fcl" (python-fcl through `physics.distance`).
+    "fcl" (python-fcl through `physics.distance`). target_kind "l1l2" and safe_kind "per_axis":
+    the authors' terms (module docstring); curvature applies to l1l2 as to rho ("auto": exact).
 
     All methods are batched over leading dimensions and run in the dtype/device of their inputs
     (float64 recommended).
@@ -125,8 +147,13 @@ class ReachingCost:
         ell = c.d_safe if c.hinge_length is None else float(c.hinge_length)
         if 0 < ell < math.inf:
             self._hinge_k = 1.0 / ell  # times the hinge weight
-        self._psd = c.curvature == "psd" or (c.curvature == "auto" and c.kind == "lorentzian")
+        # l1l2 is convex (a norm of (sqrt(alpha), wp g) plus a PSD quadratic): "auto" keeps it exact
+        self._psd = c.curvature == "psd" or (c.curvature == "auto" and c.target_kind == "rho" and c.kind == "lorentzian")
         self._majorize = c.curvature == "majorize"
+        self._l1l2 = c.target_kind == "l1l2"
+        self._per_axis = c.safe_kind == "per_axis"
+        wp = c.l1l2_weights if c.l1l2_weights is not None else [1.0] * p
+        self._l1l2_weights = tuple(float(v) for v in wp)
         from physics.distance import CylinderObstacle
 
         # the cylinder in the obstacle's own frame (o = ee - obstacle position)
@@ -147,10 +174,19 @@ class ReachingCost:
                 raise ValueError("u: contains non-finite values")
 
     def _params(self, final: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        """Per-point weights [..., 5]: (w_rho, w_quad, w_u, gamma, w_hinge); final is bool [...]."""
+        """Per-point weights [..., 5]: (w_rho, w_quad, w_u, gamma, w_hinge) for target_kind "rho";
+        (weight_t, constant, w_u, alpha, w_hinge) for "l1l2" (the constant: the authors' final term
+        at t < T-1, see the module docstring); final is bool [...]."""
         c = self.config
-        stage = torch.tensor([c.w4, c.w5, c.w7, c.gamma2, c.w6], dtype=like.dtype, device=like.device)
-        fin = torch.tensor([c.w1, c.w2, c.w7_final, c.gamma1, c.w3], dtype=like.dtype, device=like.device)
+        if self._l1l2:
+            const = c.l1l2_final_weight * c.l1 * math.sqrt(c.l1l2_alpha)
+            stage = [c.l1l2_stage_weight, const, c.w7, c.l1l2_alpha, c.w6]
+            fin = [c.l1l2_stage_weight + c.l1l2_final_weight, 0.0, c.w7_final, c.l1l2_alpha, c.w3]
+        else:
+            stage = [c.w4, c.w5, c.w7, c.gamma2, c.w6]
+            fin = [c.w1, c.w2, c.w7_final, c.gamma1, c.w3]
+        stage = torch.tensor(stage, dtype=like.dtype, device=like.device)
+        fin = torch.tensor(fin, dtype=like.dtype, device=like.device)
         return torch.where(final[..., None], fin, stage)
 
     def _final_mask(self, shape: torch.Size, device) -> torch.Tensor:
@@ -180,12 +216,35 @@ class ReachingCost:
         return d, g[..., : (2 if self.layout.planar else 3)]
 
     def _target_term(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
-        """w_rho rho(gamma + |g|^2) + w_quad |g|^2: g [P, p], prm [P, 5] (w_rho, w_quad, w_u, gamma, w_hinge)."""
+        """w_rho rho(gamma + |g|^2) + w_quad |g|^2: g [P, p], prm [P, 5] (w_rho, w_quad, w_u, gamma, w_hinge);
+        target_kind "l1l2": `_l1l2_term`."""
+        if self._l1l2:
+            return self._l1l2_term(g, prm)
         gw = torch.tensor(self._g_weights, dtype=g.dtype, device=g.device)
         r2 = (gw * g * g).sum(-1)
         arg = prm[..., 3] + r2
         rho = torch.sqrt(arg) if self.config.kind == "sqrt" else torch.log(arg)
         return prm[..., 0] * rho + prm[..., 1] * r2
+
+    def _l1l2_term(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
+        """The authors' evall1l2term [P]: weight_t [0.5 l2 sum_k wp_k g_k^2 + l1 sqrt(alpha +
+        sum_k (wp_k g_k)^2)] + constant; g [P, p], prm [P, 5] (weight_t, constant, w_u, alpha, w_hinge)."""
+        c = self.config
+        wp = torch.tensor(self._l1l2_weights, dtype=g.dtype, device=g.device)
+        wg = wp * g
+        root = torch.sqrt(prm[..., 3] + (wg * wg).sum(-1))
+        quad = 0.5 * c.l2 * (wp * g * g).sum(-1)
+        return prm[..., 0] * (quad + c.l1 * root) + prm[..., 1]
+
+    def _l1l2_majorizer_hessian(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
+        """Hessian [P, p, p] of the l1l2 term's tangent quadratic upper bound at g [P, p]: as for
+        rho = sqrt (`_majorizer_hessian`), sqrt(alpha + s) is concave in s = sum_k (wp_k g_k)^2, so
+        weight_t [l1 diag(wp^2) / sqrt(alpha + s0) + l2 diag(wp)]; its minimum lies at g = 0."""
+        c = self.config
+        wp = torch.tensor(self._l1l2_weights, dtype=g.dtype, device=g.device)
+        root = torch.sqrt(prm[..., 3] + ((wp * g) ** 2).sum(-1))
+        diag = c.l1 * wp * wp / root[:, None] + c.l2 * wp  # [P, p]
+        return prm[..., 0, None, None] * torch.diag_embed(diag)
 
     def _majorizer_hessian(self, g: torch.Tensor, prm: torch.Tensor) -> torch.Tensor:
         """Hessian [P, p, p] of the target term's tangent quadratic upper bound at g [P, p].
@@ -217,9 +276,31 @@ class ReachingCost:
 
     def _evaluate(self, x, u, fin):
         prm = self._params(fin, x)
+        return self._smooth(x, u, prm) + self._safe_value_weight(prm) * self._hinge(x)
+
+    def _safe_value_weight(self, prm: torch.Tensor) -> torch.Tensor | float:
+        """The safe term's weight in the cost VALUE [...]: w6 (w3 at T-1), or w3 at every step
+        with safe_value_every_step (the authors' quirk)."""
+        return self.config.w3 if self.config.safe_value_every_step else prm[..., 4]
+
+    def _hinge(self, x: torch.Tensor) -> torch.Tensor:
+        """The configured safe kind's unweighted hinge [...] from x [..., dX]: max(d_safe - d(o), 0)
+        (signed_distance, m) or per_axis_slope times `per_axis_hinge` (per_axis)."""
+        if self._per_axis:
+            return self.config.per_axis_slope * self._per_axis_hinge(x)
         d, _ = self._distance(x)
-        hinge = torch.clamp(self.config.d_safe - d, min=0.0)
-        return self._smooth(x, u, prm) + prm[..., 4] * hinge
+        return torch.clamp(self.config.d_safe - d, min=0.0)
+
+    def per_axis_hinge(self, x: torch.Tensor) -> torch.Tensor:
+        """The authors' per-axis hinge h = sum_{i in x, y} max(0, s - |o_i|) (m), s = per_axis_distance,
+        o = ee - obstacle centre, whatever safe_kind is configured: x [..., dX] -> [...] (trajectories
+        [..., T, dX] -> [..., T]). Unweighted: no slope (per_axis_slope), no w6/w3."""
+        self._check(x, None)
+        return self._per_axis_hinge(x)
+
+    def _per_axis_hinge(self, x: torch.Tensor) -> torch.Tensor:
+        o = x[..., self.layout.o_pos_slice][..., :2]  # x and y (the authors' idx_to_use [0, 1])
+        return torch.clamp(self.config.per_axis_distance - o.abs(), min=0.0).sum(-1)
 
     def evaluate_trajectory(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Per-step costs of trajectories: x [..., T, dX], u [..., T, dU] -> l [..., T]; the last
@@ -234,8 +315,22 @@ class ReachingCost:
         return self.evaluate_trajectory(x, u).sum(-1)
 
     def safe_distance_cost(self, x: torch.Tensor) -> torch.Tensor:
-        """The paper's Fig. 2/3/6 metric sum_t max(d_safe - d(o_t), 0): x [..., T, dX] -> [...]."""
+        """The paper's Fig. 2/3/6 metric: the configured safe kind's hinge summed over the steps,
+        unweighted (m; no w6/w3, no slope): sum_t max(d_safe - d(o_t), 0) (signed_distance) or
+        sum_t `per_axis_hinge` (per_axis); x [..., T, dX] -> [...]."""
+        if self._per_axis:
+            return self.per_axis_hinge(x).sum(-1)
         return torch.clamp(self.config.d_safe - self.distance(x), min=0.0).sum(-1)
+
+    def safe_cost_per_step(self, x: torch.Tensor) -> torch.Tensor:
+        """The safe term's share of each step's cost value, as `evaluate_trajectory` adds it: the
+        configured kind's hinge (slope included) times w6 (w3 at the last step), or w3 at every step
+        with safe_value_every_step; x [..., T, dX] -> [..., T]."""
+        self._check(x, None)
+        if x.dim() < 2:
+            raise ValueError(f"x: expected [..., T, {self.layout.dX}], got {list(x.shape)}")
+        prm = self._params(self._final_mask(x.shape[:-1], x.device), x)
+        return self._safe_value_weight(prm) * self._hinge(x)
 
     # ------------------------------------------------------------------ expansion
     def expand(self, x: torch.Tensor, u: torch.Tensor, per_sample: bool = False):
@@ -262,7 +357,9 @@ class ReachingCost:
         PSD term (w / ell) grad_d grad_d' (ell = hinge_length, default d_safe), the smallest
         curvature that puts the model's minimum along grad_d a distance ell further from the
         obstacle, i.e. at or beyond the hinge's kink for any d >= 0. Set hinge_length to 0 (or
-        inf) for no curvature. L stays PSD in every case.
+        inf) for no curvature. L stays PSD in every case. safe_kind "per_axis": the gradient only,
+        no curvature (the authors'); safe_value_every_step: c carries the value w3 h at every step,
+        l and L the gradient weighted w6 (w3 at T-1) (`_safe_expansion`).
         """
         self._check(x, u)
         if x.dim() != 4:
@@ -310,7 +407,7 @@ class ReachingCost:
             if not self._majorize:
                 rows = [torch.autograd.grad(grad_g[:, k].sum(), gv, retain_graph=k + 1 < p)[0] for k in range(p)]
         if self._majorize:
-            H_g = self._majorizer_hessian(gv.detach(), prm)
+            H_g = (self._l1l2_majorizer_hessian if self._l1l2 else self._majorizer_hessian)(gv.detach(), prm)
         else:
             H_g = torch.stack(rows, 1)
             H_g = 0.5 * (H_g + H_g.mT)
@@ -325,13 +422,8 @@ class ReachingCost:
         H_u = 2 * wu[:, None, None] * torch.eye(lay.dU, dtype=x.dtype, device=x.device)
         grad_u = 2 * wu[:, None] * u
 
-        # hinge on the signed distance (Gauss-Newton, see docstring)
-        d, gd = self._distance(x)
-        w = prm[:, 4] * (d < self.config.d_safe).to(x.dtype)
-        grad_o = -w[:, None] * gd
-        H_o = (w * self._hinge_k)[:, None, None] * gd[:, :, None] * gd[:, None, :]
-
-        val = val_g.detach() + wu * (u * u).sum(-1) + w * (self.config.d_safe - d)
+        grad_o, H_o, val_o = self._safe_expansion(x, prm)
+        val = val_g.detach() + wu * (u * u).sum(-1) + val_o
         c = val
         blocks = []
         for s, Hb, gb, zb in ((gs, H_g, grad_g, x[:, gs]), (slice(dX, dZ), H_u, grad_u, u),
@@ -340,6 +432,33 @@ class ReachingCost:
             blocks.append((s, Hb, gb - Hz))  # l = grad - H z0
             c = c - (gb * zb).sum(-1) + 0.5 * (zb * Hz).sum(-1)
         return blocks, c
+
+    def _safe_expansion(self, x: torch.Tensor, prm: torch.Tensor):
+        """The safe term's gradient [P, k] and Hessian [P, k, k] in o's position components (k = 2
+        planar, 3 spatial) and its value [P] at x [P, dX]; prm [P, 5].
+
+        signed_distance: Gauss-Newton with the rank-one curvature (w / ell) grad_d grad_d' (see
+        `expand`). per_axis: gradient w slope (-sign o_i) on o's x and y inside their bands, no
+        curvature (the authors' has none: the hinge is piecewise linear). The gradient's weight w is
+        w6 (w3 at T-1); the value's is `_safe_value_weight` (w3 at every step with
+        safe_value_every_step, the authors' quirk: c carries it, l and L do not)."""
+        c = self.config
+        w_val = self._safe_value_weight(prm)
+        if self._per_axis:
+            o = x[:, self.layout.o_pos_slice]
+            inside = (o.abs() < c.per_axis_distance).to(x.dtype)
+            inside[:, 2:] = 0.0  # x and y only (spatial: z never)
+            grad_o = -(prm[:, 4] * c.per_axis_slope)[:, None] * inside * torch.sign(o)
+            H_o = x.new_zeros(*grad_o.shape, grad_o.shape[-1])
+            return grad_o, H_o, w_val * (c.per_axis_slope * self._per_axis_hinge(x))
+        # hinge on the signed distance (Gauss-Newton, see `expand`)
+        d, gd = self._distance(x)
+        w = prm[:, 4] * (d < c.d_safe).to(x.dtype)
+        grad_o = -w[:, None] * gd
+        H_o = (w * self._hinge_k)[:, None, None] * gd[:, :, None] * gd[:, None, :]
+        if c.safe_value_every_step:
+            return grad_o, H_o, w_val * torch.clamp(c.d_safe - d, min=0.0)
+        return grad_o, H_o, w * (c.d_safe - d)
 
 
 def mean_expansion_over_usable(cost_model: Any, samples: Any):
