@@ -267,8 +267,9 @@ def test_hand_written_gradient_equals_autograd():
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("weight_decay", [1e-3, 0.005, 0.0])
 @pytest.mark.parametrize("hidden, batch_size", [((5,), 6), ((7, 6), None), ((), 4)])
-def test_packed_adam_loop_equals_plain_optimizer_steps(hidden, batch_size):
+def test_packed_adam_loop_equals_plain_optimizer_steps(hidden, batch_size, weight_decay):
     # policy._train_packed (parameters and Adam moments in one flat vector, bias folded into the
     # products) against the plain loop (hand-written gradient, then Adam.step()) on the same
     # minibatches: losses, parameters and Adam state agree, over two calls (fresh, then warm state)
@@ -280,8 +281,8 @@ def test_packed_adam_loop_equals_plain_optimizer_steps(hidden, batch_size):
     P = _spd(g, 30, d=2)
     nets = [GlobalPolicy(4, 2, hidden=hidden, dtype=DT) for _ in range(2)]
     nets[1].load_state_dict(nets[0].state_dict())
-    opts = [make_optimizer(nets[0], lr=1e-2, weight_decay=1e-3),
-            torch.optim.Adam(nets[1].parameters(), lr=1e-2, weight_decay=1e-3)]  # not fused: plain
+    opts = [make_optimizer(nets[0], lr=1e-2, weight_decay=weight_decay),
+            torch.optim.Adam(nets[1].parameters(), lr=1e-2, weight_decay=weight_decay)]  # not fused: plain
     assert _packed_adam_applies(opts[0], _linear_layers(nets[0]))
     assert not _packed_adam_applies(opts[1], _linear_layers(nets[1]))
     for call in range(2):
@@ -351,3 +352,82 @@ def test_clip_precision_caps_the_trace_at_a_multiple_of_the_median_and_keeps_the
     torch.testing.assert_close(clip_precision(P, 1e9), P)
     with pytest.raises(ValueError, match="factor"):
         clip_precision(P, 0.5)
+
+
+def _hand_adam_linear(W, b, xs, mu, P, steps, lr, wd, betas, eps):
+    """Adam with coupled L2 on a linear network u = W xs + b, written out in float64 from the
+    formulas: loss mean_s d' P_s d + wd (|W|^2 + |b|^2) / 2, d = W xs_s + b - mu_s (full batch).
+    Returns W, b after `steps` updates."""
+    b1, b2 = betas
+    theta = torch.cat([W, b[:, None]], 1).clone()  # [dU, dX + 1]
+    m, v = torch.zeros_like(theta), torch.zeros_like(theta)
+    X1 = torch.cat([xs, torch.ones(xs.shape[0], 1, dtype=DT)], 1)  # [S, dX + 1]
+    S = xs.shape[0]
+    for t in range(1, steps + 1):
+        d = X1 @ theta.T - mu                               # [S, dU]
+        grad = 2.0 / S * torch.einsum("sij,sj,sk->ik", P, d, X1) + wd * theta
+        m = b1 * m + (1 - b1) * grad
+        v = b2 * v + (1 - b2) * grad * grad
+        mhat, vhat = m / (1 - b1 ** t), v / (1 - b2 ** t)
+        theta = theta - lr * mhat / (vhat.sqrt() + eps)
+    return theta[:, :-1], theta[:, -1]
+
+
+@pytest.mark.parametrize("trainer", ["packed", "plain"])
+def test_weight_decay_adam_steps_match_the_hand_computed_update(trainer):
+    # the authors' L2 term (task.policy.weight_decay): gradient + wd * w on weights and biases. A
+    # large eps makes Adam's step depend on the gradient's size, not only its sign, so the decay
+    # moves the parameters far more than the 1e-13 tolerance: the check sees the term itself
+    from dgps.policy.network import supervised_trainer
+
+    g = torch.Generator().manual_seed(11)
+    S, dX, dU = 25, 3, 2
+    x = torch.randn(S, dX, generator=g, dtype=DT)
+    mu = 0.05 * torch.randn(S, dU, generator=g, dtype=DT)
+    P = _spd(g, S, d=dU)
+    lr, wd, betas, eps, steps = 1e-2, 0.5, (0.9, 0.999), 1e-1, 3
+    out = {}
+    for decay in (wd, 0.0):
+        pol = GlobalPolicy(dX, dU, hidden=(), dtype=DT)
+        with torch.no_grad():
+            pol.net[0].weight.copy_(torch.randn(dU, dX, generator=torch.Generator().manual_seed(1), dtype=DT))
+            pol.net[0].bias.copy_(torch.tensor([0.7, -0.4], dtype=DT))
+        pol.set_standardization(x)
+        W0, b0 = pol.net[0].weight.detach().clone(), pol.net[0].bias.detach().clone()
+        xs = (x - pol.x_mean) / pol.x_std
+        opt = torch.optim.Adam(pol.parameters(), lr=lr, betas=betas, eps=eps, weight_decay=decay, fused=True)
+        supervised_step(pol, x, mu, P, iterations=steps, batch_size=None, optimizer=opt,
+                        trainer=supervised_trainer(trainer))
+        W_ref, b_ref = _hand_adam_linear(W0, b0, xs, mu, P, steps, lr, decay, betas, eps)
+        assert torch.allclose(pol.net[0].weight, W_ref, rtol=0, atol=1e-13)
+        assert torch.allclose(pol.net[0].bias, b_ref, rtol=0, atol=1e-13)
+        out[decay] = torch.cat([pol.net[0].weight.detach() - W0, (pol.net[0].bias.detach() - b0)[:, None]], 1)
+    assert float((out[wd] - out[0.0]).abs().max()) > 1e-4
+
+
+def test_weight_decay_is_the_gradient_of_the_authors_l2_term():
+    # the packed fused-Adam loop with weight_decay = 0.005 against plain Adam without decay on the
+    # autograd gradient of the loss plus the authors' term 0.005 sum w^2 / 2 (tf.nn.l2_loss) over
+    # every parameter, biases included
+    g = torch.Generator().manual_seed(12)
+    x = torch.randn(20, 4, generator=g, dtype=DT)
+    mu = torch.randn(20, 2, generator=g, dtype=DT)
+    P = _spd(g, 20, d=2)
+    torch.manual_seed(0)
+    a = GlobalPolicy(4, 2, hidden=(6,), dtype=DT)
+    b = GlobalPolicy(4, 2, hidden=(6,), dtype=DT)
+    b.load_state_dict(a.state_dict())
+    for pol in (a, b):
+        pol.set_standardization(x)
+    from dgps.policy.network import make_optimizer
+
+    opt_a = make_optimizer(a, lr=1e-2, weight_decay=0.005)
+    supervised_step(a, x, mu, P, iterations=4, batch_size=None, optimizer=opt_a)
+    opt_b = torch.optim.Adam(b.parameters(), lr=1e-2)  # no decay: the L2 term in the loss instead
+    for _ in range(4):
+        opt_b.zero_grad()
+        loss = eq13_loss(b, x, mu, P) + 0.005 * sum((p * p).sum() / 2 for p in b.parameters())
+        loss.backward()
+        opt_b.step()
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        assert torch.allclose(pa, pb, rtol=0, atol=1e-12)

@@ -15,11 +15,11 @@ def _problem(S=600, dX=7, dU=3):
     return x, mu, A @ A.mT + torch.eye(dU, dtype=torch.float64)
 
 
-def _train(worker, calls=(300, 40), batch_size=64, hidden=(16, 16)):
+def _train(worker, calls=(300, 40), batch_size=64, hidden=(16, 16), weight_decay=0.0):
     x, mu, P = _problem()
     torch.manual_seed(1)
     pol = GlobalPolicy(x.shape[1], mu.shape[1], hidden)
-    opt = make_optimizer(pol)
+    opt = make_optimizer(pol, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(3)
     losses = torch.cat([supervised_step(pol, x, mu, P, iterations=n, batch_size=batch_size, generator=gen,
                                         optimizer=opt, worker=worker) for n in calls])
@@ -32,9 +32,10 @@ def worker():
         yield w
 
 
-@pytest.mark.parametrize("batch_size", [64, None])
-def test_worker_is_bitwise_the_in_process_loop(worker, batch_size):
-    ref, got = _train(None, batch_size=batch_size), _train(worker, batch_size=batch_size)
+@pytest.mark.parametrize("batch_size, weight_decay", [(64, 0.0), (None, 0.0), (64, 0.005)])
+def test_worker_is_bitwise_the_in_process_loop(worker, batch_size, weight_decay):
+    ref = _train(None, batch_size=batch_size, weight_decay=weight_decay)
+    got = _train(worker, batch_size=batch_size, weight_decay=weight_decay)
     assert torch.equal(ref[0], got[0])
     assert ref[1].keys() == got[1].keys() and all(torch.equal(ref[1][k], got[1][k]) for k in ref[1])
     # Adam's moments and step counts too: the next call continues from them
@@ -114,3 +115,13 @@ def test_a_child_that_cannot_start_falls_back_to_this_process(monkeypatch):
         ref = _train(None)
         assert torch.equal(ref[0], got[0])
         assert all(torch.equal(ref[1][k], got[1][k]) for k in ref[1])
+
+
+def test_weight_decay_reaches_the_worker(worker):
+    # task.policy.weight_decay travels with the optimizer's hyperparameters: the worker's result
+    # with decay differs from the one without, and equals the in-process loop's (above)
+    with_decay, without = _train(worker, weight_decay=0.005), _train(worker)
+    assert not torch.equal(with_decay[1]["net.0.weight"], without[1]["net.0.weight"])
+    # the decay pulls the weights towards zero: smaller norm after the same minibatches
+    norm = lambda sd: sum(float(sd[k].norm() ** 2) for k in sd if k.startswith("net."))  # noqa: E731
+    assert norm(with_decay[1]) < norm(without[1])

@@ -241,7 +241,9 @@ def _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk) -> torch.
 def make_optimizer(policy: nn.Module, lr: float = 1e-3, weight_decay: float = 0.0
                    ) -> torch.optim.Optimizer:
     """Adam for the supervised step: the fused implementation (one kernel per step for all
-    parameters, CPU and CUDA) instead of several ops per parameter tensor."""
+    parameters, CPU and CUDA) instead of several ops per parameter tensor. weight_decay
+    (`task.policy.weight_decay`): torch Adam's coupled L2, gradient + weight_decay * w on every
+    parameter, i.e. weight_decay * sum w^2 / 2 added to the eq. 13 mean loss (not AdamW's decay)."""
     return torch.optim.Adam(policy.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
 
 

@@ -41,7 +41,8 @@ def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: tor
     step: Adam's step count before the loop (0-d float32); shapes [(out_l, in_l)];
     xs [S, dX] standardized inputs, mus [S, dU] targets, P [S, dU, dU] symmetric precisions;
     idx_all [iterations, B] minibatch rows (None: full batch); chunk: minibatches gathered at once;
-    hyper: lr, betas, eps, weight_decay. Returns losses [iterations] (minibatch loss before each
+    hyper: lr, betas, eps, weight_decay (Adam's coupled L2: the gradient + weight_decay * theta, as
+    torch.optim.Adam's). Returns losses [iterations] (minibatch loss before each
     update). All buffers are preallocated and written with `out=`: a step is 5 L ops.
     scripted: run each chunk's steps compiled by TorchScript (`_scripted()`, the same ops without the
     Python interpreter between them; it holds the GIL throughout, so only for a process of its own).

@@ -8,9 +8,9 @@ M conditions, N samples per condition, T time steps, dX state, dU action.
 - `noisy_policy_rollouts`: the same from any conditions (`dgps.eval` too),
 - `final_distance`: the end effector's distance to the target after a rollout.
 
-The noise n_t is the seeded, smoothed exploration noise of `dgps.task.noise.exploration_noise`,
-identical across variants; the rollouts run through the run's engine (`comp.accel.rollouts`, a
-`dgps.task.rollouts.RolloutEngine`).
+The noise n_t is the seeded, smoothed exploration noise of `dgps.task.noise.exploration_noise`
+(scaled by `task.noise_var_scale`: `task_noise`), identical across variants; the rollouts run
+through the run's engine (`comp.accel.rollouts`, a `dgps.task.rollouts.RolloutEngine`).
 """
 from __future__ import annotations
 
@@ -24,10 +24,11 @@ from dgps.task.rollout_result import Rollouts
 
 if TYPE_CHECKING:  # annotations only: the components import every module that imports SampleBatch
     from dgps.algo.components import Components
+    from dgps.config import TaskConfig
     from dgps.lqg import LinearGaussianPolicy
 
 __all__ = ["SampleBatch", "sample_local", "sample_policy", "noisy_policy_rollouts", "final_distance",
-           "initial_joint_state", "linear_gaussian_offset", "linear_gaussian_action"]
+           "initial_joint_state", "linear_gaussian_offset", "linear_gaussian_action", "task_noise"]
 
 ActionFn = Callable[[int, torch.Tensor], torch.Tensor]
 
@@ -168,12 +169,20 @@ def initial_joint_state(comp: Components, ids: torch.Tensor, n_per: int) -> tupl
     return q0, torch.zeros_like(q0)
 
 
+def task_noise(task_cfg: TaskConfig, seed: int, stream: int, ids: list[int], n: int, T: int, dU: int) -> torch.Tensor:
+    """The exploration noise [len(ids), n, T, dU] (float64, CPU) of the task's settings: smoothed with
+    `noise_smooth_sigma`, scaled to `noise_var_scale` (renormalized per trajectory where
+    `noise_renormalize`); one function of (seed, stream, condition, sample) for the local
+    controllers' samples and the global policy's noisy rollouts alike."""
+    return exploration_noise(seed, stream, ids, n, T, dU, task_cfg.noise_smooth_sigma,
+                             var_scale=task_cfg.noise_var_scale, renormalize=task_cfg.noise_renormalize)
+
+
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
     """N noisy rollouts of every local controller: samples [M, N, T, ...] and the joint states."""
     cfg = comp.cfg
     M, N, T, dU = local.M, cfg.samples, cfg.horizon, local.dU
-    noise = exploration_noise(cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU,
-                              cfg.task.noise_smooth_sigma).to(comp.device)
+    noise = task_noise(cfg.task, cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU).to(comp.device)
     rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
     offset = linear_gaussian_offset(rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
     q0, qd0 = initial_joint_state(comp, comp.train_ids, N)
@@ -190,7 +199,7 @@ def noisy_policy_rollouts(comp: Components, ids: torch.Tensor, n: int, seed: int
     of (seed, stream, condition, sample) (`dgps.task.noise.exploration_noise`): a condition's noise does
     not depend on the other conditions."""
     cfg, T, dU = comp.cfg, comp.cfg.horizon, comp.task.dU
-    noise = exploration_noise(seed, stream, ids.tolist(), n, T, dU, cfg.task.noise_smooth_sigma)
+    noise = task_noise(cfg.task, seed, stream, ids.tolist(), n, T, dU)
     noise = noise.to(comp.device, torch.float64).reshape(len(ids) * n, T, dU)
     noise = noise @ torch.linalg.cholesky(comp.policy.action_cov.to(noise)).mT  # [C*n, T, dU], N m
     net = comp.policy.rollout_fn()
