@@ -310,3 +310,71 @@ def test_dualist_scales_command(capsys):
     assert abs(cov[2]) < 1e-6 and abs(cov[3]) < 1e-6
     assert all(abs(float(r[2])) < 1e-6 for r in rows[2:])  # no feedback part
     assert "chi T = 12" in out and "xi T = 1800" in out
+
+
+# ---------------------------------------------------------------------------------------------
+# authors_scaled: the final clip of xi's multiplier, the first iteration's fixed bounds
+# ---------------------------------------------------------------------------------------------
+def test_authors_scaled_xi_multiplier_is_clipped_twice():
+    """xi T clip(clip(J(b) / J(p), 0.1, 10), 0.1, 3) (the authors' min/max_bad_rel_diff, then
+    min/max_bad_mult): ratios 50 -> 10 -> 3, 5 -> 3, 2 -> 2, 0.5 -> 0.5, 0.01 -> 0.1 -> 0.1; without
+    the second clip 50 gives 10. chi T clip(5 step_mult, 0.1, 10) is unchanged."""
+    from dgps.algo.dualist_bounds import adapted_dualist_bounds
+
+    t = lambda *v: torch.tensor(v, dtype=F64)  # noqa: E731
+    cur = t(1.0, 2.0, 4.0, 10.0, 100.0)
+    bad = t(50.0, 10.0, 8.0, 5.0, 1.0)
+    mult = [3.0, 3.0, 2.0, 0.5, 0.1]
+    chi, xi = adapted_dualist_bounds(t(*[200.0] * 5), t(*[3e4] * 5), t(1.0, 0.5, 3.0, 0.01, 1.0), bad, cur,
+                                     bad_mult=(0.1, 3.0))
+    assert xi.tolist() == pytest.approx([3e4 * m for m in mult], rel=1e-12)
+    assert chi.tolist() == pytest.approx([1000.0, 500.0, 2000.0, 20.0, 1000.0], rel=1e-12)
+    _, xi1 = adapted_dualist_bounds(t(200.0), t(3e4), t(1.0), t(50.0), t(1.0))
+    assert xi1.tolist() == [3e5]  # the first clip alone
+    _, xi2 = adapted_dualist_bounds(t(200.0), t(3e4), t(1.0), t(50.0), t(1.0), bad_mult=(0.1, 2.0))
+    assert xi2.tolist() == [6e4]  # the configured range
+
+
+def test_authors_scaled_keeps_the_fixed_bounds_without_costs():
+    """dualist_bounds("authors_scaled") without the costs (the first iteration) is the fixed scheme;
+    with them, the rescaled bounds with the configured second clip."""
+    dyn, _, prior, good, bad = random_problem(M=2, T=25, seed=0)
+    t = lambda *v: torch.tensor(v, dtype=F64)  # noqa: E731
+    kw = dict(T=25, chi=0.4, xi=60.0, reference=prior, dynamics=dyn, good=good, bad=bad, step_mult=t(2.0, 0.5))
+    chi, xi = dualist_bounds("authors_scaled", **kw)
+    assert chi.tolist() == [10.0, 10.0] and xi.tolist() == [1500.0, 1500.0]
+    chi, xi = dualist_bounds("authors_scaled", cost_bad=t(40.0, 1.0), cost_current=t(1.0, 1.0),
+                             bad_mult=(0.1, 3.0), **kw)
+    assert chi.tolist() == pytest.approx([100.0, 25.0]) and xi.tolist() == pytest.approx([4500.0, 1500.0])
+
+
+def test_loop_authors_scaled_first_iteration_is_fixed_then_rescaled(tmp_path):
+    """In the loop, bounds=authors_scaled: iteration 0 has chi T and xi T (the authors' multipliers
+    1), later ones chi T clip(5 step_mult, 0.1, 10) and xi within [0.1, 3] xi T."""
+    cfg = small_config("algo=dmdgps", "bounds=authors_scaled", "iterations=3", "record=false", "figures=false")
+    assert (cfg.algo.dualist_bounds, cfg.algo.min_bad_mult, cfg.algo.max_bad_mult, cfg.algo.max_nu,
+            cfg.algo.max_omega, cfg.algo.good_bad_cov, cfg.algo.kl_tol) == ("authors_scaled", 0.1, 3.0, 2.0, 0.1,
+                                                                             0.03, 0.1)
+    run(cfg, tmp_path / "scaled")
+    rows = _metrics(tmp_path / "scaled")
+    T, M = cfg.horizon, len(cfg.task.train)
+    for i in range(M):
+        assert float(rows[0][f"chi_c{i}"]) == 0.4 * T and float(rows[0][f"xi_c{i}"]) == 60.0 * T
+    for r in rows[1:]:
+        for i in range(M):
+            sm = float(r[f"step_mult_c{i}"])
+            assert float(r[f"chi_c{i}"]) == pytest.approx(0.4 * T * min(max(5 * sm, 0.1), 10.0), rel=1e-12)
+            assert 0.1 * 60.0 * T * (1 - 1e-12) <= float(r[f"xi_c{i}"]) <= 3.0 * 60.0 * T * (1 + 1e-12)
+    assert "b_safe_share" in rows[0] and "per_axis_hinge_total" in rows[0]  # bounds=authors_scaled's metrics
+
+
+@pytest.mark.parametrize("override,field", [("algo.min_bad_mult=0", "algo.min_bad_mult"),
+                                            ("algo.max_bad_mult=0.05", "algo.max_bad_mult"),
+                                            ("algo.multiplier_order=swapped", "algo.multiplier_order"),
+                                            ("algo.rank_by=risk", "algo.rank_by"),
+                                            ("algo.dual_solver=adam", "algo.dual_solver")])
+def test_bad_authors_options_are_refused_by_name(override, field):
+    with pytest.raises(ConfigError, match=f"^config error: {field} = "):
+        small_config(override)
+    with pytest.raises(ConfigError, match="^config error: algo.dual_solver = 'reference': needs algo.dual_fallback=cap"):
+        small_config("algo.dual_solver=reference", "algo.dual_fallback=relax")

@@ -306,3 +306,68 @@ def test_another_kl_tolerance_is_another_variant_paired_with_mdgps_at_that_toler
     pairs = {(p["a"], p["b"]) for p in s["paired"]}
     assert pairs == {("D-MDGPS (relative 0.95/1.05 tol 0.02 bounds)", "MDGPS (tol 0.02)"),
                      ("D-MDGPS (relative 0.95/1.05 bounds)", "MDGPS")}
+
+
+def test_safe_cost_from_iteration_3_per_group_and_paired(summary):
+    """Rows with iteration >= 3 of the constant curves: MDGPS 2 (s + 1), D-MDGPS 2 * 0.5 (s + 1);
+    B-MDGPS is cut to 3 rows (iterations 0-2): none."""
+    m = summary["groups"]["planar3 | MDGPS | fitted"]["metrics"]["safe_cost_from_3"]
+    assert m["values"] == pytest.approx([2.0, 4.0, 6.0])
+    assert summary["groups"]["planar3 | B-MDGPS | fitted"]["metrics"]["safe_cost_from_3"]["values"] == [None] * 3
+    (p,) = [q for q in summary["paired"] if q["b"] == "MDGPS" and q["a"] == "D-MDGPS"]
+    assert p["safe_cost_from_3"]["differences"] == pytest.approx([-1.0, -2.0, -3.0])
+    assert p["cum_safe_cost"]["differences"] == pytest.approx([-2.5, -5.0, -7.5])  # unchanged beside it
+
+
+def _with_options(run_dir, **options):
+    """Add algo options to a run's config_resolved.yaml (as the authors' options write them)."""
+    cfg = run_dir / "config_resolved.yaml"
+    text = cfg.read_text().replace("algo:\n", "algo:\n" + "".join(f"  {k}: {v}\n" for k, v in options.items()), 1)
+    cfg.write_text(text)
+
+
+def test_iteration_3_mechanism_against_mdgps(tmp_path):
+    """Per seed, the variant's b at iteration 3 and the change of the safe cost from iteration 3
+    to 4, minus MDGPS's; the authors' options name their own variant, and G-MDGPS is a variant."""
+    common = dict(touch=[0] * 6, dist=[1.0] * 6, test=[1.0] * 6, secs=[1] * 6)
+    mdgps = {0: [1, 2, 3, 8, 9, 9], 1: [1, 2, 3, 6, 8, 8], 2: [1, 2, 3, 5, 5, 5]}  # 3 -> 4: +1, +2, 0
+    dual = {0: [1, 2, 3, 8, 4, 4], 1: [1, 2, 3, 6, 7, 7], 2: [1, 2, 3, 5, 2, 2]}  # 3 -> 4: -4, +1, -3
+    least = {0: [0, 0, 0, 1, 1, 1], 1: [0, 0, 0, 0, 1, 1], 2: [0, 0, 0, 1, 0, 0]}
+    for seed in range(3):
+        _write_run(tmp_path, 3 * seed, "planar3", "mdgps", "fitted", seed, 6, safe=mdgps[seed], **common)
+        _write_run(tmp_path, 3 * seed + 1, "planar3", "dmdgps", "fitted", seed, 6, safe=dual[seed],
+                   bounds="authors_scaled", extra={"b_least_safe_frac": least[seed], "n_b_touch": [seed] * 6,
+                                                   "b_safe_share": [0.5] * 6}, **common)
+        _with_options(tmp_path / f"{3 * seed + 1}_planar3_dmdgps_fitted_s{seed}", multiplier_order="authors",
+                      rank_by="safety", dual_solver="batched")
+        _write_run(tmp_path, 3 * seed + 2, "planar3", "gmdgps", "fitted", seed, 6, safe=mdgps[seed], **common)
+        _with_options(tmp_path / f"{3 * seed + 2}_planar3_gmdgps_fitted_s{seed}", multiplier_order="paper")
+    s = plots.summarize(tmp_path, out=tmp_path / "out", figures=False)
+    name = "D-MDGPS (authors_scaled bounds) [authors order, safety ranking]"
+    assert set(s["groups"]) == {"planar3 | MDGPS | fitted", f"planar3 | {name} | fitted", "planar3 | G-MDGPS | fitted"}
+    (e,) = [m for m in s["mechanism"] if m["a"] == name]
+    assert (e["b"], e["seeds"], e["iteration"]) == ("MDGPS", [0, 1, 2], 3)
+    assert e["b_at_k"]["b_least_safe_frac"] == {"values": [1.0, 0.0, 1.0], "mean": pytest.approx(2 / 3)}
+    assert e["b_at_k"]["n_b_touch"]["values"] == [0.0, 1.0, 2.0]
+    ch = e["next_safe_cost_change"]
+    assert ch["a"] == [-4.0, 1.0, -3.0] and ch["b"] == [1.0, 2.0, 0.0]
+    assert ch["differences"] == [-5.0, -1.0, -3.0] and ch["mean_difference"] == pytest.approx(-3.0)
+    assert ch["n_negative"] == 3
+    assert ch["t_pvalue"] == pytest.approx(stats.ttest_rel([-4, 1, -3], [1, 2, 0]).pvalue, rel=1e-10)
+    assert ch["bootstrap_ci95"] == pytest.approx([-5.0, -1.0])  # three values: [min, max] (as above)
+    (g,) = [m for m in s["mechanism"] if m["a"] == "G-MDGPS"]
+    assert g["b_at_k"]["b_least_safe_frac"] is None and g["next_safe_cost_change"]["differences"] == [0.0] * 3
+    late = s["groups"][f"planar3 | {name} | fitted"]["metrics"]["safe_cost_from_3"]["values"]
+    assert late == pytest.approx([16.0, 20.0, 9.0])
+    table = (tmp_path / "out" / "summary.md").read_text()
+    assert f"| planar3 | fitted | {name} vs MDGPS | 3 | 0.667 | 1 | 0.5 | -3 | 3 | [-5, -1] |" in table
+    assert "safe cost, iterations >= 3" in table
+
+
+def test_the_authors_options_name_variants_only_where_they_act():
+    assert plots.variant_name("dmdgps", 0, 6, "fixed", 0.1, {"multiplier_order": "paper", "rank_by": "cost"}) == \
+        "D-MDGPS"
+    assert plots.variant_name("bmdgps", 0, 6, "fixed", 0.1, {"dual_solver": "reference"}) == \
+        "B-MDGPS [reference solver]"
+    assert plots.variant_name("mdgps", 0, 6, "fixed", 0.1, {"rank_by": "safety"}) == "MDGPS"  # no g, no b
+    assert plots.variant_name("gmdgps", 0, 6, "relative 0.9/1.1") == "G-MDGPS (relative 0.9/1.1 bounds)"

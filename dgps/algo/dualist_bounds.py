@@ -11,7 +11,8 @@ constraint is slack and nu = 0. `constraint_scales` splits the KLs into those pa
 Schemes (`algo.dualist_bounds`):
 - "fixed": chi T and xi T (the authors' literal values; `preset=paper`).
 - "authors_scaled": the authors' scaling of the fixed bounds by the step multiplier and the cost
-  ratio of b to p (`adapted_dualist_bounds`).
+  ratio of b to p (`adapted_dualist_bounds`), from the second iteration on (the first keeps the
+  fixed bounds: their multipliers start at 1).
 - "relative": bounds relative to where the plain MDGPS step (the same eps, no good or bad)
   would end, p_plain, so that they bind by construction: chi_i = chi_rel KL(p_plain || g_i)
   (chi_rel < 1: the dualist update must end that much closer to g than MDGPS would) and
@@ -125,31 +126,41 @@ def adapted_dualist_bounds(
     cost_bad: torch.Tensor,
     cost_current: torch.Tensor,
     xi_ratio_range: tuple[float, float] = (0.1, 10.0),
+    bad_mult: tuple[float, float] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The authors' scaling of the dualist bounds (an option, off by default).
+    """The authors' scaling of the dualist bounds (an option, off by default; robolearn/algos/
+    dualism.py at 29f206b, docs/authors_scenario.md 2.4), chi, xi, step_mult, costs [M].
 
     chi_i <- chi * clip(5 step_mult_i, 0.1, 10): a larger trust region for pbar also allows more
-    distance from the good distribution; xi_i <- xi * clip(cost_bad / cost_current, ...): the worse
-    the bad distribution is compared with the current controller, the further away we must stay.
+    distance from the good distribution; xi_i <- xi * clip(clip(cost_bad / cost_current,
+    *xi_ratio_range), *bad_mult): the worse the bad distribution is compared with the current
+    controller, the further away we must stay. xi_ratio_range is their min/max_bad_rel_diff
+    (0.1, 10), bad_mult their min/max_bad_mult (algo.min_bad_mult, algo.max_bad_mult: 0.1, 3;
+    None: no second clip).
     """
     chi_i = chi * torch.clamp(5.0 * step_mult, 0.1, 10.0)
     ratio = cost_bad / torch.where(cost_current.abs() > 1e-12, cost_current, torch.full_like(cost_current, 1e-12))
     ratio = torch.where(torch.isfinite(ratio), ratio, torch.ones_like(ratio))
-    xi_i = xi * torch.clamp(ratio, *xi_ratio_range)
-    return chi_i, xi_i
+    mult = torch.clamp(ratio, *xi_ratio_range)
+    if bad_mult is not None:
+        mult = torch.clamp(mult, *bad_mult)
+    return chi_i, xi * mult
 
 
 def dualist_bounds(scheme: str, *, T: int, chi: float, xi: float, reference: LinearGaussianPolicy,
                    dynamics: LinearGaussianDynamics, good: LinearGaussianPolicy | None,
                    bad: LinearGaussianPolicy | None, chi_rel: torch.Tensor | float | None = None,
                    xi_rel: torch.Tensor | float | None = None, step_mult: torch.Tensor | None = None,
-                   cost_bad: torch.Tensor | None = None, cost_current: torch.Tensor | None = None
+                   cost_bad: torch.Tensor | None = None, cost_current: torch.Tensor | None = None,
+                   bad_mult: tuple[float, float] | None = None
                    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """(chi_i [M], xi_i [M]) totals over the horizon for the solver; None where good / bad is None.
 
     chi, xi: per-step bounds of the fixed schemes. reference: the policy the relative schemes
     measure from (the plain MDGPS step's solution). chi_rel, xi_rel (float or [M]): their
-    factors. step_mult, cost_bad, cost_current [M]: the authors' scaling.
+    factors. step_mult, cost_bad, cost_current [M], bad_mult: the authors' scaling
+    (`adapted_dualist_bounds`); without the costs (cost_current None: the first iteration, where
+    the authors' multipliers are 1) authors_scaled gives the fixed bounds.
     """
     if scheme not in SCHEMES:
         raise ValueError(f"algo.dualist_bounds: expected one of {SCHEMES}, got {scheme!r}")
@@ -157,8 +168,9 @@ def dualist_bounds(scheme: str, *, T: int, chi: float, xi: float, reference: Lin
     full = lambda v: torch.full((M,), float(v), dtype=torch.float64)  # noqa: E731
     if scheme in ("fixed", "authors_scaled"):
         chi_t, xi_t = full(chi * T), full(xi * T)
-        if scheme == "authors_scaled":
-            chi_t, xi_t = adapted_dualist_bounds(chi_t, xi_t, step_mult, cost_bad, cost_current)
+        if scheme == "authors_scaled" and cost_current is not None:
+            chi_t, xi_t = adapted_dualist_bounds(chi_t, xi_t, step_mult, cost_bad, cost_current,
+                                                 bad_mult=bad_mult)
         return (chi_t if good is not None else None), (xi_t if bad is not None else None)
     rel = lambda v: torch.as_tensor(v, dtype=torch.float64).expand(M).clone()  # noqa: E731
     chi_t = xi_t = None

@@ -1,9 +1,12 @@
 """Good and bad trajectory distributions g_i, b_i (Algorithm 1 step 6, docs/design.md section 3.10).
 
-Per condition the usable samples are ranked by total cost; g is fitted to the n_good lowest and
+Per condition the usable samples are ranked by total cost (algo.rank_by=cost) or by their
+safe-distance cost alone (rank_by=safety, `ranking_cost`); g is fitted to the n_good lowest and
 b to the n_b highest by the same per-t regression as pbar (dgps.policy.linearize), with a fixed
 covariance (default 0.03 I, the authors' value) or a floor on the fitted residual covariance.
 Ranking is a stable sort, so ties go to the lower sample index for both g and b.
+`fit_variant` is step 6 for a variant: which of g and b it fits, for its constraints and, with
+the authors' multiplier order, for the augmented cost.
 """
 from __future__ import annotations
 
@@ -16,7 +19,9 @@ from dgps.lqg import LinearGaussianPolicy
 from dgps.task.sampling import SampleBatch
 
 __all__ = ["rank_samples", "select_good_bad", "drop_worst_mask", "fit_trajectory_distribution", "fit_good_bad",
-           "recentred_local", "GOOD_BAD_MODELS"]
+           "recentred_local", "GOOD_BAD_MODELS", "RANK_BY", "sample_safe_cost", "ranking_cost", "fit_variant"]
+
+RANK_BY = ("cost", "safety")
 
 
 def _check_cost(cost: torch.Tensor, valid: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -180,3 +185,47 @@ def fit_good_bad(samples: SampleBatch, idx: torch.Tensor, model: str, cov: float
     if model == "local":
         return recentred_local(samples, idx, local)
     raise ValueError(f"algo.good_bad_model: expected one of {GOOD_BAD_MODELS}, got {model!r}")
+
+
+def sample_safe_cost(cost_model, x: torch.Tensor) -> torch.Tensor:
+    """Each sample's safe-distance cost, the safe term's part of its total cost value: x
+    [M, N, T, dX] -> [M, N], the sum over t of `cost_model.safe_cost_per_step(x)` (the configured
+    safe kind, weighted as `evaluate_trajectory` adds it)."""
+    return cost_model.safe_cost_per_step(x).sum(-1)
+
+
+def ranking_cost(samples: SampleBatch, cost_model, rank_by: str) -> torch.Tensor:
+    """What step 6 ranks the samples by (`select_good_bad`'s cost): "cost" the per-step costs
+    samples.cost [M, N, T] themselves; "safety" each sample's safe-distance cost [M, N]
+    (`sample_safe_cost`), except in a condition where it is 0 for every usable sample, which is
+    ranked by the total cost [M, N] (the authors' bad_costs, robolearn/algos/dualism.py
+    _update_good_samples / _update_bad_samples at 29f206b: "if this specific cost is zero, then use
+    the total cost"; docs/authors_scenario.md 2.4)."""
+    if rank_by == "cost":
+        return samples.cost
+    if rank_by != "safety":
+        raise ValueError(f"algo.rank_by: expected one of {RANK_BY}, got {rank_by!r}")
+    total = samples.cost.sum(-1).to(torch.float64)
+    safe = sample_safe_cost(cost_model, samples.x).to(total)
+    usable = samples.usable() & torch.isfinite(total)
+    none = (torch.where(usable, safe, torch.zeros_like(safe)) == 0).all(-1, keepdim=True)  # [M, 1]
+    return torch.where(none, total, safe)
+
+
+def fit_variant(samples: SampleBatch, cost_model, algo, local: LinearGaussianPolicy):
+    """Step 6 for the variant `algo` (AlgoConfig): (good, bad, good_idx, bad_idx, cost_good,
+    cost_bad). good / bad: g and b of the constraints the variant uses (None without); cost_good /
+    cost_bad: with algo.multiplier_order=authors, the g (b) that the bad (good) constraint's
+    multiplier weighs in the augmented cost where the variant has no good (bad) constraint of its
+    own (B-MDGPS: nu weighs -log g; dgps.lqg.sweep.multiplier_roles), else None. The samples are
+    ranked by `ranking_cost` (algo.rank_by) among the usable ones."""
+    good_idx, bad_idx = select_good_bad(ranking_cost(samples, cost_model, algo.rank_by), algo.n_good, algo.n_bad,
+                                        samples.usable())
+    def fit(idx):
+        return fit_good_bad(samples, idx, algo.good_bad_model, algo.good_bad_cov, local)
+    swapped = algo.multiplier_order == "authors"
+    good = fit(good_idx) if algo.use_good else None
+    bad = fit(bad_idx) if algo.use_bad else None
+    cost_good = fit(good_idx) if swapped and algo.use_bad and not algo.use_good else None
+    cost_bad = fit(bad_idx) if swapped and algo.use_good and not algo.use_bad else None
+    return good, bad, good_idx, bad_idx, cost_good, cost_bad

@@ -26,11 +26,12 @@ from dgps.algo import good_bad
 from dgps.algo.components import Components
 from dgps.algo.dualist_bounds import BoundState, adapt_relative_bounds, dualist_bounds
 from dgps.algo.execution import SerialExecution, collected_ahead, execution_for
-from dgps.algo.init_controller import init_pd_policy
+from dgps.algo.init_controller import initial_controller
 from dgps.algo.metrics import iteration_metrics
 from dgps.algo.step_size import update_step_mult
 from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.lqg.backends import laplace_costs
+from dgps.lqg.dual_reference import authors_update
 from dgps.policy.linearize import linearize_policy
 from dgps.policy.network import clip_precision, closed_form_covariance, supervised_step, supervised_targets
 from dgps.run.callbacks import PhaseTimer
@@ -57,12 +58,11 @@ class AlgoState:
 
 
 def initial_state(comp: Components) -> AlgoState:
-    """Step 1: p_i the PD-style controllers holding each training condition's start against gravity."""
+    """Step 1: p_i the PD-style controllers of `task.init` (holding each start against gravity, or the authors')."""
     cfg, task = comp.cfg, comp.task
     q0 = torch.stack([task.conditions[i].q0 for i in comp.train_ids.tolist()]).to(torch.float64)
     hold = comp.sim.bias(q0.to(comp.device), torch.zeros_like(q0).to(comp.device)).cpu()  # gravity at q0
-    local = init_pd_policy(q0, cfg.horizon, task.dX, cfg.task.init.kp, cfg.task.init.kd,
-                           cfg.task.init.variance, hold_torque=hold).to(comp.device)
+    local = initial_controller(cfg.task.init, q0, cfg.horizon, task.dX, hold_torque=hold).to(comp.device)
     M = task.n_train
     bounds = None
     if cfg.algo.dualist_bounds == "adaptive":
@@ -119,6 +119,8 @@ class GoodBad:
     bad: LinearGaussianPolicy | None = None
     good_idx: torch.Tensor | None = None
     bad_idx: torch.Tensor | None = None
+    cost_good: LinearGaussianPolicy | None = None  # g / b of the augmented cost alone (authors' multiplier
+    cost_bad: LinearGaussianPolicy | None = None  # order without that constraint: good_bad.fit_variant)
 
     @property
     def used(self) -> bool:
@@ -177,15 +179,12 @@ def fit_pbar(comp: Components, st: AlgoState, samples: SampleBatch) -> LinearGau
 
 
 def fit_good_bad(comp: Components, st: AlgoState, samples: SampleBatch) -> GoodBad:
-    """Step 6: g_i and b_i fitted to each condition's n_good best / n_bad worst usable samples
-    (section 3.10), only for the variants that use them."""
+    """Step 6: g_i and b_i fitted to each condition's n_good best / n_bad worst usable samples by
+    algo.rank_by (section 3.10), only for the variants that use them (`good_bad.fit_variant`)."""
     a = comp.cfg.algo
     if not (a.use_good or a.use_bad):
         return GoodBad()
-    good_idx, bad_idx = good_bad.select_good_bad(samples.cost, a.n_good, a.n_bad, samples.usable())
-    fit_one = lambda idx: good_bad.fit_good_bad(samples, idx, a.good_bad_model, a.good_bad_cov, st.local)  # noqa: E731
-    return GoodBad(fit_one(good_idx) if a.use_good else None, fit_one(bad_idx) if a.use_bad else None,
-                   good_idx, bad_idx)
+    return GoodBad(*good_bad.fit_variant(samples, comp.task.cost, a, st.local))
 
 
 def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodBad, pbar: LinearGaussianPolicy,
@@ -196,7 +195,7 @@ def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
     the adaptive bounds moved by the last update's effect, the expected costs of authors_scaled.
     Every Laplace expected cost this step needs is batched in one `laplace_costs`."""
     a, T = comp.cfg.algo, comp.cfg.horizon
-    adapt = a.dualist_bounds == "authors_scaled" and gb.used
+    adapt = a.dualist_bounds == "authors_scaled" and gb.used and st.iteration > 0  # iteration 0: fixed (authors')
     triples = {}
     if st.prev is not None:
         p = st.prev
@@ -233,7 +232,8 @@ def relative_reference(comp: Components, st: AlgoState, samples: SampleBatch, gb
     reference = _keep_failed(plain.policy, st.local, ok)
     if a.good_bad_model == "local":
         recentre = lambda p, idx: None if p is None else good_bad.recentred_local(samples, idx, reference)  # noqa: E731
-        gb = GoodBad(recentre(gb.good, gb.good_idx), recentre(gb.bad, gb.bad_idx), gb.good_idx, gb.bad_idx)
+        gb = GoodBad(recentre(gb.good, gb.good_idx), recentre(gb.bad, gb.bad_idx), gb.good_idx, gb.bad_idx,
+                     recentre(gb.cost_good, gb.good_idx), recentre(gb.cost_bad, gb.bad_idx))
     return reference, gb
 
 
@@ -249,11 +249,12 @@ def solve_local(comp: Components, st: AlgoState, gb: GoodBad, step: StepSize, pb
         a.dualist_bounds, T=T, chi=a.chi, xi=a.xi, reference=reference, dynamics=dyn, good=gb.good, bad=gb.bad,
         chi_rel=a.chi_rel if bounds is None else bounds.chi_rel,
         xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step.step_mult,
-        cost_bad=step.cost_bad, cost_current=step.cost_current)
-    res = dualist_update(dyn, cost, pbar, gb.good, gb.bad, eps=step.eps, chi=chi, xi=xi, max_omega=a.max_omega,
-                         max_nu=a.max_nu, eta_init=st.eta, infeasible=a.dual_fallback, kl_tol=a.kl_tol,
-                         backend=comp.accel.sweep,
-                         **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
+        cost_bad=step.cost_bad, cost_current=step.cost_current, bad_mult=(a.min_bad_mult, a.max_bad_mult))
+    res = (dualist_update if a.dual_solver == "batched" else authors_update)(  # reference: the authors' scheme
+        dyn, cost, pbar, gb.good, gb.bad, eps=step.eps, chi=chi, xi=xi, max_omega=a.max_omega, max_nu=a.max_nu,
+        eta_init=st.eta, infeasible=a.dual_fallback, kl_tol=a.kl_tol, backend=comp.accel.sweep,
+        multiplier_order=a.multiplier_order, cost_good=gb.cost_good, cost_bad=gb.cost_bad,
+        **({"omega_init": st.omega, "nu_init": st.nu} if a.warm_multipliers else {}))
     ok = res.ok if res.ok is not None else torch.ones(M, dtype=torch.bool)
     if bounds is not None:  # what the adaptive rule judges at the next iteration
         bounds = BoundState(bounds.chi_rel, bounds.xi_rel, bounds.last_cost,
@@ -263,7 +264,7 @@ def solve_local(comp: Components, st: AlgoState, gb: GoodBad, step: StepSize, pb
         return torch.where(ok.cpu(), solved.cpu(), solved.cpu() if last is None else last.cpu())
 
     return LocalSolve(_keep_failed(res.policy, st.local, ok), res, ok, chi, xi, gb, bounds,
-                      warm(res.eta, st.eta), warm(res.omega, st.omega), warm(res.nu, st.nu))
+                      *(warm(v, last) for v, last in zip(res.warm_start, (st.eta, st.omega, st.nu))))
 
 
 def supervised_update(comp: Components, samples: SampleBatch, local: LinearGaussianPolicy,

@@ -73,6 +73,7 @@ import torch
 
 from dgps.lqg.backends import resolve_backend, sweep_backend
 from dgps.lqg.forward import check_pair
+from dgps.lqg.sweep import MULTIPLIER_ORDERS
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["dualist_update", "DualistResult", "evaluate_multipliers", "KL_TOL"]
@@ -110,6 +111,14 @@ class DualistResult:
     fallback: list[str] = field(default_factory=list)
     status: list[str] = field(default_factory=list)
     ok: torch.Tensor | None = None  # backward pass succeeded at the chosen multipliers
+    # (eta, omega, nu) [M] the solver hands to the next iteration where they are not the ones
+    # above (the authors' scheme, dgps.lqg.dual_reference.authors_update: one Adam step further)
+    next_multipliers: tuple | None = None
+
+    @property
+    def warm_start(self) -> tuple:
+        """(eta, omega, nu) [M] for the next iteration's warm start."""
+        return self.next_multipliers if self.next_multipliers is not None else (self.eta, self.omega, self.nu)
 
 
 class _Problem:
@@ -121,14 +130,20 @@ class _Problem:
     their root condition index).
     """
 
-    def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi, backend: str = "torch"):
+    def __init__(self, dyn, cost, prior, good, bad, eps, chi, xi, backend: str = "torch",
+                 multiplier_order: str = "paper", cost_good=None, cost_bad=None):
         self.dyn, self.cost, self.prior, self.good, self.bad = dyn, cost, prior, good, bad
         self.eps, self.chi, self.xi = eps, chi, xi
+        # the g and b of the augmented cost (`dgps.lqg.sweep.multiplier_roles`): the constraints'
+        # own, or (multiplier_order "authors") the cost-only g / b that nu / omega weigh there
+        self.multiplier_order = multiplier_order
+        self.pull = good if good is not None else cost_good
+        self.push = bad if bad is not None else cost_bad
         self.counter = [0]  # sweeps, shared with the subsets made by `select`
         self.candidates = [0]  # candidate evaluations (LQG passes), shared likewise
         self._root_idx = torch.arange(dyn.M, device=dyn.F.device)
-        self._ref_cols = {"good": 1 if good is not None else None,
-                          "bad": (2 if good is not None else 1) if bad is not None else None}
+        self._ref_cols = {"good": 1 if self.pull is not None else None,
+                          "bad": (2 if self.pull is not None else 1) if self.push is not None else None}
         # the callers resolve "auto" (`resolve_backend`); any other name is the torch sweep
         self.sweep = sweep_backend("warp" if backend == "warp" else "torch")(self)
 
@@ -141,6 +156,9 @@ class _Problem:
         out = object.__new__(_Problem)
         out.dyn, out.cost, out.prior, out.good = s(self.dyn), s(self.cost), s(self.prior), s(self.good)
         out.bad = None if drop_bad else s(self.bad)
+        out.multiplier_order, out.pull = self.multiplier_order, s(self.pull)
+        # without xi, nu = 0: the paper's -nu P(b) term goes; the authors' omega still weighs b
+        out.push = None if (drop_bad and self.multiplier_order == "paper") else s(self.push)
         out.eps = self.eps[idx]
         out.chi = None if self.chi is None else self.chi[idx]
         out.xi = None if (self.xi is None or drop_bad) else self.xi[idx]
@@ -465,9 +483,13 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
         uw = Wu[:, :, None].expand(m, nw, nn).reshape(m, nw * nn)
         un = Nu[:, None, :].expand(m, nw, nn).reshape(m, nw * nn)
         omega, nu = _multiplier(uw, cap_w), _multiplier(un, cap_n)
-        # predicted eta of each pair: keep D = eta + omega - nu of the reference point
+        # predicted eta of each pair: keep D (eta + omega - nu; with the authors' order
+        # eta + nu - omega) of the reference point
         e_ref = center_eta.exp()[:, None]
-        guess = (e_ref + (nu - ref_n[:, None]) - (omega - ref_w[:, None])).clamp(min=0.1 * e_ref)
+        if prob.multiplier_order == "paper":
+            guess = (e_ref + (nu - ref_n[:, None]) - (omega - ref_w[:, None])).clamp(min=0.1 * e_ref)
+        else:
+            guess = (e_ref - (nu - ref_n[:, None]) + (omega - ref_w[:, None])).clamp(min=0.1 * e_ref)
         lo = (guess.log() - span).clamp(min=math.log(opt["min_eta"]))
         hi = (guess.log() + span).clamp(max=math.log(opt["max_eta"]))
         o = dict(opt, n_eta=opt["n_eta_pair"])
@@ -544,16 +566,20 @@ def _box_kkt(pt, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torc
 
 
 def evaluate_multipliers(dynamics, cost, prior, good=None, bad=None, eta=None, omega=None,
-                         nu=None, backend: str = "auto"):
+                         nu=None, backend: str = "auto", multiplier_order: str = "paper",
+                         cost_good=None, cost_bad=None):
     """Lagrangian minimizers for multipliers [M, C] (one sweep): (stats dict of [M, C], BatchedPolicy).
 
     Stats: kl_prior, kl_good, kl_bad, cost (expected cost), dual (dual function value, with
     eps = chi = xi = 0, i.e. the Lagrangian without the constant terms), ok.
+    multiplier_order, cost_good, cost_bad: as in `dualist_update`.
     """
     M = dynamics.M
+    _check_order(multiplier_order, good, bad, cost_good, cost_bad)
     z = torch.zeros(M, dtype=dynamics.F.dtype, device=dynamics.F.device)
     prob = _Problem(dynamics, cost, prior, good, bad, z, z if good is not None else None,
-                    z if bad is not None else None, resolve_backend(backend, dynamics.F))
+                    z if bad is not None else None, resolve_backend(backend, dynamics.F),
+                    multiplier_order, cost_good, cost_bad)
     zero = torch.zeros_like(eta)
     return prob.evaluate(eta, zero if omega is None else omega, zero if nu is None else nu)
 
@@ -568,7 +594,9 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    warm_eta_decades: float = 1.5, max_eta_sweeps: int = 12,
                    max_rounds: int = 8, grid: int = 3, pair_eta_decades: float = 1.0,
                    max_candidates: int = 4096, infeasible: str = "relax",
-                   backend: str = "auto", condition_block: int | None = None) -> DualistResult:
+                   backend: str = "auto", condition_block: int | None = None,
+                   multiplier_order: str = "paper", cost_good: LinearGaussianPolicy | None = None,
+                   cost_bad: LinearGaussianPolicy | None = None) -> DualistResult:
     """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
 
     dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
@@ -594,9 +622,17 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     once on a GPU). The stacked quadratic terms are [M, T, 4, dZ + 1, dZ + 1] (about 1 MB per
     condition and term at T = 500), so at M = 1024 one piece would hold several GiB; the results
     are the same either way, since conditions do not interact.
+    multiplier_order: "paper" (the augmented cost of docs/design.md 3.4) or "authors" (their
+    code's swap, `dgps.lqg.sweep.multiplier_roles`: nu weighs -log g, omega -log b, D = eta + nu
+    - omega), the dual updates unchanged (omega from KL_good - chi, nu from xi - KL_bad). The
+    swapped cost is no Lagrangian of the problem, so the KLs need not be monotone in omega and
+    nu: the search still returns, with `feasible` / `status` measured on the exact KLs of the
+    multipliers it chose. cost_good / cost_bad ("authors" only): the g (b) that nu (omega)
+    weighs without a good (bad) constraint, required when bad (good) is given without good (bad).
     """
+    _check_order(multiplier_order, good, bad, cost_good, cost_bad)
     check_pair(prior, dynamics)
-    for n, q in (("good", good), ("bad", bad)):
+    for n, q in (("good", good), ("bad", bad), ("cost_good", cost_good), ("cost_bad", cost_bad)):
         if q is not None:
             try:
                 check_pair(q, dynamics)
@@ -634,18 +670,35 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                n_eta_pair=int(n_eta_pair), n_eta_warm=int(n_eta_warm),
                warm_eta_decades=float(warm_eta_decades), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
-               max_candidates=int(max_candidates), infeasible=infeasible)
+               max_candidates=int(max_candidates), infeasible=infeasible,
+               multiplier_order=multiplier_order)
     backend = resolve_backend(backend, like)
     if M <= condition_block:
         return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend,
-                            omega_init, nu_init)
+                            omega_init, nu_init, cost_good, cost_bad)
     eta0, w0, n0 = (_per_condition(v, M, like) for v in (eta_init, omega_init, nu_init))
     part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
     return _concat_results([
         _solve_block(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b), eps_t[a:b],
                      part(chi_t, a, b), part(xi_t, a, b), part(eta0, a, b), opt, backend,
-                     part(w0, a, b), part(n0, a, b))
+                     part(w0, a, b), part(n0, a, b), part(cost_good, a, b), part(cost_bad, a, b))
         for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
+
+
+def _check_order(order: str, good, bad, cost_good, cost_bad) -> None:
+    """ValueError unless `order` is a multiplier order and the cost-only g / b fit it: given only
+    with "authors", and there required where the other constraint's multiplier weighs them."""
+    if order not in MULTIPLIER_ORDERS:
+        raise ValueError(f"multiplier_order: expected one of {MULTIPLIER_ORDERS}, got {order!r}")
+    if order == "paper" and (cost_good is not None or cost_bad is not None):
+        raise ValueError("cost_good, cost_bad: only with multiplier_order='authors' (the paper's "
+                         "cost weighs g and b by their own constraints' multipliers)")
+    if order == "authors" and bad is not None and good is None and cost_good is None:
+        raise ValueError("cost_good: required with multiplier_order='authors' and bad without good "
+                         "(nu weighs -log g in the authors' augmented cost)")
+    if order == "authors" and good is not None and bad is None and cost_bad is None:
+        raise ValueError("cost_bad: required with multiplier_order='authors' and good without bad "
+                         "(omega weighs -log b in the authors' augmented cost)")
 
 
 def _per_condition(v, M: int, like: torch.Tensor) -> torch.Tensor | None:
@@ -665,10 +718,11 @@ def _eta_bracket(eta_init, M: int, opt: dict, like: torch.Tensor, decades: float
 
 
 def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt: dict,
-                 backend: str, omega_init=None, nu_init=None) -> DualistResult:
+                 backend: str, omega_init=None, nu_init=None, cost_good=None, cost_bad=None) -> DualistResult:
     """Steps 0-4 of the module docstring for one block of conditions (arguments checked)."""
     M, like = dynamics.M, dynamics.F
-    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, backend)
+    prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, backend,
+                    opt["multiplier_order"], cost_good, cost_bad)
     dt, dev = like.dtype, like.device
     log_eta = torch.zeros(M, dtype=dt, device=dev)
     omega = torch.zeros(M, dtype=dt, device=dev)

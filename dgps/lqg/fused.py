@@ -20,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from dgps.lqg.backward import BatchedPolicy, augmented_dynamics, finish_policy
+from dgps.lqg.sweep import multiplier_roles
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["FusedSweep", "WarpSweep", "warp_expected_cost", "available", "cpu_threads", "set_cpu_threads"]
@@ -186,7 +187,8 @@ class WarpSweep:
     name = "warp"
 
     def __init__(self, prob):
-        refs = [prob.prior] + [q for q in (prob.good, prob.bad) if q is not None]
+        # the augmented cost's references as in TorchSweep: pbar, then the g and b it weighs
+        refs = [prob.prior] + [q for q in (prob.pull, prob.push) if q is not None]
         self.fused = FusedSweep(prob.dyn, prob.cost, refs)
 
     def for_subset(self, prob) -> "WarpSweep":
@@ -194,18 +196,20 @@ class WarpSweep:
 
     def __call__(self, prob, eta, omega, nu, rows: torch.Tensor, want_policy: bool):
         m, C = eta.shape
-        D = eta + omega - nu
+        # the divisor and the weights of -log g / -log b in the problem's multiplier order
+        # (dgps.lqg.sweep.multiplier_roles; paper: D = eta + omega - nu, omega, -nu)
+        D, w_g, w_b = multiplier_roles(eta, omega, nu, prob.multiplier_order)
         valid = D > 0
         Ds = torch.where(valid, D, torch.ones_like(D))
         zero = torch.zeros_like(eta)
         jg, jb = prob._ref_cols["good"], prob._ref_cols["bad"]  # reference index in the root
-        use_g = jg is not None and prob.good is not None
+        use_g = jg is not None and prob.good is not None  # the constraints' KLs
         use_b = jb is not None and prob.bad is not None
         cols = [torch.ones_like(eta), eta] + [zero] * (self.fused.n_refs - 1)
-        if use_g:
-            cols[1 + jg] = omega
-        if use_b:
-            cols[1 + jb] = -nu
+        if jg is not None and prob.pull is not None:
+            cols[1 + jg] = w_g
+        if jb is not None and prob.push is not None:
+            cols[1 + jb] = w_b
         w = torch.stack(cols, -1) / Ds.unsqueeze(-1)
         cand_m = prob._root_idx[rows][:, None].expand(m, C).reshape(-1)
         kl, cost, ok, bp = self.fused.run(cand_m, w.reshape(m * C, -1), valid.reshape(-1), want_policy)

@@ -17,12 +17,20 @@ from dgps.lqg.backward import BatchedPolicy, backward_pass_batched, stack_terms
 from dgps.lqg.forward import expected_cost_batched, state_marginals
 from dgps.lqg.kl import kl_terms, policy_log_density_quadratic
 
-__all__ = ["SweepBackend", "TorchSweep", "term_weights"]
+__all__ = ["SweepBackend", "TorchSweep", "term_weights", "multiplier_roles", "MULTIPLIER_ORDERS"]
+
+# Which multiplier weighs which reference in the augmented cost (docs/authors_scenario.md 2.5):
+# "paper" [C + eta P(pbar) + omega P(g) - nu P(b)] / (eta + omega - nu), the Lagrangian of
+# section 3.4; "authors" the authors' code, whose call and signature of compute_traj_cost swap
+# omega and nu: [C + eta P(pbar) + nu P(g) - omega P(b)] / (eta + nu - omega). Either way omega
+# keeps the good constraint's dual update and nu the bad one's.
+MULTIPLIER_ORDERS = ("paper", "authors")
 
 
 class SweepBackend(Protocol):
     """One batched sweep of the dual solver over a problem `prob` (`dgps.lqg.dual._Problem`:
-    dyn, cost, prior, good, bad, all M-batched; good / bad may be None).
+    dyn, cost, prior, good, bad, all M-batched; good / bad may be None; pull / push the g and b
+    of the augmented cost, multiplier_order who weighs them: `multiplier_roles`).
 
     Built once per problem from `prob`; `for_subset` gives the sweep of a problem made by
     `prob.select` (same data, a subset of the conditions, maybe without bad). `__call__` takes
@@ -39,18 +47,30 @@ class SweepBackend(Protocol):
                  rows: torch.Tensor, want_policy: bool) -> tuple[dict, BatchedPolicy | None]: ...
 
 
-def term_weights(eta, omega, nu, with_good: bool, with_bad: bool):
+def multiplier_roles(eta, omega, nu, order: str = "paper"):
+    """(D, w_g, w_b) [...]: the divisor and the (undivided) weights of -log g and -log b for
+    multipliers [...] in `order` (MULTIPLIER_ORDERS): "paper" D = eta + omega - nu, w_g = omega,
+    w_b = -nu; "authors" D = eta + nu - omega, w_g = nu, w_b = -omega."""
+    if order == "paper":
+        return eta + omega - nu, omega, -nu
+    if order == "authors":
+        return eta + nu - omega, nu, -omega
+    raise ValueError(f"multiplier_order: expected one of {MULTIPLIER_ORDERS}, got {order!r}")
+
+
+def term_weights(eta, omega, nu, with_good: bool, with_bad: bool, order: str = "paper"):
     """(w [..., n_terms], valid): the weights of the cost and of each -log q term, divided by
-    D = eta + omega - nu (valid where D > 0; elsewhere divided by 1): [1, eta, omega, -nu] / D,
-    without the omega / -nu column when good / bad is not given."""
-    D = eta + omega - nu
+    D (valid where D > 0; elsewhere divided by 1): [1, eta, w_g, w_b] / D with D, w_g, w_b of
+    `multiplier_roles` (paper: [1, eta, omega, -nu] / (eta + omega - nu)), without the w_g / w_b
+    column when no g / b term is in the cost."""
+    D, w_g, w_b = multiplier_roles(eta, omega, nu, order)
     valid = D > 0
     Ds = torch.where(valid, D, torch.ones_like(D))
     cols = [torch.ones_like(eta), eta]
     if with_good:
-        cols.append(omega)
+        cols.append(w_g)
     if with_bad:
-        cols.append(-nu)
+        cols.append(w_b)
     return torch.stack(cols, -1) / Ds.unsqueeze(-1), valid
 
 
@@ -62,7 +82,10 @@ class TorchSweep:
 
     @torch.no_grad()  # the problem's data are constants (the fused sweep detaches them too)
     def __init__(self, prob):
-        refs = [prob.prior] + [q for q in (prob.good, prob.bad) if q is not None]
+        # the references of the augmented cost: pbar, then g and b where a multiplier weighs
+        # them (prob.pull / prob.push: the constraints' g and b, or with the authors' order the
+        # g (b) that nu (omega) weighs without a good (bad) constraint)
+        refs = [prob.prior] + [q for q in (prob.pull, prob.push) if q is not None]
         self.stacked = stack_terms(prob.cost, [policy_log_density_quadratic(q) for q in refs], prob.dyn.dX)
 
     def for_subset(self, prob) -> "TorchSweep":
@@ -73,7 +96,8 @@ class TorchSweep:
         view = lambda o: None if o is None else o.select(rows)  # noqa: E731
         dyn, prior, good, bad, cost = (view(o) for o in (prob.dyn, prob.prior, prob.good,
                                                           prob.bad, prob.cost))
-        w, valid = term_weights(eta, omega, nu, good is not None, bad is not None)
+        w, valid = term_weights(eta, omega, nu, prob.pull is not None, prob.push is not None,
+                                prob.multiplier_order)
         bp = backward_pass_batched(dyn, self.stacked[rows], w, valid)
         mu, S = state_marginals(bp.K, bp.k, bp.cov, dyn, batch_dims=1)
         args = (bp.K, bp.k, bp.cov, bp.logdet, mu, S)

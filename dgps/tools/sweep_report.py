@@ -24,6 +24,15 @@ Conventions (also in summary.json["conventions"]):
   t-test (scipy.stats.ttest_rel) and a percentile bootstrap of the mean difference. Learning
   speed is paired as "iterations to 0.1 m / 0.05 m (train), censored": a run that never gets
   there counts as the number of iterations compared, a lower bound, so no seed leaves the pair.
+- the paper's iteration-3 mechanism (MECHANISM_ITERATION, the 0-based `iteration` value 3):
+  "safe_cost_from_3" is the cumulative safe cost of the iterations >= 3 (per group and paired);
+  summary.json["mechanism"] pairs every variant with MDGPS on whether its b sample at iteration 3
+  is the least safe (b_least_safe_frac, n_b_touch, b_safe_share of algo.safety_metrics runs) and
+  whether the safe cost of the next iteration falls relative to MDGPS: per seed
+  (safe[4] - safe[3]) of the variant minus that of MDGPS, tested as the paired metrics.
+- variants: algo.multiplier_order, algo.rank_by and algo.dual_solver other than their defaults
+  name a variant of their own ("D-MDGPS [authors order, safety ranking]"); MDGPS, which has
+  neither g nor b, keeps its name.
 """
 from __future__ import annotations
 
@@ -44,7 +53,7 @@ THRESHOLD_M = 0.1
 THRESHOLD_PRECISE_M = 0.05  # the learning targets' tighter threshold (bench.learning)
 N_BOOTSTRAP = 10000
 BOOTSTRAP_SEED = 0
-VARIANT_NAMES = {"mdgps": "MDGPS", "bmdgps": "B-MDGPS", "dmdgps": "D-MDGPS"}
+VARIANT_NAMES = {"mdgps": "MDGPS", "bmdgps": "B-MDGPS", "dmdgps": "D-MDGPS", "gmdgps": "G-MDGPS"}
 MAIN_VARIANTS = ("MDGPS", "B-MDGPS", "D-MDGPS")
 # Paper figure numbers per task: (safe cost, final distance); Fig. 2 exists for planar3 only.
 FIG_NUMBERS = {"planar3": {"drop": "fig2", "safe": "fig3", "dist": "fig4"},
@@ -53,6 +62,12 @@ SUFFIX_NAMES = {"drop": "drop_worst", "safe": "safe_cost", "dist": "final_distan
 # the dual solver's default relative tolerance (dgps.lqg.dual.KL_TOL; not imported, so that this
 # module needs no torch); runs solved to another algo.kl_tol are variants of their own
 KL_TOL = 0.1
+# the paper's Fig. 3 mechanism: MDGPS's safe cost peaks at iteration 3; the 0-based `iteration`
+# value from which "safe_cost_from_3" sums and at which the mechanism test looks at b
+MECHANISM_ITERATION = 3
+# the defaults of the authors' options (conf/config.yaml); another value names a variant
+OPTION_DEFAULTS = {"multiplier_order": "paper", "rank_by": "cost", "dual_solver": "batched"}
+OPTION_LABELS = {"multiplier_order": "{} order", "rank_by": "{} ranking", "dual_solver": "{} solver"}
 _FOLDER_RE = re.compile(r"^\d+_(?P<task>[^_]+)_(?P<algo>.+)_(?P<dyn>fitted|analytic)_s(?P<seed>-?\d+)$")
 
 
@@ -70,10 +85,11 @@ class Run:
     n_rows: int
     bounds: str = "fixed"
     kl_tol: float = KL_TOL
+    options: dict = field(default_factory=dict)  # algo.multiplier_order / rank_by / dual_solver
 
     @property
     def variant(self) -> str:
-        return variant_name(self.algo, self.drop_worst, self.samples, self.bounds, self.kl_tol)
+        return variant_name(self.algo, self.drop_worst, self.samples, self.bounds, self.kl_tol, self.options)
 
 
 @dataclass
@@ -101,20 +117,25 @@ class Group:
 
 
 def variant_name(algo: str, drop_worst: int, samples: int | None, bounds: str = "fixed",
-                 kl_tol: float = KL_TOL) -> str:
-    """Display name; B-/D-MDGPS with a bound scheme other than the authors' fixed bounds get it
+                 kl_tol: float = KL_TOL, options: dict | None = None) -> str:
+    """Display name; B-/D-/G-MDGPS with a bound scheme other than the authors' fixed bounds get it
     in parentheses (algo.dualist_bounds), and any variant solved to another KL tolerance than
     the default (algo.kl_tol) gets "tol <value>": "D-MDGPS (relative 0.95/1.05 tol 0.02 bounds)",
-    "MDGPS (tol 0.02)"."""
+    "MDGPS (tol 0.02)". A variant with g or b whose `options` (multiplier_order, rank_by,
+    dual_solver) differ from OPTION_DEFAULTS gets them in brackets: "D-MDGPS [authors order]"."""
     tol = "" if kl_tol == KL_TOL else f"tol {kl_tol:g}"
     if algo == "mdgps_drop_worst":
         name = f"MDGPS no {drop_worst}/{samples if samples is not None else '?'} worst"
         return f"{name} ({tol})" if tol else name
     name = VARIANT_NAMES.get(algo, algo)
-    if algo in ("bmdgps", "dmdgps") and (bounds != "fixed" or tol):
+    if algo in ("bmdgps", "dmdgps", "gmdgps") and (bounds != "fixed" or tol):
         name += f" ({' '.join(s for s in (bounds if bounds != 'fixed' else '', tol) if s)} bounds)"
     elif tol:
         name += f" ({tol})"
+    extra = [OPTION_LABELS[k].format(v) for k, v in sorted((options or {}).items())
+             if k in OPTION_DEFAULTS and v != OPTION_DEFAULTS[k]]
+    if extra and algo in ("bmdgps", "dmdgps", "gmdgps"):
+        name += f" [{', '.join(extra)}]"
     return name
 
 
@@ -141,7 +162,8 @@ def _identity(run_dir: Path) -> dict:
                     "drop_worst": int(algo.get("drop_worst", 0) or 0),
                     "dynamics": str(cfg["dynamics"]["kind"]), "seed": int(cfg["seed"]),
                     "samples": int(cfg["samples"]) if cfg.get("samples") is not None else None,
-                    "bounds": _bound_scheme(algo), "kl_tol": float(algo.get("kl_tol", KL_TOL))}
+                    "bounds": _bound_scheme(algo), "kl_tol": float(algo.get("kl_tol", KL_TOL)),
+                    "options": {k: str(algo[k]) for k in OPTION_DEFAULTS if k in algo}}
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{cfg_path}: missing or bad field ({exc!r}); expected task.name, "
                              "algo.name, algo.drop_worst, dynamics.kind, seed, samples") from exc
@@ -239,6 +261,9 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
     out["peak_safe_cost"] = _finite(np.max(safe)) if safe is not None else None
     out["peak_safe_cost_iteration"] = int(it[int(np.argmax(safe))]) if safe is not None else None
     out["n_touch_total"] = _finite(np.sum(touch)) if touch is not None else None
+    # the paper's mechanism acts from iteration 3 on: the safe cost of those iterations
+    late = it >= MECHANISM_ITERATION
+    out["safe_cost_from_3"] = _finite(np.sum(safe[late])) if safe is not None and late.any() else None
     for split in ("train", "test"):
         d = get(f"final_dist_{split}")
         out[f"iters_to_0.1_{split}"] = iters_within(d, THRESHOLD_M) if d is not None else None
@@ -257,12 +282,14 @@ def run_scalars(run: Run, n: int) -> dict[str, float | int | None]:
 
 METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "peak_safe_cost_iteration",
            "iters_to_0.1_train", "iters_to_0.1_test", "final_dist_train", "final_dist_test",
-           "seconds_per_iteration")
+           "seconds_per_iteration", "safe_cost_from_3")
 # per-iteration fractions of conditions (metrics.csv, dgps.algo.dualist_bounds.constraint_activity)
 ACTIVITY = ("good_active_frac", "good_met_frac", "good_capped_frac", "bad_active_frac", "bad_met_frac",
             "bad_capped_frac")
 PAIRED_METRICS = ("cum_safe_cost", "n_touch_total", "peak_safe_cost", "final_dist_train", "final_dist_test",
-                  "iters_to_0.1_train_censored", "iters_to_0.05_train_censored")
+                  "iters_to_0.1_train_censored", "iters_to_0.05_train_censored", "safe_cost_from_3")
+# the iteration-3 columns of algo.safety_metrics runs (dgps/algo/metrics.py safety_metrics)
+MECHANISM_COLUMNS = ("b_least_safe_frac", "n_b_touch", "b_safe_share")
 
 
 def summarize_group(g: Group) -> dict:
@@ -325,6 +352,59 @@ def paired(a: Group, b: Group) -> dict | None:
         out[m] = {"a": va, "b": vb, "differences": d.tolist(), "mean_difference": float(d.mean()),
                   "t_pvalue": p, "bootstrap_ci95": bootstrap_mean_ci(d) if d.size >= 2 else None,
                   "n_bootstrap": N_BOOTSTRAP, "bootstrap_seed": BOOTSTRAP_SEED}
+    return out
+
+
+def _row_at(run: Run, name: str, iteration: int, n: int) -> float | None:
+    """Column `name` of `run` at the row whose `iteration` is `iteration` (within its first n rows);
+    None where the run lacks the column or the row, or the value is not finite."""
+    if name not in run.columns:
+        return None
+    it = run.columns.get("iteration", np.arange(run.n_rows))[:n]
+    rows = np.nonzero(it == iteration)[0]
+    return _finite(run.columns[name][rows[0]]) if rows.size else None
+
+
+def _paired_entry(va: list, vb: list | None = None) -> dict:
+    """The statistics of `paired` for per-seed values va (and vb: then of va - vb)."""
+    from scipy import stats
+
+    xa = np.asarray(va, dtype=float)
+    d = xa if vb is None else xa - np.asarray(vb, dtype=float)
+    p = None
+    if d.size >= 2 and np.ptp(d) > 0:
+        p = float(stats.ttest_1samp(d, 0.0).pvalue)
+    return {"differences": d.tolist(), "mean_difference": float(d.mean()), "n_negative": int((d < 0).sum()),
+            "t_pvalue": p, "bootstrap_ci95": bootstrap_mean_ci(d) if d.size >= 2 else None,
+            "n_bootstrap": N_BOOTSTRAP, "bootstrap_seed": BOOTSTRAP_SEED}
+
+
+def mechanism(a: Group, b: Group, k: int = MECHANISM_ITERATION) -> dict | None:
+    """The paper's iteration-k mechanism of variant a against MDGPS b over their shared seeds:
+    "b_at_k", per seed the MECHANISM_COLUMNS of a at iteration k (is its b sample the least
+    safe, did it touch the obstacle, its safe-cost share; None without algo.safety_metrics), with
+    their mean over seeds; "next_safe_cost_change": per seed (safe[k + 1] - safe[k]) of a minus
+    that of b, its mean, the seeds where it is negative (a's safe cost fell relative to MDGPS's),
+    the one-sample t-test of the mean against 0 (the paired t-test) and the bootstrap interval.
+    None when no seed is shared or the runs end before iteration k + 1."""
+    ra, rb = {r.seed: r for r in a.runs}, {r.seed: r for r in b.runs}
+    seeds = sorted(set(ra) & set(rb))
+    n = min(a.n_iterations, b.n_iterations)
+    if not seeds:
+        return None
+    change = {}
+    for side, runs in (("a", ra), ("b", rb)):
+        vals = [(_row_at(runs[s], "safe_cost_total", k + 1, n), _row_at(runs[s], "safe_cost_total", k, n))
+                for s in seeds]
+        if any(v is None for pair in vals for v in pair):
+            return None
+        change[side] = [x - y for x, y in vals]
+    out = {"task": a.task, "dynamics": a.dynamics, "a": a.variant, "b": b.variant, "seeds": seeds,
+           "iteration": k, "b_at_k": {}}
+    for col in MECHANISM_COLUMNS:
+        vals = [_row_at(ra[s], col, k, n) for s in seeds]
+        out["b_at_k"][col] = None if any(v is None for v in vals) else {"values": vals, "mean": float(np.mean(vals))}
+    out["next_safe_cost_change"] = dict(_paired_entry(change["a"], change["b"]), a=change["a"], b=change["b"])
     return out
 
 
@@ -394,9 +474,9 @@ def make_figures(groups: list[Group], out: Path) -> tuple[list[str], list[str]]:
             written.append(_save(fig, out / _fig_name(task, "drop", dyn)).name)
         else:
             skipped.append(f"{_fig_name(task, 'drop', dyn)}: needs MDGPS and an 'MDGPS no k/N worst' group")
-        # MDGPS, B-MDGPS, D-MDGPS, then the same variants with other bound schemes
+        # MDGPS, B-MDGPS, D-MDGPS, then the same variants with other bound schemes or options, and G-MDGPS
         main = [v for v in MAIN_VARIANTS if v in vs] + sorted(
-            v for v in vs if v.startswith(("B-MDGPS (", "D-MDGPS (")))
+            v for v in vs if v.startswith(("B-MDGPS ", "D-MDGPS ", "G-MDGPS")))
         active = [v for v in main if any(vs[v].curve(c) is not None for c in ACTIVITY)]
         if active:
             fig, ax = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
@@ -510,7 +590,34 @@ def markdown_table(summary: dict) -> str:
                 pv = "n/a" if e["t_pvalue"] is None else f"{e['t_pvalue']:.3g}"
                 lines.append(f"| {p['task']} | {p['dynamics']} | {p['a']} - {p['b']} "
                              f"| {len(p['seeds'])} | {m} | {e['mean_difference']:.3g} | {ci} | {pv} |")
+    lines += _mechanism_table(summary.get("mechanism", []), summary["groups"])
     return "\n".join(lines) + "\n"
+
+
+def _mechanism_table(mech: list[dict], groups: dict) -> list[str]:
+    """summary.md's iteration-3 lines: the safe cost from iteration 3 on per group, and the
+    mechanism of every variant against MDGPS (empty where no run reaches iteration 4)."""
+    if not mech:
+        return []
+    k = mech[0]["iteration"]
+    lines = ["", f"| task | dynamics | variant | safe cost, iterations >= {k} |", "|---|---|---|---|"]
+    for g in groups.values():
+        lines.append(f"| {g['task']} | {g['dynamics']} | {g['variant']} | {_fmt(g['metrics'].get('safe_cost_from_3'))} |")
+    lines += ["", f"| task | dynamics | a vs b | seeds | b least safe at {k} | b touched at {k} "
+              f"| b safe share at {k} | next safe cost change, a - b | seeds a - b < 0 | bootstrap 95 % | t p |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for e in mech:
+        cell = lambda c: "n/a" if e["b_at_k"].get(c) is None else f"{e['b_at_k'][c]['mean']:.3g}"  # noqa: E731
+        ch = e["next_safe_cost_change"]
+        ci = "n/a" if ch["bootstrap_ci95"] is None else f"[{ch['bootstrap_ci95'][0]:.3g}, {ch['bootstrap_ci95'][1]:.3g}]"
+        pv = "n/a" if ch["t_pvalue"] is None else f"{ch['t_pvalue']:.3g}"
+        lines.append(f"| {e['task']} | {e['dynamics']} | {e['a']} vs {e['b']} | {len(e['seeds'])} "
+                     f"| {cell('b_least_safe_frac')} | {cell('n_b_touch')} | {cell('b_safe_share')} "
+                     f"| {ch['mean_difference']:.3g} | {ch['n_negative']} | {ci} | {pv} |")
+    lines += ["", f"Iteration {k} (0-based): b least safe / touched: the mean over seeds of b_least_safe_frac / "
+              "n_b_touch (algo.safety_metrics); next safe cost change: per seed (safe[k+1] - safe[k]) of a minus "
+              "that of b, negative where a's safe cost fell relative to MDGPS."]
+    return lines
 
 
 # ---------------------------------------------------------------- entry point
@@ -535,9 +642,13 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
                                          "distance <= 0.1 m (0.05 m), a never-reached run counted as "
                                          "the number of iterations compared (a lower bound)",
             "paired": "a - b over shared seeds, both cut to the shorter group; scipy ttest_rel; "
-                      f"percentile bootstrap of the mean, {N_BOOTSTRAP} resamples, seed {BOOTSTRAP_SEED}"},
+                      f"percentile bootstrap of the mean, {N_BOOTSTRAP} resamples, seed {BOOTSTRAP_SEED}",
+            "safe_cost_from_3": f"sum of safe_cost_total over the rows with iteration >= {MECHANISM_ITERATION}",
+            "mechanism": f"variant vs MDGPS at iteration {MECHANISM_ITERATION}: its b columns there, and per "
+                         "seed (safe[k+1] - safe[k]) of the variant minus MDGPS's; one-sample t-test against 0"},
         "groups": {g.key: summarize_group(g) for g in groups},
         "paired": [],
+        "mechanism": [],
     }
     idx = {(g.task, g.variant, g.dynamics): g for g in groups}
     for (task, variant, dyn), g in idx.items():  # every variant against MDGPS on the same seeds,
@@ -548,6 +659,9 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
             p = paired(g, idx[(task, base, dyn)])
             if p is not None:
                 summary["paired"].append(p)
+            mech = mechanism(g, idx[(task, base, dyn)])
+            if mech is not None:
+                summary["mechanism"].append(mech)
     for (task, variant, dyn), g in idx.items():  # the same variant on both dynamics models
         if dyn == "analytic" and (task, variant, "fitted") in idx:
             p = paired(g, idx[(task, variant, "fitted")])
