@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 export PYTHONHASHSEED := 0
 
-.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics clean
+.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics sweep-planar3-authors clean
 
 setup: $(STAMP)
 
@@ -93,6 +93,15 @@ sweep-arm7: $(STAMP)
 # analytic - fitted comparison (make figures SWEEP=runs/sweeps/planar3)
 sweep-dynamics: $(STAMP)
 	$(PY) -m dgps.train $(PLANAR) algo=dmdgps dynamics=analytic hydra.sweep.dir=runs/sweeps/planar3/analytic
+
+# The authors' set-up (task=planar3_authors preset=authors, docs/authors_scenario.md), 50 iterations:
+# MDGPS, B-, D- and G-MDGPS (good bound only), B- and D-MDGPS with the authors' multiplier swap
+# (algo.multiplier_order=authors) on seeds 0-9, and MDGPS with one authors' setting at a time put
+# back to ours on seeds 0-2: one run per line of bench/planar3_authors_runs.txt, N_JOBS at a time
+# (on a 16-core machine: JOBS=16 bash bench/gpu_sweep.sh start ..., bench/README.md)
+sweep-planar3-authors: $(STAMP)
+	PYTHON=$(PY) JOBS=$(N_JOBS) WARM_CACHE=$(WARP_CACHE_PATH) bash bench/gpu_sweep.sh run \
+		bench/planar3_authors_runs.txt runs/sweeps/planar3_authors/runs iterations=50
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

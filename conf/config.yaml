@@ -62,6 +62,27 @@ algo:
   sample_from: local       # step 3's samples: the local controllers (Algorithm 1) or the global policy (global: on-policy MDGPS)
   clip_targets: true       # supervised targets clipped to the torque limits (the simulator applies no more)
   kl_tol: 0.1              # the dual solver's relative tolerance on eps, chi and xi (dgps/lqg/dual.py)
+  # who weighs g and b in the augmented cost: paper (omega -log g, -nu -log b; ours, the paper's
+  # eq. 6-12) or authors (nu -log g, -omega -log b: authors' robolearn/utils/traj_opt/dualist_traj_opt.py
+  # backward calls compute_traj_cost(m, eta, nu, omega) against robolearn/algos/gps/dual_gps.py's
+  # signature (cond, eta, omega, nu), 29f206b; docs/authors_scenario.md 2.5)
+  multiplier_order: paper
+  # g and b: the samples of lowest / highest total cost (cost; authors: scenarios/iros2018/hyperparameters/
+  # dmdgps.yaml l. 90 bad_costs [], b22baeb) or safe-distance cost (safety: its commented [3, 4], with
+  # robolearn/algos/dualism.py's fallback to the total where it is 0; docs/authors_scenario.md 2.4)
+  rank_by: cost
+  # step 8's solver: batched (ours, dgps/lqg/dual.py) or reference (the authors' DualistTrajOpt.update:
+  # eta bracketing then projected Adam, alpha 0.5, 500 passes; scenarios/iros2018/scenario.py l. 590-591
+  # adam_alpha, adam_max_iter, 1e44806; dgps/lqg/dual_reference.py authors_update)
+  dual_solver: batched
+  # authors_scaled: xi's multiplier clipped to [min_bad_mult, max_bad_mult] after clip(J(b)/J(p), 0.1, 10)
+  # (authors: scenarios/iros2018/scenario.py l. 623-624 min_bad_mult / max_bad_mult, 1e44806; applied in
+  # robolearn/algos/dualism.py l. 370-371, 29f206b)
+  min_bad_mult: 0.1
+  max_bad_mult: 3.0
+  # extra metrics.csv columns for the paper's iteration-3 mechanism (ours: b's safe share, contact,
+  # least-safe rank, the authors' per-axis hinge; dgps/algo/metrics.py); off keeps existing runs' columns
+  safety_metrics: false
 
 dynamics:
   n_clusters: 20

@@ -64,6 +64,24 @@ class CostConfig:
     hinge_length: Optional[float] = MISSING  # hinge Gauss-Newton curvature length (None: d_safe; 0: none)
     curvature: str = MISSING  # "auto" | "exact" | "psd" | "majorize" (see dgps.task.cost)
     distance: str = MISSING  # "analytic" | "fcl" signed distance in the cost
+    # the target term (dgps.task.cost): "rho" (eq. 14: w rho(gamma + |g|^2) + w' |g|^2, with kind,
+    # w1/w2/w4/w5, gamma1/2, g_weights) or "l1l2" (the authors' evall1l2term, the fields below)
+    target_kind: str = MISSING
+    l1: float = MISSING  # l1l2: weight of the root l1 sqrt(alpha + sum_k (wp_k g_k)^2)
+    l2: float = MISSING  # l1l2: weight of the quadratic 0.5 l2 sum_k wp_k g_k^2 (wp linear here)
+    l1l2_alpha: float = MISSING  # l1l2: the constant inside the root (unscaled by wp)
+    l1l2_weights: Optional[list[float]] = MISSING  # l1l2: wp per g component (None: all 1)
+    l1l2_stage_weight: float = MISSING  # l1l2: the term's weight at every step, T-1 included
+    l1l2_final_weight: float = MISSING  # l1l2: added at T-1 (l1 sqrt(alpha) times it at t < T-1)
+    # the safe-distance term: "signed_distance" (max(d_safe - d(o), 0), d to the obstacle's surface)
+    # or "per_axis" (the authors': sum over x, y of per_axis_slope max(0, per_axis_distance - |o_i|)
+    # about the obstacle's centre, no curvature); weights w6 (stage) and w3 (final step) either way
+    safe_kind: str = MISSING
+    per_axis_distance: float = MISSING  # per_axis: the half-width s (m) of each axis' band
+    per_axis_slope: float = MISSING  # per_axis: the hinge's slope inside a band (the authors' inside_cost)
+    # the authors' value quirk: each step's safe-cost value takes the final weight w3 (their final
+    # term's value added at every step), while its gradient keeps w6 (w3 at T-1 only)
+    safe_value_every_step: bool = MISSING
 
 
 @dataclass
@@ -82,11 +100,18 @@ class PolicyConfig:
     # Lorentzian cost's curvature (2 w / gamma) shrinks the local covariances by orders of
     # magnitude, so a few late steps would otherwise outweigh the rest (0: none, the paper's)
     precision_clip: float = MISSING
+    # L2 penalty weight_decay * sum w^2 / 2 on every network parameter (weights and biases) added to
+    # the eq. 13 mean loss, i.e. Adam's gradient + weight_decay * w (0: none)
+    weight_decay: float = MISSING
 
 
 @dataclass
 class InitConfig:
-    kp: float = MISSING  # PD gains of the initial controller (towards the initial joints)
+    # the initial controller (dgps/algo/init_controller.py): "q0" u = kp (q0 - q) - kd qd + the
+    # gravity torque at q0; "authors" their init_pd, u = K x + 2 K x0 with K x = -kp q - kd qd (set
+    # point -2 q0, no gravity hold)
+    setpoint: str = MISSING
+    kp: float = MISSING  # PD gains of the initial controller (kd: on qd, absolute, not a multiple of kp)
     kd: float = MISSING
     variance: float = MISSING  # initial controller's action variance
 
@@ -108,6 +133,10 @@ class TaskConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     init: InitConfig = field(default_factory=InitConfig)
     noise_smooth_sigma: float = MISSING
+    # exploration noise variance s (dgps/task/noise.py): the smoothed noise scaled to variance s;
+    # noise_renormalize: rescaled per trajectory and dimension to empirical variance exactly s
+    noise_var_scale: float = MISSING
+    noise_renormalize: bool = MISSING
     yaw: str = MISSING  # planar yaw features: "unwrapped" (continuous in q) or "wrapped" (cut at +-pi)
     # spatial tasks' rotation features: "log" (rotation vectors, 3 each; cut at angle pi, where the
     # axis flips) or "matrix" (the 9 entries of R - I each: continuous everywhere)
@@ -158,6 +187,21 @@ class AlgoConfig:
     # the dual solver's relative tolerance on every KL bound (eps, chi, xi): a bound within it counts
     # as met, so relative bounds act only for chi_rel < 1 / (1 + kl_tol), xi_rel > 1 / (1 - kl_tol)
     kl_tol: float = MISSING
+    # who weighs g and b in the augmented cost (dgps/lqg/sweep.py multiplier_roles): "paper" omega
+    # -log g, -nu -log b over eta + omega - nu; "authors" their code's swap, nu -log g, -omega -log b
+    # over eta + nu - omega (the dual updates keep omega with chi, nu with xi)
+    multiplier_order: str = MISSING
+    # which samples are g and b (dgps/algo/good_bad.py ranking_cost): "cost" the total cost,
+    # "safety" the safe-distance cost alone (the total where it is 0 for every sample of a condition)
+    rank_by: str = MISSING
+    # the dual solver of step 8: "batched" (dgps/lqg/dual.py dualist_update) or "reference" (the
+    # authors' eta bracketing then projected Adam, dgps/lqg/dual_reference.py authors_update)
+    dual_solver: str = MISSING
+    # authors_scaled: the final clip of the xi multiplier clip(J(b) / J(p), 0.1, 10) to [min, max]
+    min_bad_mult: float = MISSING
+    max_bad_mult: float = MISSING
+    # metrics.csv: the columns of the paper's iteration-3 mechanism (dgps/algo/metrics.py safety_metrics)
+    safety_metrics: bool = MISSING
 
 
 @dataclass
@@ -365,6 +409,7 @@ def validate(c: Config) -> None:
     if len(t.train) < 1:
         _fail("task.train", len(t.train), "needs at least one training condition")
     _nonneg("task.noise_smooth_sigma", t.noise_smooth_sigma)
+    _positive("task.noise_var_scale", t.noise_var_scale)
     _choice("task.cost.kind", t.cost.kind, ("sqrt", "lorentzian"))
     for w in ("w1", "w2", "w3", "w4", "w5", "w6", "w7"):
         _nonneg(f"task.cost.{w}", getattr(t.cost, w))
@@ -379,6 +424,16 @@ def validate(c: Config) -> None:
         _nonneg("task.cost.hinge_length", t.cost.hinge_length)
     _choice("task.cost.curvature", t.cost.curvature, ("auto", "exact", "psd", "majorize"))
     _choice("task.cost.distance", t.cost.distance, ("analytic", "fcl"))
+    _choice("task.cost.target_kind", t.cost.target_kind, ("rho", "l1l2"))
+    for w in ("l1", "l2", "l1l2_stage_weight", "l1l2_final_weight"):
+        _nonneg(f"task.cost.{w}", getattr(t.cost, w))
+    _positive("task.cost.l1l2_alpha", t.cost.l1l2_alpha)  # > 0: the root stays differentiable at g = 0
+    if t.cost.l1l2_weights is not None:
+        if any(not (math.isfinite(w) and w >= 0) for w in t.cost.l1l2_weights):
+            _fail("task.cost.l1l2_weights", t.cost.l1l2_weights, "finite weights >= 0")
+    _choice("task.cost.safe_kind", t.cost.safe_kind, ("signed_distance", "per_axis"))
+    _positive("task.cost.per_axis_distance", t.cost.per_axis_distance)
+    _nonneg("task.cost.per_axis_slope", t.cost.per_axis_slope)
     if not t.policy.hidden or any(h < 1 for h in t.policy.hidden):
         _fail("task.policy.hidden", t.policy.hidden, "a non-empty list of positive layer widths")
     _at_least("task.policy.iterations", t.policy.iterations, 0)
@@ -388,10 +443,12 @@ def validate(c: Config) -> None:
     if t.policy.precision_clip != 0 and not t.policy.precision_clip >= 1:
         _fail("task.policy.precision_clip", t.policy.precision_clip,
               "must be 0 (none) or >= 1 (a multiple of the median precision trace)")
+    _nonneg("task.policy.weight_decay", t.policy.weight_decay)
+    _choice("task.init.setpoint", t.init.setpoint, ("q0", "authors"))
     _nonneg("task.init.kp", t.init.kp)
     _nonneg("task.init.kd", t.init.kd)
     _positive("task.init.variance", t.init.variance)
-    _choice("algo.name", a.name, ("mdgps", "bmdgps", "dmdgps", "mdgps_drop_worst", "trajopt"))
+    _choice("algo.name", a.name, ("mdgps", "bmdgps", "dmdgps", "gmdgps", "mdgps_drop_worst", "trajopt"))
     _choice("algo.kl_reference", a.kl_reference, ("pbar", "previous"))
     _choice("algo.sample_from", a.sample_from, ("local", "global"))
     if a.sample_from == "global" and not a.train_policy:
@@ -437,6 +494,15 @@ def validate(c: Config) -> None:
     if not a.min_step_mult <= a.init_step_mult <= a.max_step_mult:
         _fail("algo.init_step_mult", a.init_step_mult, f"must be in [{a.min_step_mult}, {a.max_step_mult}]")
     _choice("algo.dual_fallback", a.dual_fallback, ("cap", "relax"))
+    _choice("algo.multiplier_order", a.multiplier_order, ("paper", "authors"))
+    _choice("algo.rank_by", a.rank_by, ("cost", "safety"))
+    _choice("algo.dual_solver", a.dual_solver, ("batched", "reference"))
+    if a.dual_solver == "reference" and a.dual_fallback != "cap":
+        _fail("algo.dual_solver", a.dual_solver, "needs algo.dual_fallback=cap (the authors' scheme ends at the "
+              "penalty solution; it drops no constraint)")
+    _positive("algo.min_bad_mult", a.min_bad_mult)
+    if not (math.isfinite(a.max_bad_mult) and a.max_bad_mult >= a.min_bad_mult):
+        _fail("algo.max_bad_mult", a.max_bad_mult, f"must be finite and >= algo.min_bad_mult = {a.min_bad_mult}")
     _choice("algo.pbar_method", a.pbar_method, ("regression", "jacobian"))
     _choice("dynamics.analytic_task_rows", d.analytic_task_rows, ("full", "delta"))
     _choice("dynamics.kind", d.kind, ("fitted", "analytic", "numdiff"))
@@ -566,6 +632,8 @@ def validate_task(c: Config) -> None:
     p = _pose_dim(planar, t.rotation)
     if t.cost.g_weights is not None and len(t.cost.g_weights) != p:
         _fail("task.cost.g_weights", t.cost.g_weights, f"expected {p} values, got {len(t.cost.g_weights)}")
+    if t.cost.l1l2_weights is not None and len(t.cost.l1l2_weights) != p:
+        _fail("task.cost.l1l2_weights", t.cost.l1l2_weights, f"expected {p} values, got {len(t.cost.l1l2_weights)}")
     f64 = torch.float64
     lo, hi = (torch.as_tensor(v, dtype=f64) for v in (robot.joint_lower, robot.joint_upper))
     reach, base = _reach(robot)

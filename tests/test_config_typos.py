@@ -90,7 +90,7 @@ def test_additions_deletions_hydra_and_unparsable_overrides_are_left_to_hydra(ov
     ("iteratons=5", "config error: iteratons: no such field; did you mean 'iterations'?"),
     ("algo.base_kl_stp=0.3", "config error: algo.base_kl_stp: no such field; did you mean 'algo.base_kl_step'?"),
     ("task=planer3", "config error: task=planer3: no such option in config group 'task'; did you mean "
-                     "'planar3'? (options: arm7, planar3, planar3_heldout)"),
+                     "'planar3'? (options: arm7, planar3, planar3_authors, planar3_heldout)"),
 ])
 def test_check_overrides_message(override, message):
     with pytest.raises(ConfigError) as e:
@@ -100,7 +100,7 @@ def test_check_overrides_message(override, message):
 
 @pytest.mark.parametrize("override,needles", [
     ("algo=mdgps,mdgsp", ["algo=mdgsp", "did you mean 'mdgps'"]),  # each option of a sweep
-    ("algo=choice(mdgps,zzqqxx)", ["algo=zzqqxx", "options: bmdgps, dmdgps, mdgps"]),
+    ("algo=choice(mdgps,zzqqxx)", ["algo=zzqqxx", "options: bmdgps, dmdgps, gmdgps, mdgps"]),
     ("task.cost.zzqqxx=1", ["task.cost.zzqqxx", "task.cost has: kind, w1"]),
     ("zzqqxx=1", ["zzqqxx", "top-level keys are: task, algo"]),
 ])

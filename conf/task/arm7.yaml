@@ -9,6 +9,8 @@ substeps: 30
 obstacle_radius: 0.06
 obstacle_height: 0.6
 noise_smooth_sigma: 2.0
+noise_var_scale: 1.0        # exploration noise variance (ours: the local covariance as it is; the authors' 0.1: task=planar3_authors)
+noise_renormalize: false    # true: each trajectory rescaled to empirical variance noise_var_scale (the authors' generate_noise)
 yaw: unwrapped          # planar tasks' yaw features (unused by arm7's spatial ones)
 # rotation features: matrix (the entries of R_t' R - I and R - I, continuous) or log (rotation
 # vectors, cut at angle pi; preset=paper). Condition 0 starts 150 deg from its target, and its
@@ -40,6 +42,18 @@ cost:
   hinge_length: null
   curvature: auto
   distance: analytic
+  # the authors' target and safe-distance terms (task=planar3_authors), off here: eq. 14 as above
+  target_kind: rho      # rho (eq. 14 with kind, w1/w2/w4/w5, gamma, g_weights) or l1l2 (the authors' evall1l2term; unused fields below otherwise)
+  l1: 10.0              # l1l2 root weight (authors: dmdgps.yaml l1_l2[0])
+  l2: 0.05              # l1l2 quadratic weight (authors: dmdgps.yaml l1_l2[1])
+  l1l2_alpha: 1.0e-10   # inside the l1l2 root (authors: scenario.py alpha)
+  l1l2_weights: null    # l1l2 wp per g component (null: all 1; authors' planar [10, 10, 0.1]: dmdgps.yaml state_diff_weights)
+  l1l2_stage_weight: 1.0    # l1l2 weight at every step (authors: dmdgps.yaml cost_weights[1])
+  l1l2_final_weight: 1.0e3  # l1l2 weight added at T-1 (authors: dmdgps.yaml cost_weights[2])
+  safe_kind: signed_distance   # signed_distance (hinge on the distance to the surface, d_safe) or per_axis (the authors' hinge about the centre)
+  per_axis_distance: 0.10606601717798213  # per_axis band half-width (authors: scenario.py sqrt(safe_radius^2 / 2), safe_radius 0.15)
+  per_axis_slope: 1.0   # per_axis slope (authors: dmdgps.yaml inside_cost)
+  safe_value_every_step: false  # true: the authors' quirk, every step's safe value weighted w3 (gradient w6, w3 at T-1)
 policy:
   hidden: [64, 64]
   iterations: 5000
@@ -51,7 +65,9 @@ policy:
   # the late steps' covariances; uncapped, their weights drive the late divergence of the
   # supervised loss (RESULTS.md, "The 7-DoF arm")
   precision_clip: 2.0
+  weight_decay: 0.0     # L2 weight_decay * sum w^2 / 2 on all parameters in the supervised step (ours: none)
 init:
+  setpoint: q0       # ours: PD toward q0 plus the gravity torque at q0 (the authors' init_pd: authors)
   kp: 5.0
   kd: 1.0
   variance: 1.0

@@ -96,7 +96,8 @@ def run(cfg: Config, run_dir: Path, callbacks: Sequence[RunCallback] = ()) -> Ru
     for p in remove_stale_temporaries(ck_dir) + remove_stale_temporaries(run_dir):
         log.info("removed %s left by an interrupted write", p)
     comp = build(cfg)
-    optimizer = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    optimizer = make_optimizer(comp.policy, lr=cfg.task.policy.lr,
+                               weight_decay=cfg.task.policy.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
     st = mdgps.initial_state(comp)
     rows: list[dict] = []

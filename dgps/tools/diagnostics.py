@@ -95,7 +95,8 @@ def main(argv=None) -> int:
         print(str(e), file=sys.stderr)
         return 2
     comp = build(cfg)
-    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr,
+                         weight_decay=cfg.task.policy.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     st = mdgps.initial_state(comp)
     lim = comp.robot.torque_limit if cfg.algo.clip_targets else None
@@ -129,7 +130,8 @@ def main(argv=None) -> int:
         torch.manual_seed(cfg.seed)
         net = GlobalPolicy(comp.task.dX, comp.task.dU, hidden=tuple(pc.hidden))
         supervised_step(net, x, mu, prec, iterations=pc.iterations, batch_size=pc.batch_size, lr=pc.lr,
-                        generator=torch.Generator().manual_seed(cfg.seed), optimizer=make_optimizer(net, lr=pc.lr))
+                        generator=torch.Generator().manual_seed(cfg.seed),
+                        optimizer=make_optimizer(net, lr=pc.lr, weight_decay=pc.weight_decay))
         ic = imitation_check(net, s, st.local, lim)
         comp.policy.load_state_dict(net.state_dict())
         _, dist = mdgps.sample_global(comp)
