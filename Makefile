@@ -49,7 +49,7 @@ figures: $(STAMP)
 ifdef SWEEP
 	$(PY) -m dgps.tools.sweep_report $(SWEEP) $(if $(OUT),--out $(OUT))
 else
-	@for t in planar3 arm7; do if [ -d runs/sweeps/$$t ]; then \
+	@for t in planar3 arm7 planar3_authors planar3_authors_ablation; do if [ -d runs/sweeps/$$t ]; then \
 		echo "runs/sweeps/$$t -> results/$$t"; $(PY) -m dgps.tools.sweep_report runs/sweeps/$$t --out results/$$t || exit 1; fi; done
 endif
 
@@ -94,14 +94,17 @@ sweep-arm7: $(STAMP)
 sweep-dynamics: $(STAMP)
 	$(PY) -m dgps.train $(PLANAR) algo=dmdgps dynamics=analytic hydra.sweep.dir=runs/sweeps/planar3/analytic
 
-# The authors' set-up (task=planar3_authors preset=authors, docs/authors_scenario.md), 50 iterations:
-# MDGPS, B-, D- and G-MDGPS (good bound only), B- and D-MDGPS with the authors' multiplier swap
-# (algo.multiplier_order=authors) on seeds 0-9, and MDGPS with one authors' setting at a time put
-# back to ours on seeds 0-2: one run per line of bench/planar3_authors_runs.txt, N_JOBS at a time
-# (on a 16-core machine: JOBS=16 bash bench/gpu_sweep.sh start ..., bench/README.md)
+# The authors' set-up (task=planar3_authors preset=authors, docs/authors_scenario.md), 50 iterations,
+# one run per line of each runs file, N_JOBS at a time (on a 16-core machine:
+# JOBS=16 bash bench/gpu_sweep.sh start ..., bench/README.md): MDGPS, B-, D- and G-MDGPS (good bound
+# only), B- and D-MDGPS with the authors' multiplier swap (algo.multiplier_order=authors) on seeds
+# 0-9; MDGPS and the swapped D-MDGPS on seeds 10-29 too (the main safety claim over 30 seeds); and
+# MDGPS with one of the authors' settings at a time put back to ours, seeds 0-2
+AUTHORS_SWEEP = PYTHON=$(PY) JOBS=$(N_JOBS) WARM_CACHE=$(WARP_CACHE_PATH) bash bench/gpu_sweep.sh run
 sweep-planar3-authors: $(STAMP)
-	PYTHON=$(PY) JOBS=$(N_JOBS) WARM_CACHE=$(WARP_CACHE_PATH) bash bench/gpu_sweep.sh run \
-		bench/planar3_authors_runs.txt runs/sweeps/planar3_authors/runs iterations=50
+	$(AUTHORS_SWEEP) bench/planar3_authors_runs.txt runs/sweeps/planar3_authors/main iterations=50
+	$(AUTHORS_SWEEP) bench/planar3_authors_seeds10_29_runs.txt runs/sweeps/planar3_authors/main_s10_29 iterations=50
+	$(AUTHORS_SWEEP) bench/planar3_authors_ablation_runs.txt runs/sweeps/planar3_authors_ablation/runs iterations=50
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache

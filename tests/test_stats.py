@@ -49,3 +49,39 @@ def test_t_interval_of_the_finite_values():
     # per iteration: an array of stds gives an array of half widths
     t3 = stats.t.ppf(0.975, 3)
     np.testing.assert_allclose(t_half_width(np.array([1.0, 2.0]), 4), [t3 / 2, t3])
+
+
+def test_paired_equivalence_is_two_one_sided_t_tests():
+    """TOST p against scipy's one-sided one-sample t-tests of d + margin > 0 and d - margin < 0."""
+    from scipy import stats as sps
+
+    from dgps.tools.stats import paired_equivalence
+
+    rng = np.random.default_rng(3)
+    for shift in (0.0, 0.5, 1.4):
+        d = rng.normal(shift, 1.0, 12)
+        e = paired_equivalence(d, margin=1.0)
+        p_lo = sps.ttest_1samp(d + 1.0, 0.0, alternative="greater").pvalue
+        p_hi = sps.ttest_1samp(d - 1.0, 0.0, alternative="less").pvalue
+        assert e["p"] == pytest.approx(max(p_lo, p_hi), rel=1e-12)
+        assert e["equivalent"] == (max(p_lo, p_hi) < 0.05)
+    assert paired_equivalence([1.0], margin=1.0) is None
+    assert paired_equivalence([1.0, 2.0], margin=0.0) is None
+
+
+def test_paired_equivalence_power_matches_monte_carlo():
+    """The stated power (true difference 0) against the fraction of simulated seed sets that show
+    equivalence; and the detectable difference is found by a two-sided t-test about 80 % of the time."""
+    from scipy import stats as sps
+
+    from dgps.tools.stats import paired_equivalence
+
+    n, sd, margin = 10, 1.0, 0.9
+    rng = np.random.default_rng(0)
+    exact_spread = np.linspace(-1, 1, n) * sd / np.std(np.linspace(-1, 1, n), ddof=1)  # sample std = sd
+    ref = paired_equivalence(exact_spread, margin)
+    sims = rng.normal(0.0, sd, (4000, n))
+    shown = np.mean([paired_equivalence(x, margin)["equivalent"] for x in sims])
+    assert abs(shown - ref["power"]) < 0.06, (shown, ref["power"])
+    hits = np.mean([sps.ttest_1samp(x, 0.0).pvalue < 0.05 for x in rng.normal(ref["detectable"], sd, (4000, n))])
+    assert abs(hits - 0.8) < 0.05, hits

@@ -10,7 +10,8 @@ from typing import Iterable
 
 import numpy as np
 
-__all__ = ["Interval", "finite_values", "t_half_width", "t_interval", "first_iteration_below"]
+__all__ = ["Interval", "finite_values", "t_half_width", "t_interval", "first_iteration_below",
+           "paired_equivalence"]
 
 
 def _is_finite_number(v) -> bool:
@@ -74,3 +75,36 @@ def first_iteration_below(values, threshold: float, iterations=None, inclusive: 
     if not hit.size:
         return None
     return int(hit[0]) if iterations is None else int(np.asarray(iterations)[hit[0]])
+
+
+def paired_equivalence(differences, margin: float, alpha: float = 0.05, power_target: float = 0.8) -> dict | None:
+    """Two one-sided paired t-tests (TOST) of |mean difference| < margin, with their power.
+
+    differences: per-seed a - b [n] (n >= 2); margin > 0, in the differences' units (e.g. 15 % of
+    the baseline's mean). "p": the larger of the two one-sided p-values (equivalence is shown at
+    level alpha when p < alpha); "power": the probability of showing it when the true difference
+    is 0 and the spread is the observed one (the usual approximation 2 F(margin / se - t_crit) - 1,
+    F the t distribution with n - 1 degrees of freedom); "detectable": the true difference a
+    two-sided paired t-test at alpha finds with probability power_target at this spread and n
+    ((t_{1 - alpha/2} + t_{power_target}) se). None for fewer than two values or margin <= 0."""
+    from scipy import stats
+
+    d = finite_values(differences)
+    n = int(d.size)
+    if n < 2 or not margin > 0:
+        return None
+    mean, sd = float(d.mean()), float(d.std(ddof=1))
+    se = sd / math.sqrt(n)
+    df = n - 1
+    if se == 0.0:
+        inside = abs(mean) < margin
+        return {"n": n, "margin": margin, "mean_difference": mean, "p": 0.0 if inside else 1.0,
+                "equivalent": inside, "power": 1.0, "detectable": 0.0, "alpha": alpha}
+    p_lower = float(stats.t.sf((mean + margin) / se, df))  # H0: mean <= -margin
+    p_upper = float(stats.t.cdf((mean - margin) / se, df))  # H0: mean >= +margin
+    p = max(p_lower, p_upper)
+    t_crit = float(stats.t.ppf(1 - alpha, df))
+    power = max(0.0, 2.0 * float(stats.t.cdf(margin / se - t_crit, df)) - 1.0)
+    detectable = (float(stats.t.ppf(1 - alpha / 2, df)) + float(stats.t.ppf(power_target, df))) * se
+    return {"n": n, "margin": margin, "mean_difference": mean, "p": p, "equivalent": p < alpha,
+            "power": power, "detectable": detectable, "alpha": alpha}

@@ -47,7 +47,7 @@ import numpy as np
 import yaml
 
 from dgps.run.run_io import metrics_columns, read_metrics
-from dgps.tools.stats import first_iteration_below, t_half_width, t_interval
+from dgps.tools.stats import first_iteration_below, paired_equivalence, t_half_width, t_interval
 
 THRESHOLD_M = 0.1
 THRESHOLD_PRECISE_M = 0.05  # the learning targets' tighter threshold (bench.learning)
@@ -326,6 +326,11 @@ def bootstrap_mean_ci(d: np.ndarray, n_boot: int = N_BOOTSTRAP, seed: int = BOOT
     return [float(lo), float(hi)]
 
 
+# the safety claims' equivalence test: a - b within +-15 % of b's mean (two one-sided t-tests)
+EQUIVALENCE_MARGIN = 0.15
+EQUIVALENCE_METRICS = ("cum_safe_cost", "safe_cost_from_3")
+
+
 def paired(a: Group, b: Group) -> dict | None:
     """a - b over shared seeds (D-MDGPS - MDGPS, or analytic - fitted dynamics of one variant);
     None when no seed is shared."""
@@ -352,6 +357,9 @@ def paired(a: Group, b: Group) -> dict | None:
         out[m] = {"a": va, "b": vb, "differences": d.tolist(), "mean_difference": float(d.mean()),
                   "t_pvalue": p, "bootstrap_ci95": bootstrap_mean_ci(d) if d.size >= 2 else None,
                   "n_bootstrap": N_BOOTSTRAP, "bootstrap_seed": BOOTSTRAP_SEED}
+        if m in EQUIVALENCE_METRICS and xb.mean() > 0:
+            # "no safer and no less safe": within +-EQUIVALENCE_MARGIN of b's mean, with the power
+            out[m]["equivalence"] = paired_equivalence(d, EQUIVALENCE_MARGIN * float(xb.mean()))
     return out
 
 
@@ -421,6 +429,8 @@ def _plot_band(ax, g: Group, col: str, label: str, style: str = "-"):
     (line,) = ax.plot(x, mean, style, label=f"{label} (n={y.shape[0]})")
     if hw is not None:
         ax.fill_between(x, mean - hw, mean + hw, color=line.get_color(), alpha=0.2, lw=0)
+        for seed_curve in y:  # the seeds themselves, thin, as in the paper's per-run curves
+            ax.plot(x, seed_curve, style, color=line.get_color(), lw=0.5, alpha=0.35)
     return True
 
 
@@ -590,8 +600,28 @@ def markdown_table(summary: dict) -> str:
                 pv = "n/a" if e["t_pvalue"] is None else f"{e['t_pvalue']:.3g}"
                 lines.append(f"| {p['task']} | {p['dynamics']} | {p['a']} - {p['b']} "
                              f"| {len(p['seeds'])} | {m} | {e['mean_difference']:.3g} | {ci} | {pv} |")
+    lines += _equivalence_table(summary["paired"])
     lines += _mechanism_table(summary.get("mechanism", []), summary["groups"])
     return "\n".join(lines) + "\n"
+
+
+def _equivalence_table(paired_entries: list[dict]) -> list[str]:
+    """The safety metrics' equivalence tests (`paired_equivalence`: a - b within +-15 % of b's
+    mean), one row per pair and metric that has one."""
+    rows = [(p, m, p[m]["equivalence"]) for p in paired_entries for m in EQUIVALENCE_METRICS
+            if p.get(m) and p[m].get("equivalence")]
+    if not rows:
+        return []
+    out = ["", f"| task | a - b | seeds | metric | margin (±{EQUIVALENCE_MARGIN:.0%} of b) | mean difference "
+           "| TOST p | equivalent | power at 0 | detectable (80 %) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for p, m, e in rows:
+        out.append(f"| {p['task']} | {p['a']} - {p['b']} | {e['n']} | {m} | {e['margin']:.3g} "
+                   f"| {e['mean_difference']:.3g} | {e['p']:.3g} | {'yes' if e['equivalent'] else 'no'} "
+                   f"| {e['power']:.2f} | {e['detectable']:.3g} |")
+    out += ["", "Equivalence: two one-sided paired t-tests at 5 % that a - b lies within the margin; "
+            "power: the chance of showing equivalence if the true difference were 0, at the observed "
+            "spread; detectable: the true difference a two-sided paired t-test finds 80 % of the time."]
+    return out
 
 
 def _mechanism_table(mech: list[dict], groups: dict) -> list[str]:
