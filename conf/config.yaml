@@ -9,7 +9,8 @@ defaults:
   - algo: dmdgps
   - dynamics: fitted
   # the dualist bounds chi and xi and the good/bad fits (conf/bounds/; dgps/algo/dualist_bounds.py):
-  # mild relative bounds that act (the authors' literal ones, bounds=authors or preset=paper, do not)
+  # mild relative bounds that act (the authors' chi and xi held fixed, bounds=authors or preset=paper,
+  # barely act; the authors' own scheme rescales them every iteration: bounds=authors_scaled, preset=authors)
   - bounds: mild
   # which implementation of each accelerated piece runs (conf/accel/, dgps/run/accel.py): none (the
   # torch references end to end), cpu (the accelerated ones, today's numbers) or gpu (on device=cuda)
@@ -50,11 +51,11 @@ algo:
   min_step_mult: 0.5
   max_step_mult: 3.0
   good_bad_model: open_loop # g and b: open_loop (the authors', covariance good_bad_cov I), samples, local_cov, local (p_i re-centred on the samples)
-  dualist_bounds: fixed     # chi and xi: fixed (chi T, xi T, the authors'), authors_scaled, relative or adaptive (dgps/algo/dualist_bounds.py)
+  dualist_bounds: fixed     # chi and xi: fixed (chi T, xi T every iteration: the authors' values, not their scheme), authors_scaled (the authors' rescaling every iteration), relative or adaptive (dgps/algo/dualist_bounds.py)
   chi_rel: 0.85             # relative/adaptive: KL(p_new || g) <= chi_rel KL(p_plain || g), p_plain the MDGPS step
   xi_rel: 1.15              # relative/adaptive: KL(p_new || b) >= xi_rel KL(p_plain || b)
   adapt_factor: 1.5         # adaptive: each update's gap change
-  pbar_method: jacobian   # pbar from the network's Jacobian at the samples; the paper's regression: preset=paper
+  pbar_method: jacobian   # pbar from the network's Jacobian at the samples; regression on the samples (the authors' code; the paper does not say): preset=paper
   dual_fallback: cap   # infeasible bounds: best dual within the caps (cap) or drop xi, then chi (relax)
   warm_multipliers: true   # dual solve tries last iteration's (omega, nu) first, kept only if KKT-certified
   kl_reference: pbar       # trust-region centre: pbar (MDGPS) or previous (the last local controller: trajopt)
@@ -91,7 +92,7 @@ dynamics:
   prior_strength: 1.0
   cov_floor: 1.0e-6
   analytic_task_rows: full   # analytic F task-space rows: full (d x'/d x) or delta (increments)
-  fit_state: joint   # fitted: regress [q, qd], task rows by the kinematics (dgps/dynamics/joint_lift.py); the paper's whole-state fit: full (preset=paper)
+  fit_state: joint   # fitted: regress [q, qd], task rows by the kinematics (dgps/dynamics/joint_lift.py); the whole-state fit of the authors' code: full (preset=paper)
   numdiff_eps: 1.0e-6 # numdiff: central-difference step of q, qd, tau (float64; dgps/dynamics/central_differences.py)
 
 hydra:

@@ -32,7 +32,7 @@ cost:
   gamma2: 1.0e-10
   d_safe: 0.15
   w7_final: 0.0
-  g_weights: [1.0, 1.0, 0.36]  # |g|^2 weights (x, y, yaw): the authors' public scenario's yaw weight 0.6, squared (paper: null, all 1)
+  g_weights: [1.0, 1.0, 0.36]  # |g|^2 weights (x, y, yaw): ours; 0.6 squared, the yaw weight of the authors' OLDER scenario (robolearn scenarios/dualist_gps/reacher_gps, 8f718b6), not of their iros2018 one (wp [10, 10, 0.1] inside the norm: task=planar3_authors); paper: null, all 1
   hinge_length: null    # hinge Gauss-Newton curvature length (null: d_safe)
   curvature: auto
   distance: analytic    # or fcl
@@ -51,13 +51,13 @@ cost:
 policy:
   hidden: [40, 40]
   iterations: 5000
-  batch_size: 128
-  lr: 1.0e-3
+  batch_size: 128     # ours (the authors' iros2018 code: 64; task=planar3_authors)
+  lr: 1.0e-3          # ours (the authors' iros2018 code: 1e-5; task=planar3_authors)
   min_var: 0.0   # floor on the network's action variances (dgps/policy/network.py closed_form_covariance); 0: none
   precision_clip: 0.0   # cap on a sample's eq. 13 weight, times the median precision trace (dgps/policy/network.py clip_precision); 0: none
-  weight_decay: 0.0     # L2 weight_decay * sum w^2 / 2 on all parameters in the supervised step (ours: none)
+  weight_decay: 0.0     # L2 weight_decay * sum w^2 / 2 on all parameters in the supervised step (ours: none; the authors' iros2018 code: 0.005, task=planar3_authors)
 init:
   setpoint: q0       # ours: PD toward q0 plus the gravity torque at q0 (the authors' init_pd: authors)
   kp: 1.0
   kd: 0.3
-  variance: 0.5      # the authors' public scenario (paper: 1.0)
+  variance: 0.5      # ours, taken from the authors' OLDER reacher_gps scenario (8f718b6); their iros2018 scenario: 1.0 (task=planar3_authors); the paper gives none (preset=paper: 1.0)
