@@ -17,7 +17,8 @@ algo:
   pbar_method: regression   # pbar by regression on the samples (the default: the network's Jacobian)
   clip_targets: false       # supervised targets as the local controller's mean, unclipped
   base_kl_step: 0.1         # eps per step (the authors' value)
-  # the authors' dualist bounds (conf/bounds/authors.yaml), whatever bounds= says
+  # the authors' bound values held fixed (conf/bounds/authors.yaml), whatever bounds= says; their
+  # rescaling every iteration is bounds=authors_scaled / preset=authors
   dualist_bounds: fixed
   good_bad_model: open_loop
   good_bad_cov: 0.03

@@ -14,8 +14,8 @@ noise_renormalize: false    # true: each trajectory rescaled to empirical varian
 yaw: unwrapped          # planar tasks' yaw features (unused by arm7's spatial ones)
 # rotation features: matrix (the entries of R_t' R - I and R - I, continuous) or log (rotation
 # vectors, cut at angle pi; preset=paper). Condition 0 starts 150 deg from its target, and its
-# samples cross the cut: with matrix features (and precision_clip below) MDGPS gets within 0.05 m
-# of the targets on 3 of 5 seeds by iteration 50, 1 of 5 with log (RESULTS.md, "The 7-DoF arm")
+# samples cross the cut: matrix features (and precision_clip below) let MDGPS reach the targets
+# where log features do not (RESULTS.md, "The 7-DoF arm")
 rotation: matrix
 sample_action: applied  # samples record the torque the simulator applied (clipped), not the command
 train:
