@@ -6,7 +6,7 @@ All B trajectories advance together and come back as `dgps.task.rollout_result.R
 
 - `rollout`: any `step`/`state` pair, one control step at a time, the readable reference;
 - `simulate`: `rollout` through the simulator's closed loop (one Warp launch per step, any
-  features, any controller), which tests/test_sampling.py checks against `rollout`;
+  features, any controller), which tests/test_rollouts.py checks against `rollout`;
 - the engines behind `accel.rollouts` (built by `dgps.run.accel`): every engine runs B rollouts
   of the reaching task from joint states q0, qd0 [B, n], rollout b in condition ids[b] (its
   target and obstacle), with three kinds of controller:
@@ -50,7 +50,7 @@ def rollout(step: StepFn, state: StateFn, q0: torch.Tensor, qd0: torch.Tensor, h
     """Run `horizon` control steps. q0, qd0 [B, n]; action(t, x [B, dX]) -> u [B, dU].
 
     The step-by-step reference for any `step`/`state` pair; the loop itself runs `simulate`
-    (the simulator's closed loop), which tests/test_sampling.py checks against this."""
+    (the simulator's closed loop), which tests/test_rollouts.py checks against this."""
     if q0.dim() != 2 or tuple(qd0.shape) != tuple(q0.shape):
         raise ValueError(f"q0, qd0: expected two tensors of shape [B, n], got {list(q0.shape)} and {list(qd0.shape)}")
     if horizon < 1:
@@ -95,7 +95,7 @@ def simulate(sim, features: FeatureFn, q0: torch.Tensor, qd0: torch.Tensor, hori
              action: ActionFn) -> Rollouts:
     """`rollout` through the simulator's closed loop (`physics.ArmDynamics.closed_loop`): one
     Warp launch per step, which also computes the next EE pose, and no host synchronization
-    inside the loop. Finite trajectories equal `rollout`'s with `sim.step` (tests/test_sampling.py);
+    inside the loop. Finite trajectories equal `rollout`'s with `sim.step` (tests/test_rollouts.py);
     a trajectory that goes non-finite is flagged with its step, and its rows from that step on
     are zeros.
 
