@@ -49,8 +49,12 @@ figures: $(STAMP)
 ifdef SWEEP
 	$(PY) -m dgps.tools.sweep_report $(SWEEP) $(if $(OUT),--out $(OUT))
 else
-	@for t in planar3 arm7 planar3_authors planar3_authors_ablation; do if [ -d runs/sweeps/$$t ]; then \
+	@for t in planar3 arm7 planar3_authors; do if [ -d runs/sweeps/$$t ]; then \
 		echo "runs/sweeps/$$t -> results/$$t"; $(PY) -m dgps.tools.sweep_report runs/sweeps/$$t --out results/$$t || exit 1; fi; done
+	@# each ablation of the authors' set-up is one MDGPS group of its own (its runs file's @GROUP)
+	@for a in runs/sweeps/planar3_authors_ablation/runs/*/; do if [ -d "$$a" ]; then g=$$(basename $$a); \
+		echo "$$a -> results/planar3_authors_ablation/$$g"; \
+		$(PY) -m dgps.tools.sweep_report $$a --out results/planar3_authors_ablation/$$g --no-figures || exit 1; fi; done
 endif
 
 # The sweeps behind RESULTS.md: seeds 0-9 on planar3 and 0-4 on arm7, N_JOBS parallel processes,

@@ -8,7 +8,8 @@
 #       (start: in the background; run: in the foreground, as `make sweep-planar3-authors` does)
 #       one run per non-empty line of RUNS_FILE (that line's Hydra overrides, plus the common
 #       ones), at most JOBS (default: the cores) at once, in the file's order, each in
-#       OUT_DIR/<line number>_<overrides with spaces as '_'>; a run directory that
+#       OUT_DIR/<line number>_<overrides with spaces as '_'> (a line "@GROUP overrides..." goes
+#       to OUT_DIR/GROUP/..., so that one file can hold runs to be reported apart); a run directory that
 #       already has a checkpoint resumes from it (dgps.train does that by itself)
 #       WARM_CACHE=DIR: a Warp kernel cache filled beforehand (one short run of each variant), copied
 #       into every run's own cache, so that N processes do not compile the same kernels N times
@@ -32,8 +33,12 @@ start|run)
   while IFS= read -r line; do
     [ -z "${line// }" ] && continue
     n=$((n + 1))
+    sub=""
+    if [ "${line#@}" != "$line" ]; then  # "@GROUP overrides...": the run goes to OUT_DIR/GROUP/
+      sub="${line%% *}"; sub="${sub#@}/"; line="${line#* }"
+    fi
     name="${n}_$(echo "$line" | tr ' =' '_-' | tr -cd 'A-Za-z0-9._-')"
-    dir="$out/$name"
+    dir="$out/$sub$name"
     mkdir -p "$dir" "/tmp/gpu_sweep_warp/$name"
     if [ -n "${WARM_CACHE:-}" ]; then cp -r "$WARM_CACHE"/. "/tmp/gpu_sweep_warp/$name/"; fi
     # one thread per process: the runs already fill the cores (results do not depend on it)
