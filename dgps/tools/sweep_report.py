@@ -57,6 +57,7 @@ VARIANT_NAMES = {"mdgps": "MDGPS", "bmdgps": "B-MDGPS", "dmdgps": "D-MDGPS", "gm
 MAIN_VARIANTS = ("MDGPS", "B-MDGPS", "D-MDGPS")
 # Paper figure numbers per task: (safe cost, final distance); Fig. 2 exists for planar3 only.
 FIG_NUMBERS = {"planar3": {"drop": "fig2", "safe": "fig3", "dist": "fig4"},
+               "planar3_authors": {"drop": "fig2", "safe": "fig3", "dist": "fig4"},  # the paper's planar figures
                "arm7": {"drop": "drop_worst", "safe": "fig6", "dist": "fig7"}}
 SUFFIX_NAMES = {"drop": "drop_worst", "safe": "safe_cost", "dist": "final_distance"}
 # the dual solver's default relative tolerance (dgps.lqg.dual.KL_TOL; not imported, so that this
