@@ -151,6 +151,20 @@ def _converged(con, bounds, ok, tol: float):
     return torch.stack(out, -1)
 
 
+def _live_pass(prob, duals, used, live, hi_d, del0):
+    """One backward pass of the live conditions at their duals [M, 3] (eta, nu, omega): eta as
+    the pass raised it (a non-PD Q_uu raises it) written back into `duals`, and those duals
+    recorded in `used` (the ones the policy came from). None when no condition is live, else
+    (rows [R], the pass's statistics, eta [R])."""
+    rows = torch.nonzero(live).reshape(-1)
+    if rows.numel() == 0:
+        return None
+    st, e = _backward(prob, rows, duals[rows, 0], duals[rows, 2], duals[rows, 1], del0, float(hi_d[0, 0]))
+    duals[rows, 0] = e
+    used[rows] = duals[rows]
+    return rows, st, e
+
+
 def _bracket(prob, duals, lo_d, hi_d, tol, passes, del0):
     """Step 1 of the authors' update (_gradient_descent_all with eta alone) on duals [M, 3] (eta,
     nu, omega) in place: eta * 10 / / 10 or the geometric mean of its bracket, until
@@ -163,12 +177,10 @@ def _bracket(prob, duals, lo_d, hi_d, tol, passes, del0):
     prev = duals[:, 0].clone()
     used = duals.clone()
     for itr in range(passes):
-        rows = torch.nonzero(live).reshape(-1)
-        if rows.numel() == 0:
+        step_out = _live_pass(prob, duals, used, live, hi_d, del0)
+        if step_out is None:
             break
-        st, e = _backward(prob, rows, duals[rows, 0], duals[rows, 2], duals[rows, 1], del0, float(hi_d[0, 0]))
-        duals[rows, 0] = e
-        used[rows] = duals[rows]
+        rows, st, e = step_out
         con = st["kl_prior"] - prob.eps[rows]
         cv = st["ok"] & (con.abs() < tol * prob.eps[rows])
         conv[rows] = cv
@@ -196,12 +208,10 @@ def _adam(prob, duals, lo_d, hi_d, opt_mask, tol, alpha, passes, del0):
     convs = torch.zeros(M, 3, dtype=torch.bool, device=duals.device)
     used = duals.clone()
     for itr in range(passes):
-        rows = torch.nonzero(live).reshape(-1)
-        if rows.numel() == 0:
+        step_out = _live_pass(prob, duals, used, live, hi_d, del0)
+        if step_out is None:
             break
-        st, e = _backward(prob, rows, duals[rows, 0], duals[rows, 2], duals[rows, 1], del0, float(hi_d[0, 0]))
-        duals[rows, 0] = e
-        used[rows] = duals[rows]
+        rows, st, e = step_out
         con = _violations(st, prob, rows) * opt_mask
         cv = _converged(con, [None if b is None else b[rows] for b in bounds], st["ok"], tol)
         mom[rows] = b1 * mom[rows] + (1 - b1) * con
