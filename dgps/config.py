@@ -197,6 +197,9 @@ class AlgoConfig:
     # the dual solver of step 8: "batched" (dgps/lqg/dual.py dualist_update) or "reference" (the
     # authors' eta bracketing then projected Adam, dgps/lqg/dual_reference.py authors_update)
     dual_solver: str = MISSING
+    # the batched solver's step 2, the search over (omega, nu) (dgps/lqg/dual.py): "newton" (Newton
+    # steps on the KKT conditions, the zoom for what they leave uncertified) or "zoom" (the grid alone)
+    dual_search: str = MISSING
     # authors_scaled: the final clip of the xi multiplier clip(J(b) / J(p), 0.1, 10) to [min, max]
     min_bad_mult: float = MISSING
     max_bad_mult: float = MISSING
@@ -497,6 +500,7 @@ def validate(c: Config) -> None:
     _choice("algo.multiplier_order", a.multiplier_order, ("paper", "authors"))
     _choice("algo.rank_by", a.rank_by, ("cost", "safety"))
     _choice("algo.dual_solver", a.dual_solver, ("batched", "reference"))
+    _choice("algo.dual_search", a.dual_search, ("newton", "zoom"))
     if a.dual_solver == "reference" and a.dual_fallback != "cap":
         _fail("algo.dual_solver", a.dual_solver, "needs algo.dual_fallback=cap (the authors' scheme ends at the "
               "penalty solution; it drops no constraint)")

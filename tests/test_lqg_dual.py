@@ -57,8 +57,11 @@ def test_dualist_meets_constraints_with_complementary_slackness(seed):
     # slack constraints: multiplier exactly at zero
     assert r.omega[1] == 0 and r.omega[3] == 0
     assert r.nu[2] == 0 and r.nu[3] == 0
-    # active ones: multiplier away from zero
-    assert r.omega[0] > 0 and r.nu[0] > 0 and r.nu[1] > 0
+    # active ones end active: KL at its bound to the tolerance (omega[0] = 0.05 at the optimum is
+    # ill-determined at TOL: with omega = 0, KL(p || g) can already sit within TOL above chi)
+    for kl, bound, m in ((r.kl_good, chi, 0), (r.kl_bad, xi, 0), (r.kl_bad, xi, 1)):
+        assert abs(float(kl[m] / bound[m]) - 1) <= TOL, (m, kl[m], bound[m])
+    assert r.nu[0] > 0 and r.nu[1] > 0
     # the reported KLs are those of the returned policy
     torch.testing.assert_close(r.kl_good, kl_divergence(r.policy, good, dyn))
     assert r.n_passes >= 2
@@ -193,7 +196,9 @@ def test_cap_fallback_maximizes_dual_within_caps():
 
     dyn, cost, prior, good, _ = random_problem(M=2, T=8, dX=3, dU=2, seed=11)
     chi = torch.tensor([1e-6, 1e-6], dtype=torch.float64)  # no distribution is that close to good
-    kw = dict(eps=2.0, chi=chi, max_omega=0.1)
+    # a tight tolerance: both end at KL_prior = eps, so that the comparison of KL_good below is not
+    # decided by where within 10 % of eps each search stopped
+    kw = dict(eps=2.0, chi=chi, max_omega=0.1, kl_tol=0.01)
     capped = dualist_update(dyn, cost, prior, good=good, infeasible="cap", **kw)
     relaxed = dualist_update(dyn, cost, prior, good=good, infeasible="relax", **kw)
     assert capped.fallback == ["capped", "capped"] and not capped.feasible.any()
@@ -259,17 +264,24 @@ def _warm_problem():
     return (dyn, cost, prior, good, bad), dict(eps=eps, chi=chi, xi=xi, infeasible="cap")
 
 
-def test_warm_pair_at_the_solution_is_kept_after_one_eta_search():
-    """Step 0: the previous (omega, nu) at a KKT / box-KKT point is certified and kept; the result
-    meets the same conditions as the cold solve's, with a fraction of its LQG passes."""
+@pytest.mark.parametrize("search", ["zoom", "newton"])
+def test_warm_pair_at_the_solution_is_kept_after_one_eta_search(search):
+    """The previous (omega, nu) at a KKT / box-KKT point: the zoom's step 0 certifies and keeps it
+    after one eta-search, with a fraction of the cold solve's LQG passes; the Newton search starts
+    from it (step 2's second start) and certifies it too, in fewer passes than from the eta-only
+    point. Either way the result meets the same conditions as the cold solve's."""
     prob, kw = _warm_problem()
+    kw = dict(kw, search=search)
     cold = dualist_update(*prob, **kw)
     assert cold.fallback == ["none"] * 3 + ["capped"] * 2
     warm = dualist_update(*prob, **kw, eta_init=cold.eta * 1.5, omega_init=cold.omega, nu_init=cold.nu)
-    assert torch.equal(warm.omega, cold.omega) and torch.equal(warm.nu, cold.nu)
+    if search == "zoom":
+        assert torch.equal(warm.omega, cold.omega) and torch.equal(warm.nu, cold.nu)
+        assert warm.n_candidates * 2 < cold.n_candidates, (warm.n_candidates, cold.n_candidates)
+    else:
+        assert warm.n_candidates < cold.n_candidates, (warm.n_candidates, cold.n_candidates)
     assert warm.fallback == cold.fallback and warm.status == cold.status
     assert torch.equal(warm.feasible, cold.feasible)
-    assert warm.n_candidates * 2 < cold.n_candidates, (warm.n_candidates, cold.n_candidates)
     eps, chi, xi = kw["eps"], kw["chi"], kw["xi"]
     _check_constraints(_Sel(warm, [0, 1, 2]), eps[:3], chi[:3], xi[:3])
     assert bool(((warm.kl_prior - eps).abs() <= TOL * eps).all())
@@ -283,9 +295,12 @@ def test_warm_pair_at_the_solution_is_kept_after_one_eta_search():
 
 
 def test_stale_warm_pair_is_never_kept():
-    """A warm pair that fails its certificate changes nothing: those conditions get exactly the
-    cold solve's result (steps 1-3 on them alone), the certified ones theirs."""
+    """The zoom's step 0: a warm pair that fails its certificate changes nothing: those conditions
+    get exactly the cold solve's result (steps 1-3 on them alone), the certified ones theirs. (The
+    Newton search only starts from the warm pair and certifies where it ends:
+    test_stale_warm_pair_only_moves_newtons_start.)"""
     prob, kw = _warm_problem()
+    kw = dict(kw, search="zoom")
     cold = dualist_update(*prob, **kw)
     assert cold.status[:3] == ["dualist", "dualist", "eta_only"]
     stale_w, stale_n = cold.omega.clone(), cold.nu.clone()
@@ -304,6 +319,22 @@ def test_stale_warm_pair_is_never_kept():
         assert warm.fallback == ref.fallback
         if infeasible == "relax":
             assert warm.fallback[3:] == ["drop_good_bad"] * 2
+
+
+def test_stale_warm_pair_only_moves_newtons_start():
+    """The Newton search from a stale warm pair ends where the cold one does, to the tolerance:
+    the same fallbacks and statuses, the constraints met, the prior bound active."""
+    prob, kw = _warm_problem()
+    cold = dualist_update(*prob, **kw)
+    stale_w, stale_n = cold.omega.clone(), cold.nu.clone()
+    stale_w[:3] = torch.tensor([0.0, 0.1, 0.1], dtype=torch.float64)
+    stale_n[:3] = torch.tensor([2.0, 0.0, 2.0], dtype=torch.float64)
+    warm = dualist_update(*prob, **kw, omega_init=stale_w, nu_init=stale_n)
+    assert warm.fallback == cold.fallback and warm.status == cold.status
+    eps, chi, xi = kw["eps"], kw["chi"], kw["xi"]
+    _check_constraints(_Sel(warm, [0, 1, 2]), eps[:3], chi[:3], xi[:3])
+    assert bool(((warm.kl_prior - eps).abs() <= TOL * eps).all())
+    torch.testing.assert_close(warm.expected_cost, cold.expected_cost, rtol=0.05, atol=0)
 
 
 def test_warm_pair_needs_good_or_bad():
@@ -368,7 +399,7 @@ def test_zoom_searches_each_converged_pair_once(monkeypatch):
         return r
 
     monkeypatch.setattr(dual, "_eta_search", spy)
-    res = dualist_update(*prob, eps, chi, xi)
+    res = dualist_update(*prob, eps, chi, xi, search="zoom")
     assert len(searched) == len(set(searched))
     assert sum(1 for s in searched if s[1:] == (0.0, 0.0)) == 4  # step 1 only
     assert any(s[1:] != (0.0, 0.0) for s in searched)  # the zoom ran
@@ -376,7 +407,7 @@ def test_zoom_searches_each_converged_pair_once(monkeypatch):
     searched.clear()
     monkeypatch.setattr(dual._PairCache, "lookup", lambda self, w, n: (
         torch.zeros_like(w, dtype=torch.bool), torch.zeros_like(w, dtype=torch.long)))
-    plain = dualist_update(*prob, eps, chi, xi)
+    plain = dualist_update(*prob, eps, chi, xi, search="zoom")
     assert len(searched) > len(set(searched))  # without the cache pairs are searched again
     assert plain.n_candidates > res.n_candidates
     for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
@@ -409,3 +440,82 @@ def test_eta_search_extrapolates_from_the_upper_end_when_the_lower_fails():
                         torch.full((4, 2), 2.0, dtype=torch.float64), torch.arange(4), False)[0]
     assert not bool(first["ok"].any())  # the case tested: only the upper end has a KL
     assert p.counter[0] <= 3
+
+
+def test_newton_finds_the_planted_optimum():
+    """bench.lqg's planted problem (T = 500, dX = 12, dU = 3; all three constraints active at a
+    known (eta, omega, nu)). At the default tolerance both searches end certified feasible (how
+    many sweeps each takes on the loop's own problems: bench.lqg). At kl_tol = 1e-3 the Newton
+    search ends at the planted multipliers (to 1e-3) and the planted expected cost where the
+    optimum is well determined (conditions 0, 2, 3; on condition 1 omega and nu act nearly alike
+    and neither search pins the pair down at that tolerance)."""
+    from bench.lqg import ETA0, NU0, OMEGA0, make_problem
+
+    prob, eps, chi, xi = make_problem(4, "cpu")
+    newton = dualist_update(*prob, eps, chi, xi, search="newton")
+    zoom = dualist_update(*prob, eps, chi, xi, search="zoom")
+    for r in (newton, zoom):
+        assert r.feasible.all() and r.status == ["dualist"] * 4
+        _check_constraints(r, eps, chi, xi)
+
+    rep = lambda v: torch.tensor([v[i % len(v)] for i in range(4)], dtype=torch.float64)  # noqa: E731
+    planted, _ = evaluate_multipliers(*prob, rep(ETA0)[:, None], rep(OMEGA0)[:, None], rep(NU0)[:, None])
+    assert torch.allclose(planted["kl_prior"][:, 0], eps)  # make_problem kept every planted eta
+    tight = dualist_update(*prob, eps, chi, xi, search="newton", kl_tol=1e-3)
+    well = [0, 2, 3]
+    assert tight.feasible[well].all()
+    torch.testing.assert_close(tight.expected_cost[well], planted["cost"][well, 0], rtol=1e-3, atol=0)
+    for got, want in ((tight.eta, rep(ETA0)), (tight.omega, rep(OMEGA0)), (tight.nu, rep(NU0))):
+        torch.testing.assert_close(got[well], want[well], rtol=1e-3, atol=1e-6)
+
+
+def test_newton_hands_uncertified_conditions_to_the_zoom(monkeypatch):
+    """A condition the Newton search does not certify within its sweeps is solved by the zoom, to
+    the zoom's own result (the zoom starts from step 1's solution either way)."""
+    import dgps.lqg.dual as dual
+    from bench.lqg import make_problem
+
+    prob, eps, chi, xi = make_problem(3, "cpu", T=60)
+    zoom = dualist_update(*prob, eps, chi, xi, search="zoom")
+    monkeypatch.setattr(dual, "NEWTON_MAX_SWEEPS", 0)  # the Jacobian sweep only: nothing certified
+    both = dualist_update(*prob, eps, chi, xi, search="newton")
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+        torch.testing.assert_close(getattr(both, n), getattr(zoom, n), rtol=0, atol=0)
+    assert both.status == zoom.status and both.fallback == zoom.fallback
+    assert both.n_passes == zoom.n_passes + 1  # the zoom's sweeps after Newton's one
+
+
+@pytest.mark.parametrize("search", ["newton", "zoom"])
+def test_unknown_search_is_refused_and_both_searches_agree_on_the_capped_regime(search):
+    """With chi out of reach within small caps both searches stop at the box maximizer (omega at
+    its cap) and report it as capped; an unknown search name is refused."""
+    prob = random_problem(M=2, seed=5, **PROB)
+    dyn, cost, prior, good, bad = prob
+    plain = dualist_update(dyn, cost, prior, eps=2.0)
+    chi = 0.2 * kl_divergence(plain.policy, good, dyn)
+    xi = 0.5 * kl_divergence(plain.policy, bad, dyn)  # slack
+    r = dualist_update(dyn, cost, prior, good, bad, eps=2.0, chi=chi, xi=xi, max_omega=0.05,
+                       infeasible="cap", search=search)
+    assert r.fallback == ["capped"] * 2 and not bool(r.feasible.any())
+    assert bool((r.omega == 0.05).all()) and bool((r.nu == 0).all())
+    assert bool(((r.kl_prior - 2.0).abs() <= TOL * 2.0).all())
+    with pytest.raises(ValueError, match="search"):
+        dualist_update(dyn, cost, prior, good, bad, eps=2.0, chi=chi, xi=xi, search="bfgs")
+
+
+def test_plain_eta_spares_step_one_and_a_wrong_one_changes_nothing():
+    """plain_eta (the relative bounds' plain step already solved the eta-only problem): step 1 is one
+    candidate per condition, the result meets the same conditions in fewer passes; an eta that does
+    not meet eps is not trusted, and the result is exactly the one without it."""
+    from bench.lqg import make_problem
+
+    prob, eps, chi, xi = make_problem(3, "cpu", T=60)
+    plain = dualist_update(*prob[:3], eps=eps)
+    ref = dualist_update(*prob, eps, chi, xi)
+    known = dualist_update(*prob, eps, chi, xi, plain_eta=plain.eta)
+    assert known.n_candidates < ref.n_candidates and known.status == ref.status
+    _check_constraints(known, eps, chi, xi)
+    wrong = dualist_update(*prob, eps, chi, xi, plain_eta=plain.eta * 100)
+    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad"):
+        torch.testing.assert_close(getattr(wrong, n), getattr(ref, n), rtol=0, atol=0)
+    assert wrong.n_passes == ref.n_passes + 1  # the one sweep that checked it

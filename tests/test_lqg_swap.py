@@ -202,7 +202,12 @@ def test_authors_scheme_brackets_eta_and_meets_feasible_bounds():
     _check_truthful(res, (dyn, cost, prior, None, bad), eps, None, xi)
     assert bool(res.feasible.all()) and res.status == ["dualist"] * 3
     assert bool(((res.kl_bad - xi).abs() <= 0.1 * xi).all())  # their two-sided test: active
-    torch.testing.assert_close(res.nu, ref.nu, rtol=0.35, atol=0)  # one dual, two tolerances
+    # one dual, two schemes: the authors' Adam stops once KL(p || b) is within 10 % below xi, which
+    # is up to 40 % below the optimal nu (the batched solver's at kl_tol 1e-4), approached from below
+    exact = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=50.0, kl_tol=1e-4)
+    assert bool(exact.feasible.all()) and bool(((exact.kl_bad - xi).abs() <= 1e-4 * xi).all())
+    assert bool((res.nu <= exact.nu * 1.01).all()), (res.nu, exact.nu)
+    torch.testing.assert_close(res.nu, exact.nu, rtol=0.45, atol=0)
     assert res.n_candidates <= 3 * res.n_passes  # one candidate per condition and pass
     # a slack bound: the first Adam step takes nu to its floor 1e-8, which counts as converged
     slack = authors_update(dyn, cost, prior, None, bad, eps=eps, xi=0.5 * xi / 1.3, max_nu=50.0)

@@ -19,6 +19,7 @@ samples step 9 sees; the exploration noise is identical across variants.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 
@@ -49,9 +50,7 @@ class AlgoState:
     step_mult: torch.Tensor  # [M]
     eta: torch.Tensor  # [M], warm start of the dual solver
     prev: dict | None = None  # last iteration's pbar, new p_i, dynamics and cost, for the step rule
-    # steps 3-4 of this iteration, done ahead by the pipeline (not checkpointed: a resumed run
-    # redoes them from `model_state`, the dynamics model's state before they ran)
-    ahead: dict | None = None
+    ahead: dict | None = None  # steps 3-4 done ahead by the pipeline (not checkpointed: redone from `model_state`)
     omega: torch.Tensor | None = None  # [M], last multipliers of good / bad: the dual's warm pair
     nu: torch.Tensor | None = None
     bounds: BoundState | None = None  # the adaptive dualist bounds' state (algo.dualist_bounds=adaptive)
@@ -91,8 +90,8 @@ def iteration(comp: Components, st: AlgoState, optimizer, generator, timer: Phas
     with timer("step_size"):  # step 7
         step = adjust_step(comp, st, samples, gb, pbar, dyn, cost)
     with timer("dual_solve"):  # step 8, after the plain MDGPS step that relative bounds start from
-        reference, gb = relative_reference(comp, st, samples, gb, step, pbar, dyn, cost)  # step 6's g, b re-centred
-        sol = solve_local(comp, st, gb, step, pbar, dyn, cost, reference)  # step 8
+        reference, gb, plain_eta = relative_reference(comp, st, samples, gb, step, pbar, dyn, cost)  # step 6's g, b re-centred
+        sol = solve_local(comp, st, gb, step, pbar, dyn, cost, reference, plain_eta)  # step 8
     sl_loss, gro, dist = float("nan"), None, None  # trajectory optimization (no train_policy): no global policy
     # iteration k+1's steps 3-4 run beside steps 9-10 where the pipeline is on (else in their turn)
     with execution.next_collect_beside(collect, comp, sol.local, k, timer) as overlap:
@@ -217,32 +216,32 @@ def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
 
 
 def relative_reference(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodBad, step: StepSize,
-                       pbar: LinearGaussianPolicy, dyn, cost) -> tuple[LinearGaussianPolicy, GoodBad]:
-    """Before step 8: the policy the dualist bounds chi / xi are measured from, and step 6's g_i, b_i
-    as step 8 uses them. p_i itself and g, b unchanged, except with relative bounds
+                       pbar: LinearGaussianPolicy, dyn, cost) -> tuple[LinearGaussianPolicy, GoodBad, object]:
+    """Before step 8: the policy the dualist bounds chi / xi are measured from, step 6's g_i, b_i
+    as step 8 uses them, and the plain step's eta [M] (step 8's own eta-only step, done; else None). p_i itself and g, b unchanged, except with relative bounds
     (algo.dualist_bounds=relative | adaptive, a variant with g or b; dgps/algo/dualist_bounds.py):
     there it is where the plain MDGPS step (KL(p || pbar) <= eps alone) ends, a condition whose plain step failed keeping p_i,
     and with algo.good_bad_model=local g and b are re-centred on it instead of on p_i."""
     a, M = comp.cfg.algo, comp.task.n_train
     if not (a.dualist_bounds in ("relative", "adaptive") and gb.used):
-        return st.local, gb
+        return st.local, gb, None
     plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback,
                            kl_tol=a.kl_tol, backend=comp.accel.sweep)
     ok = plain.ok if plain.ok is not None else torch.ones(M, dtype=torch.bool)
-    reference = _keep_failed(plain.policy, st.local, ok)
+    reference = plain.policy.where(ok, st.local)  # a condition whose plain step failed keeps p_i
     if a.good_bad_model == "local":
         recentre = lambda p, idx: None if p is None else good_bad.recentred_local(samples, idx, reference)  # noqa: E731
         gb = GoodBad(recentre(gb.good, gb.good_idx), recentre(gb.bad, gb.bad_idx), gb.good_idx, gb.bad_idx,
                      recentre(gb.cost_good, gb.good_idx), recentre(gb.cost_bad, gb.bad_idx))
-    return reference, gb
+    return reference, gb, plain.eta
 
 
 def solve_local(comp: Components, st: AlgoState, gb: GoodBad, step: StepSize, pbar: LinearGaussianPolicy, dyn, cost,
-                reference: LinearGaussianPolicy) -> LocalSolve:
+                reference: LinearGaussianPolicy, plain_eta=None) -> LocalSolve:
     """Step 8 (sections 3.4-3.7): the new p_i [M, T, ...] from the batched dual solve under KL(p || pbar)
     <= eps and the dualist constraints to g and b, with bounds chi / xi relative to `reference`
-    where the scheme is relative (`relative_reference`). A condition whose update failed keeps its
-    previous controller and its last multipliers (section 7.2)."""
+    where the scheme is relative (`relative_reference`, whose plain_eta spares the solver its eta-only
+    step). A condition whose update failed keeps its previous controller and its last multipliers (section 7.2)."""
     a, T, M = comp.cfg.algo, comp.cfg.horizon, comp.task.n_train
     bounds = step.bounds
     chi, xi = dualist_bounds(
@@ -250,7 +249,8 @@ def solve_local(comp: Components, st: AlgoState, gb: GoodBad, step: StepSize, pb
         chi_rel=a.chi_rel if bounds is None else bounds.chi_rel,
         xi_rel=a.xi_rel if bounds is None else bounds.xi_rel, step_mult=step.step_mult,
         cost_bad=step.cost_bad, cost_current=step.cost_current, bad_mult=(a.min_bad_mult, a.max_bad_mult))
-    res = (dualist_update if a.dual_solver == "batched" else authors_update)(  # reference: the authors' scheme
+    batched = partial(dualist_update, search=a.dual_search, plain_eta=plain_eta)  # or the authors' scheme
+    res = (batched if a.dual_solver == "batched" else authors_update)(
         dyn, cost, pbar, gb.good, gb.bad, eps=step.eps, chi=chi, xi=xi, max_omega=a.max_omega, max_nu=a.max_nu,
         eta_init=st.eta, infeasible=a.dual_fallback, kl_tol=a.kl_tol, backend=comp.accel.sweep,
         multiplier_order=a.multiplier_order, cost_good=gb.cost_good, cost_bad=gb.cost_bad,
@@ -263,7 +263,7 @@ def solve_local(comp: Components, st: AlgoState, gb: GoodBad, step: StepSize, pb
     def warm(solved, last):  # a failed update keeps the last multiplier (where there is one)
         return torch.where(ok.cpu(), solved.cpu(), solved.cpu() if last is None else last.cpu())
 
-    return LocalSolve(_keep_failed(res.policy, st.local, ok), res, ok, chi, xi, gb, bounds,
+    return LocalSolve(res.policy.where(ok, st.local), res, ok, chi, xi, gb, bounds,
                       *(warm(v, last) for v, last in zip(res.warm_start, (st.eta, st.omega, st.nu))))
 
 
@@ -289,12 +289,3 @@ def sample_global(comp: Components) -> tuple[Rollouts, torch.Tensor]:
     q0, qd0 = initial_joint_state(comp, ids, 1)
     ro = comp.accel.rollouts.network(comp.sim, comp.task, ids, q0, qd0, comp.cfg.horizon, comp.policy)
     return ro, final_distance(comp, ro, ids)
-
-
-def _keep_failed(new: LinearGaussianPolicy, old: LinearGaussianPolicy, ok: torch.Tensor) -> LinearGaussianPolicy:
-    """Conditions whose update failed keep their previous controller (recorded in the metrics)."""
-    if bool(ok.all()):
-        return new
-    sel = ok.to(new.K.device)
-    pick = lambda a, b: torch.where(sel.view(-1, *([1] * (a.dim() - 1))), a, b.to(a))  # noqa: E731
-    return LinearGaussianPolicy(pick(new.K, old.K), pick(new.k, old.k), pick(new.cov, old.cov))

@@ -531,6 +531,212 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
     return best
 
 
+# Step 2 by Newton's method (search="newton", the default): the KKT conditions of the concave dual
+# as a root problem in v = (log D, omega, nu), D = eta + omega - nu (eta + nu - omega in the
+# authors' order), the weight of the policy's entropy in the augmented cost. F(v) = (log
+# KL_prior/eps, log KL_good/chi, log xi/KL_bad): each component is positive where its multiplier
+# should grow (the sign of the dual's gradient) and zero at an active constraint. Both choices make
+# F nearly linear where the multipliers themselves do not: KL_prior falls like D^-2, and moving nu
+# at fixed D keeps the augmented cost's curvature, where at fixed eta it removes it (nu -> eta
+# leaves Q_uu singular; on bench.lqg's problem F grew 15-fold over the first 0.05 of nu). Each sweep
+# evaluates, per condition, NEWTON_STEPS points along the projected Newton step from the current
+# point and at every one forward differences in each coordinate (NEWTON_FD; relative to D for
+# omega and nu), so the sweep that takes a step also gives the Jacobian at its end. The point of
+# least KKT residual is kept. A condition is done once its point passes the zoom's checks
+# (`_feasible`, `_kkt`, KL_prior within tol of eps; with infeasible="cap" `_box_kkt`) and is a
+# tight root (residual below NEWTON_TIGHT tol). One that is not certified after NEWTON_MAX_SWEEPS,
+# or whose eta would leave [min_eta, max_eta] (a prior bound slack at min_eta), goes to the zoom,
+# so the result is never less certain than the zoom's.
+NEWTON_STEPS = (1.0, 0.4, 2.5)  # multiples of Newton's step
+NEWTON_FD = 1e-5
+NEWTON_MAX_SWEEPS = 10
+NEWTON_TIGHT = 0.25
+
+
+def _kkt_residual(F: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+    """Projected KKT residual [..., 3] of F at v within the box [lo, hi]: F inside, only the
+    part of F that points into the box at a bound (a multiplier at 0 whose constraint holds
+    has no residual). Also returns the fixed mask (at a bound, F pointing out)."""
+    at_lo, at_hi = v <= lo, v >= hi
+    fixed = (at_lo & (F <= 0)) | (at_hi & (F >= 0))
+    return torch.where(fixed, torch.zeros_like(F), F), fixed
+
+
+def _newton_residual(ev: dict, prob: "_Problem") -> torch.Tensor:
+    """F [..., 3] of a sweep's statistics [R, C] (zero for a constraint that is not given)."""
+    tiny = 1e-300
+    rows = ev["rows"]
+    f_eta = torch.log(ev["kl_prior"].clamp_min(tiny) / prob.eps[rows, None])
+    z = torch.zeros_like(f_eta)
+    f_w = z if prob.good is None else torch.log(ev["kl_good"].clamp_min(tiny) / prob.chi[rows, None])
+    f_n = z if prob.bad is None else torch.log(prob.xi[rows, None] / ev["kl_bad"].clamp_min(tiny))
+    return torch.stack([f_eta, f_w, f_n], -1)
+
+
+def _newton(prob: "_Problem", log_eta0: torch.Tensor, opt, start: tuple | None = None) -> dict:
+    """Step 2 by Newton's method (comment above NEWTON_STEPS) on a subset of m conditions, from
+    the eta-only solution log_eta0 [m]. Returns [m] tensors like `_zoom`, plus "done" (certified:
+    found, or with infeasible="cap" the box maximizer in "any"); the others are for the zoom."""
+    m = prob.eps.shape[0]
+    dt, dev = prob.eps.dtype, prob.eps.device
+    tol = opt["kl_tol"]
+    use = torch.tensor([True, prob.good is not None, prob.bad is not None], device=dev)
+    cap_w = opt["max_omega"] if prob.good is not None else 0.0
+    cap_n = opt["max_nu"] if prob.bad is not None else 0.0
+    lo = torch.tensor([-math.inf, 0.0, 0.0], dtype=dt, device=dev)
+    hi = torch.tensor([math.inf, cap_w, cap_n], dtype=dt, device=dev)
+    # eta = D - omega + nu (paper), D + omega - nu (authors)
+    sign = torch.tensor([-1.0, 1.0] if prob.multiplier_order == "paper" else [1.0, -1.0], dtype=dt, device=dev)
+    v = torch.stack([log_eta0, torch.zeros_like(log_eta0), torch.zeros_like(log_eta0)], -1)  # [m, 3]
+    v_warm = None
+    if start is not None:  # the warm pair (log eta, omega, nu) [m]: its point in v
+        le, w, n = start
+        v_warm = torch.stack([(le.exp() - sign[0] * w - sign[1] * n).clamp_min(1e-300).log(), w, n], -1)
+        v_warm = torch.where(torch.isfinite(v_warm).all(-1, keepdim=True), v_warm, v)  # unusable: the eta-only point
+    steps = torch.tensor(NEWTON_STEPS, dtype=dt, device=dev)
+    keys = ("kl_prior", "kl_good", "kl_bad", "cost", "dual", "ok")
+    best = {n: torch.zeros(m, dtype=dt, device=dev) for n in ("log_eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad")}
+    best["dual"] = torch.full((m,), -math.inf, dtype=dt, device=dev)
+    found = torch.zeros(m, dtype=torch.bool, device=dev)
+    capped = torch.zeros_like(found)
+    F = J = None  # at v: [m, 3], [m, 3, 3]
+    phi = torch.full((m,), math.inf, dtype=dt, device=dev)
+    live = torch.ones(m, dtype=torch.bool, device=dev)
+    shrink = torch.ones(m, dtype=dt, device=dev)  # backtracking: the steps' scale after a sweep that did not improve
+    eye = torch.eye(3, dtype=dt, device=dev)
+    for sweep in range(NEWTON_MAX_SWEEPS + 1):
+        rows = torch.nonzero(live).reshape(-1)
+        if rows.numel() == 0:
+            break
+        vr = v[rows]
+        if F is None:  # first sweep: the Jacobian at the start (its F too, so that one pass serves)
+            pts = vr[:, None, :] if v_warm is None else torch.stack([vr, v_warm[rows]], 1)  # [R, 1 or 2, 3]
+        else:
+            Fr, Jr = F[rows], J[rows]
+            _, fixed = _kkt_residual(Fr, vr, lo, hi)
+            fixed = fixed | ~use
+            free = (~fixed).to(dt)
+            # J_ff d_f = -F_f, fixed rows and columns replaced by the identity (d = 0 there); a
+            # small Levenberg damping keeps a near-singular J (a multiplier with no effect) finite
+            Jf = Jr * free[:, :, None] * free[:, None, :] + torch.diag_embed(1 - free)
+            JtJ = Jf.transpose(1, 2) @ Jf
+            damp = 1e-9 * torch.diagonal(JtJ, dim1=1, dim2=2).amax(-1).clamp_min(1e-300)
+            d = -torch.linalg.solve(JtJ + damp[:, None, None] * eye,
+                                    Jf.transpose(1, 2) @ (Fr * free)[..., None])[..., 0]
+            d = torch.nan_to_num(d) * free
+            # at most a factor e^3 in D per step (the log-linear model holds only so far)
+            d = d * (3.0 / d[:, :1].abs().clamp_min(3.0))
+            pts = vr[:, None, :] + (shrink[rows, None] * steps)[:, :, None] * d[:, None, :]
+            pts = torch.maximum(torch.minimum(pts, hi), lo)  # [R, A, 3]
+        P = pts.shape[1]
+        R = rows.numel()
+        # forward differences at sweep 0's starts and later at Newton's full step (the point most
+        # often kept): log D by NEWTON_FD, omega and nu by NEWTON_FD D (backwards at the cap).
+        # A shorter or longer step that is kept instead gets Broyden's update of the last J
+        n_fd = P if F is None else 1
+        fd_at = pts[:, :n_fd]
+        d_p = fd_at[..., 0].exp()
+        h = torch.stack([torch.full_like(d_p, NEWTON_FD), NEWTON_FD * d_p, NEWTON_FD * d_p], -1)
+        h = torch.where(fd_at + h > hi, -h, h)
+        cand = fd_at[:, :, None, :] + torch.diag_embed(h)  # [R, n_fd, 3, 3]: point + h_j e_j
+        flat = torch.cat([pts, cand.reshape(R, 3 * n_fd, 3)], 1)  # [R, P + 3 n_fd, 3]
+        eta_f = flat[..., 0].exp() + sign[0] * flat[..., 1] + sign[1] * flat[..., 2]
+        inside = (eta_f >= opt["min_eta"]) & (eta_f <= opt["max_eta"])
+        ev, _ = prob.evaluate(eta_f.clamp(opt["min_eta"], opt["max_eta"]), flat[..., 1], flat[..., 2],
+                              want_policy=False, max_candidates=opt["max_candidates"], rows=rows)
+        ev = dict(ev, rows=rows)
+        Fall = _newton_residual(ev, prob)
+        okall = ev["ok"] & inside
+        eta_pts = eta_f[:, :P]
+        Fp = Fall[:, :P]  # [R, P, 3]
+        Jfd = ((Fall[:, P:].reshape(R, n_fd, 3, 3) - Fp[:, :n_fd, None, :]) / h[..., None]).transpose(-1, -2)
+        ok_fd = okall[:, P:].reshape(R, n_fd, 3).all(-1) & torch.isfinite(Jfd).flatten(-2).all(-1)
+        Jp, ok_j = Jfd, ok_fd
+        if n_fd < P:  # Broyden: J + (dF - J dv) dv^T W / (dv^T W dv), W = diag(1, D^-2, D^-2)
+            dv = pts[:, n_fd:] - vr[:, None, :]
+            r_ = Fp[:, n_fd:] - Fr[:, None, :] - (Jr[:, None] @ dv[..., None])[..., 0]
+            wgt = torch.stack([torch.ones_like(vr[:, 0]), vr[:, 0].exp() ** -2, vr[:, 0].exp() ** -2], -1)[:, None, :]
+            den = (dv * dv * wgt).sum(-1)
+            Jb = Jr[:, None] + r_[..., :, None] * (dv * wgt)[..., None, :] / den.clamp_min(1e-300)[..., None, None]
+            Jp = torch.cat([Jfd, Jb], 1)
+            ok_j = torch.cat([ok_fd, (den > 0) & torch.isfinite(Jb).flatten(-2).all(-1)], 1)
+        res, _ = _kkt_residual(Fp, pts, lo, hi)
+        ph = torch.where(okall[:, :P] & ok_j, (res * use).square().sum(-1), torch.full_like(res[..., 0], math.inf))
+        j = ph.argmin(-1)  # [R]
+        pick = lambda t: t[torch.arange(rows.numel(), device=dev), j]  # noqa: E731
+        ph_j = pick(ph)
+        phi_before = phi[rows].clone()
+        moved = ph_j < phi_before if F is not None else torch.isfinite(ph_j)
+        take = rows[moved]
+        if F is None:
+            F = torch.zeros(m, 3, dtype=dt, device=dev)
+            J = torch.zeros(m, 3, 3, dtype=dt, device=dev)
+        v[take], F[take], J[take], phi[take] = pick(pts)[moved], pick(Fp)[moved], pick(Jp)[moved], ph_j[moved]
+        stat = {k: pick(ev[k][:, :P]) for k in keys}
+        # certification of the (new) point, as the zoom would judge it
+        sel = _bounds_view(prob, rows)
+        pt = {"omega": v[rows, 1], "nu": v[rows, 2],
+              "log_eta": torch.where(moved, pick(eta_pts).clamp_min(opt["min_eta"]).log(), best["log_eta"][rows])}
+        for k in ("kl_prior", "kl_good", "kl_bad", "dual", "ok"):
+            pt[k] = torch.where(moved, stat[k], best[k][rows] if k in best else torch.zeros_like(stat[k]).bool())
+        feas = _feasible({k: pt[k][:, None] for k in ("kl_prior", "kl_good", "kl_bad", "ok")}, sel, tol)[:, 0] & moved
+        # eta's own condition, which the zoom's eta-searches meet by construction: KL_prior
+        # within tol of eps, or eta at its floor with KL_prior <= eps
+        eta_ok = (pt["kl_prior"] - sel.eps).abs() <= tol * sel.eps
+        ok_f = feas & eta_ok & _kkt(pt, sel, cap_w, cap_n, tol)
+        ok_c = torch.zeros_like(ok_f)
+        if opt.get("infeasible") == "cap":
+            ok_c = ~feas & moved & eta_ok & pt["ok"].bool() & _box_kkt(pt, sel, cap_w, cap_n, tol)
+        log.debug("newton sweep %d: rows %s, step %s, F %s, v %s, moved %s, certified %s / capped %s", sweep,
+                  rows.tolist(), j.tolist(), pick(Fp).tolist(), pick(pts).tolist(), moved.tolist(), ok_f.tolist(), ok_c.tolist())
+        for k in ("log_eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "dual"):
+            best[k][rows] = torch.where(moved, pt[k].to(dt), best[k][rows])
+        # the certificate of the current point; the condition stops once it holds and the point
+        # is a tight root (NEWTON_TIGHT): a point certified only to tol can still sit at a
+        # multiplier of 0 whose constraint acts (KL_good within tol above chi at omega = 0)
+        found[rows] = torch.where(moved, ok_f, found[rows])
+        capped[rows] = torch.where(moved, ok_c, capped[rows])
+        # or a certified point where the last step took off less than half of the residual (a
+        # flat dual: capped multipliers, or omega and nu balancing each other), which more
+        # sweeps would only refine within the tolerance
+        tight = (pick(res).abs() * use).amax(-1) <= NEWTON_TIGHT * tol
+        slow = ph_j > 0.25 * phi_before  # phi is a square: half the residual
+        live[rows[(ok_f | ok_c) & (tight | slow) & moved]] = False
+        if sweep > 0:  # no step improved: 10 times shorter steps from the same point, three times at most
+            shrink[rows] = torch.where(moved, torch.ones_like(shrink[rows]), 0.1 * shrink[rows])
+            live[rows[~moved & (shrink[rows] < 0.5e-3)]] = False  # then done if certified, else the zoom's
+    done = found | capped
+    out = dict(best, found=found, done=done)
+    out["any"] = {k: best[k].clone() for k in ("log_eta", "omega", "nu", "kl_good", "kl_bad", "dual")}
+    out["any"]["dual"] = torch.where(capped, best["dual"], torch.full_like(best["dual"], -math.inf))
+    return out
+
+
+def _bounds_view(prob: "_Problem", rows: torch.Tensor):
+    """The bounds of the conditions `rows` as `_feasible` / `_kkt` read them (no sweep backend)."""
+    from types import SimpleNamespace
+    pick = lambda t: None if t is None else t[rows]  # noqa: E731
+    return SimpleNamespace(eps=prob.eps[rows], chi=pick(prob.chi), xi=pick(prob.xi), good=prob.good, bad=prob.bad)
+
+
+def _step2(prob: "_Problem", log_eta0: torch.Tensor, opt, known: dict | None = None,
+           start: tuple | None = None) -> dict:
+    """Step 2 on m conditions: Newton (`_newton`) where opt["search"] is "newton", the zoom for the
+    conditions it leaves uncertified; the zoom alone with "zoom". Returns `_zoom`'s dict."""
+    if opt["search"] == "zoom":
+        return _zoom(prob, log_eta0, opt, known)
+    res = _newton(prob, log_eta0, opt, start)
+    rest = torch.nonzero(~res["done"]).reshape(-1)
+    if rest.numel():
+        z = _zoom(prob.select(rest), log_eta0[rest], opt,
+                  None if known is None else {k: v[rest] for k, v in known.items()})
+        for k in ("log_eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "dual", "found"):
+            res[k][rest] = z[k]
+        for k in res["any"]:
+            res["any"][k][rest] = z["any"][k]
+    return res
+
+
 def _kkt(best, prob: _Problem, cap_w: float, cap_n: float, tol: float) -> torch.Tensor:
     """Complementary slackness to tolerance for omega and nu ([m] bool) at a feasible pair: each
     multiplier is 0 or its constraint is active within tol (at the cap too: a capped multiplier
@@ -596,7 +802,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                    max_candidates: int = 4096, infeasible: str = "relax",
                    backend: str = "auto", condition_block: int | None = None,
                    multiplier_order: str = "paper", cost_good: LinearGaussianPolicy | None = None,
-                   cost_bad: LinearGaussianPolicy | None = None) -> DualistResult:
+                   cost_bad: LinearGaussianPolicy | None = None, search: str = "newton",
+                   plain_eta=None) -> DualistResult:
     """Dualist (D-MDGPS) local policy update; MDGPS without good/bad, B-MDGPS with bad only.
 
     dynamics/cost/prior/good/bad are M-batched; eps, chi, xi are totals over the horizon (a float
@@ -622,6 +829,10 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     once on a GPU). The stacked quadratic terms are [M, T, 4, dZ + 1, dZ + 1] (about 1 MB per
     condition and term at T = 500), so at M = 1024 one piece would hold several GiB; the results
     are the same either way, since conditions do not interact.
+    search: step 2's search over (omega, nu), "newton" (the default) or "zoom" (module docstring).
+    plain_eta ([M]): the eta of step 1's solution, where the caller has solved this problem without
+    good and bad already (the relative bounds' plain step): step 1 is then one candidate per
+    condition, checked (step 1 runs as usual unless every condition meets eps at it).
     multiplier_order: "paper" (the augmented cost of docs/design.md 3.4) or "authors" (their
     code's swap, `dgps.lqg.sweep.multiplier_roles`: nu weighs -log g, omega -log b, D = eta + nu
     - omega), the dual updates unchanged (omega from KL_good - chi, nu from xi - KL_bad). The
@@ -647,6 +858,8 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         raise ValueError("chi: must be given exactly when good is given")
     if (bad is None) != (xi is None):
         raise ValueError("xi: must be given exactly when bad is given")
+    if search not in ("newton", "zoom"):
+        raise ValueError(f"search: expected 'newton' or 'zoom', got {search!r}")
     if infeasible not in ("relax", "cap"):
         raise ValueError(f"infeasible: expected 'relax' or 'cap', got {infeasible!r}")
     if not (max_omega >= 0 and max_nu >= 0 and 0 < min_eta < max_eta):
@@ -671,17 +884,17 @@ def dualist_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                warm_eta_decades=float(warm_eta_decades), max_eta_sweeps=int(max_eta_sweeps),
                max_rounds=int(max_rounds), grid=int(grid), pair_eta_decades=pair_eta_decades,
                max_candidates=int(max_candidates), infeasible=infeasible,
-               multiplier_order=multiplier_order)
+               multiplier_order=multiplier_order, search=search)
     backend = resolve_backend(backend, like)
     if M <= condition_block:
         return _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt, backend,
-                            omega_init, nu_init, cost_good, cost_bad)
-    eta0, w0, n0 = (_per_condition(v, M, like) for v in (eta_init, omega_init, nu_init))
+                            omega_init, nu_init, cost_good, cost_bad, plain_eta)
+    eta0, w0, n0, pe = (_per_condition(v, M, like) for v in (eta_init, omega_init, nu_init, plain_eta))
     part = lambda o, a, b: None if o is None else o[a:b]  # noqa: E731
     return _concat_results([
         _solve_block(dynamics[a:b], cost[a:b], prior[a:b], part(good, a, b), part(bad, a, b), eps_t[a:b],
                      part(chi_t, a, b), part(xi_t, a, b), part(eta0, a, b), opt, backend,
-                     part(w0, a, b), part(n0, a, b), part(cost_good, a, b), part(cost_bad, a, b))
+                     part(w0, a, b), part(n0, a, b), part(cost_good, a, b), part(cost_bad, a, b), part(pe, a, b))
         for a, b in ((a, min(M, a + condition_block)) for a in range(0, M, condition_block))])
 
 
@@ -718,7 +931,8 @@ def _eta_bracket(eta_init, M: int, opt: dict, like: torch.Tensor, decades: float
 
 
 def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init, opt: dict,
-                 backend: str, omega_init=None, nu_init=None, cost_good=None, cost_bad=None) -> DualistResult:
+                 backend: str, omega_init=None, nu_init=None, cost_good=None, cost_bad=None,
+                 plain_eta=None) -> DualistResult:
     """Steps 0-4 of the module docstring for one block of conditions (arguments checked)."""
     M, like = dynamics.M, dynamics.F
     prob = _Problem(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, backend,
@@ -729,7 +943,15 @@ def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init,
     nu = torch.zeros(M, dtype=dt, device=dev)
     fallback, status = ["none"] * M, [""] * M
     rest = torch.arange(M, device=dev)
-    if (good is not None or bad is not None) and (omega_init is not None or nu_init is not None):
+    warm = None
+    has_warm = (good is not None or bad is not None) and (omega_init is not None or nu_init is not None)
+    if has_warm and opt["search"] == "newton":
+        # step 0 happens inside step 2: the warm pair (its eta shifted to keep D) is Newton's second
+        # start, certified by the same checks
+        w0, n0 = _warm_multipliers(omega_init, nu_init, M, like, opt, good is not None, bad is not None)
+        e0 = torch.full_like(w0, math.nan) if eta_init is None else _per_condition(eta_init, M, like)
+        warm = (e0.clamp_min(opt["min_eta"]).log(), w0, n0)
+    elif has_warm:
         done, r0, w0, n0, capped = _warm_pair(prob, eta_init, omega_init, nu_init, opt)
         log_eta[done], omega[done], nu[done] = r0["log_eta"][done], w0[done], n0[done]
         for m in torch.nonzero(done).reshape(-1).tolist():
@@ -743,7 +965,8 @@ def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init,
     if rest.numel():
         sub = prob if rest.numel() == M else prob.select(rest)
         e_rest = None if eta_init is None else _per_condition(eta_init, M, like)[rest]
-        le, om, nv, fb, stt = _cold_search(sub, e_rest, opt)
+        p_rest = None if plain_eta is None else _per_condition(plain_eta, M, like)[rest]
+        le, om, nv, fb, stt = _cold_search(sub, e_rest, opt, p_rest, warm if warm is None else tuple(t[rest] for t in warm))
         log_eta[rest], omega[rest], nu[rest] = le, om, nv
         for i, m in enumerate(rest.tolist()):
             fallback[m], status[m] = fb[i], stt[i]
@@ -761,6 +984,14 @@ def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init,
                          status=status, ok=ev["ok"][:, 0])
 
 
+def _warm_multipliers(omega_init, nu_init, M: int, like: torch.Tensor, opt: dict, use_g: bool, use_b: bool):
+    """The warm pair (omega, nu) [M] clipped to the box (0 where not given or not finite)."""
+    w0, n0 = (torch.zeros_like(like) if v is None else torch.nan_to_num(_per_condition(v, M, like), nan=0.0)
+              for v in (omega_init, nu_init))
+    return (w0.clamp(0.0, opt["max_omega"] if use_g else 0.0),
+            n0.clamp(0.0, opt["max_nu"] if use_b else 0.0))
+
+
 def _warm_pair(prob: _Problem, eta_init, omega_init, nu_init, opt: dict):
     """Step 0: the eta-search at the warm pair (clipped to the box) and its certificate.
 
@@ -774,9 +1005,7 @@ def _warm_pair(prob: _Problem, eta_init, omega_init, nu_init, opt: dict):
     use_g, use_b = prob.good is not None, prob.bad is not None
     cap_w = opt["max_omega"] if use_g else 0.0
     cap_n = opt["max_nu"] if use_b else 0.0
-    w0, n0 = (torch.zeros_like(like) if v is None else torch.nan_to_num(_per_condition(v, M, like), nan=0.0)
-              for v in (omega_init, nu_init))
-    w0, n0 = w0.clamp(0.0, cap_w), n0.clamp(0.0, cap_n)
+    w0, n0 = _warm_multipliers(omega_init, nu_init, M, like, opt, use_g, use_b)
     # the pair's eta moves little between iterations: a narrower first bracket, fewer candidates
     lo, hi = _eta_bracket(eta_init, M, opt, like, opt["warm_eta_decades"])
     r = _eta_search(prob, w0[:, None], n0[:, None], lo, hi, dict(opt, n_eta=opt["n_eta_warm"]))
@@ -791,18 +1020,37 @@ def _warm_pair(prob: _Problem, eta_init, omega_init, nu_init, opt: dict):
     return done | capped, r, w0, n0, capped
 
 
-def _cold_search(prob: _Problem, eta_init, opt: dict):
+def _known_eta_only(prob: _Problem, plain_eta: torch.Tensor, opt: dict) -> dict | None:
+    """Step 1 from a known eta-only solution plain_eta [m] (`dualist_update`'s plain_eta): one
+    sweep of one candidate per condition, giving its KLs to g and b. None unless every condition
+    meets eps there as step 1 would have (then step 1 runs as usual)."""
+    m, tol = prob.eps.shape[0], opt["kl_tol"]
+    x = plain_eta.clamp(opt["min_eta"], opt["max_eta"]).log()
+    z = torch.zeros(m, 1, dtype=x.dtype, device=x.device)
+    ev = _evaluate_pairs(prob, x[:, None, None], z, z, torch.ones_like(z, dtype=torch.bool), opt["max_candidates"])
+    r = {n: v[:, 0, 0] for n, v in ev.items()}
+    at_floor = (x <= math.log(opt["min_eta"]) + 1e-9) & (r["kl_prior"] <= prob.eps)
+    conv = r["ok"] & (((r["kl_prior"] - prob.eps).abs() <= tol * prob.eps) | at_floor)
+    if not bool(conv.all()):
+        return None
+    return dict(r, log_eta=x, converged=conv, out_of_reach=torch.zeros_like(conv))
+
+
+def _cold_search(prob: _Problem, eta_init, opt: dict, plain_eta: torch.Tensor | None = None,
+                 warm: tuple | None = None):
     """Steps 1-3 of the module docstring: (log_eta, omega, nu [m] tensors, fallback, status)."""
     M, like = prob.eps.shape[0], prob.eps
     kl_tol, infeasible = opt["kl_tol"], opt["infeasible"]
     good, bad = prob.good, prob.bad
     dt, dev = like.dtype, like.device
 
-    # step 1: eta only
-    lo, hi = _eta_bracket(eta_init, M, opt, like)
+    # step 1: eta only (one candidate per condition where the caller solved it already)
     z = torch.zeros(M, 1, dtype=dt, device=dev)
-    r1 = _eta_search(prob, z, z, lo, hi, opt)
-    r1 = {n: v[:, 0] for n, v in r1.items()}
+    r1 = None if plain_eta is None else _known_eta_only(prob, plain_eta, opt)
+    if r1 is None:
+        lo, hi = _eta_bracket(eta_init, M, opt, like)
+        r1 = _eta_search(prob, z, z, lo, hi, opt)
+        r1 = {n: v[:, 0] for n, v in r1.items()}
     log_eta = r1["log_eta"].clone()
     omega = torch.zeros(M, dtype=dt, device=dev)
     nu = torch.zeros(M, dtype=dt, device=dev)
@@ -823,7 +1071,8 @@ def _cold_search(prob: _Problem, eta_init, opt: dict):
                         "at max_eta); fallback %s", m, fallback[m])
         if need.numel():
             sub = prob.select(need)
-            res = _zoom(sub, r1["log_eta"][need], opt, {k: r1[k][need] for k in _PAIR_KEYS})
+            res = _step2(sub, r1["log_eta"][need], opt, {k: r1[k][need] for k in _PAIR_KEYS},
+                         None if warm is None else tuple(t[need] for t in warm))
             fnd = res["found"]
             idx_ok = need[fnd]
             log_eta[idx_ok] = res["log_eta"][fnd]
@@ -848,7 +1097,7 @@ def _cold_search(prob: _Problem, eta_init, opt: dict):
                     zi = bad_idx[~g_ok]
                     res2 = None
                     if zi.numel():
-                        res2 = _zoom(prob.select(zi, drop_bad=True), r1["log_eta"][zi], opt)
+                        res2 = _step2(prob.select(zi, drop_bad=True), r1["log_eta"][zi], opt)
                     for m in bad_idx[g_ok].tolist():
                         fallback[m] = "drop_bad"
                     if res2 is not None:

@@ -182,6 +182,14 @@ class LinearGaussianPolicy(_Batched):
     def dX(self) -> int:
         return self.K.shape[3]
 
+    def where(self, keep: torch.Tensor, other: "LinearGaussianPolicy") -> "LinearGaussianPolicy":
+        """This policy on the conditions where keep [M] (bool) is True, `other` on the rest."""
+        if bool(keep.all()):
+            return self
+        sel = keep.to(self.K.device)
+        pick = lambda a, b: torch.where(sel.view(-1, *([1] * (a.dim() - 1))), a, b.to(a))  # noqa: E731
+        return LinearGaussianPolicy(pick(self.K, other.K), pick(self.k, other.k), pick(self.cov, other.cov))
+
 
 @dataclass(frozen=True, eq=False, init=False)
 class LinearGaussianDynamics(_Batched):
