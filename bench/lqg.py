@@ -105,6 +105,70 @@ def _timed(fn, repeats):
     return statistics.median(times), res
 
 
+def loop_calls(iterations: int = 8, device: str = "cpu", task: str = "planar3") -> list:
+    """Every dualist solve (with g or b) of the first `iterations` iterations of a real D-MDGPS run
+    (seed 0, the default bounds): a list of (args, kwargs) as the loop passed them, `search` left out."""
+    import dgps.algo.mdgps as mdgps
+    from dgps.algo.components import build
+    from dgps.config import compose
+    from dgps.policy.network import make_optimizer
+    from dgps.run.callbacks import PhaseTimer
+
+    cfg = compose([f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"])
+    comp = build(cfg)
+    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
+    gen = torch.Generator().manual_seed(0)
+    st = mdgps.initial_state(comp)
+    calls = []
+    real = mdgps.dualist_update
+
+    def spy(*args, **kw):
+        if len(args) > 3 and (args[3] is not None or args[4] is not None):
+            calls.append((args, {k: v for k, v in kw.items() if k != "search"}))
+        return real(*args, **kw)
+
+    mdgps.dualist_update = spy
+    try:
+        for _ in range(iterations):
+            st, _ = mdgps.iteration(comp, st, opt, gen, PhaseTimer())
+    finally:
+        mdgps.dualist_update = real
+    return calls
+
+
+def search_table(dev: str, iterations: int) -> None:
+    """Step 2's two searches (algo.dual_search) on the dual solves of a real planar3 D-MDGPS run."""
+    calls = loop_calls(iterations, dev)
+    print(f"\n# step 2's search, newton against zoom, on the {len(calls)} dualist solves of iterations "
+          f"1-{iterations} of a planar3 D-MDGPS run (seed 0, default bounds, the loop's own arguments)")
+    print(f"{'iteration':>9s} {'zoom s':>8s} {'newton s':>9s} {'sweeps z/n':>11s} {'passes z/n':>12s} "
+          f"{'feasible z/n':>13s} {'cost newton/zoom':>17s}")
+    tot = {"zoom": [0.0, 0, 0, 0], "newton": [0.0, 0, 0, 0]}
+    ratios = []
+    for i, (args, kw) in enumerate(calls):
+        res = {}
+        for search in ("zoom", "newton"):
+            f = lambda: dualist_update(*args, **kw, search=search)  # noqa: E731
+            t, r = _timed(f, 1)
+            res[search] = (t, r)
+            x = tot[search]
+            x[0] += t
+            x[1] += r.n_passes
+            x[2] += r.n_candidates
+            x[3] += int(r.feasible.sum())
+        (tz, z), (tn, n) = res["zoom"], res["newton"]
+        rel = (n.expected_cost - z.expected_cost).abs().max() / z.expected_cost.abs().max()
+        ratios.append(tz / tn)
+        print(f"{i + 1:9d} {tz:8.3f} {tn:9.3f} {z.n_passes:5d}/{n.n_passes:<5d} {z.n_candidates:6d}/"
+              f"{n.n_candidates:<5d} {int(z.feasible.sum()):6d}/{int(n.feasible.sum()):<6d} "
+              f"{float(rel):17.4f}")
+    (tz, sz, cz, fz), (tn, sn, cn, fn) = tot["zoom"], tot["newton"]
+    print(f"{'total':>9s} {tz:8.3f} {tn:9.3f} {sz:5d}/{sn:<5d} {cz:6d}/{cn:<5d} {fz:6d}/{fn:<6d}")
+    print(f"# zoom / newton wall time: total {tz / tn:.2f}x, median per solve "
+          f"{sorted(ratios)[len(ratios) // 2]:.2f}x; cost newton/zoom: the largest relative "
+          "difference of the conditions' expected costs (both within kl_tol of the same bounds)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m bench.lqg", description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu")
@@ -116,6 +180,9 @@ def main(argv=None):
     ap.add_argument("--skip-reference", action="store_true")
     ap.add_argument("--skip-loop", action="store_true",
                     help="skip the table on the inputs of a real D-MDGPS iteration")
+    ap.add_argument("--search-iterations", type=int, default=8,
+                    help="iterations of the D-MDGPS run whose dual solves the newton / zoom table replays "
+                         "(0: skip the table)")
     ap.add_argument("--max-candidates", type=int, default=4096,
                     help="memory bound of one chunk of a sweep (raise it on a large GPU)")
     a, _ = ap.parse_known_args(argv)  # tolerate options meant for other benches of `python -m bench`
@@ -172,6 +239,8 @@ def main(argv=None):
               f"(both torch): {tr / rows[1][1]:.1f}x")
     if not a.skip_loop:
         loop_table(dev, a.skip_reference)
+    if a.search_iterations > 0:
+        search_table(dev, a.search_iterations)
     print("\n# scaling of the batched dualist_update over M (same generator, bounds from the "
           f"planted multipliers; chunks of <= {a.max_candidates} candidates)")
     print(f"{'M':>6s} {'wall s':>8s} {'passes':>7s} {'s / cond':>9s} {'feasible':>9s} "

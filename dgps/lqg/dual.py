@@ -8,7 +8,8 @@ multipliers the Lagrangian minimizer is the max-entropy LQG solution of the augm
 is concave with gradient (KL_prior - eps, KL_good - chi, xi - KL_bad).
 
 Algorithm (every step evaluates many candidates in one batched sweep; `n_passes` counts sweeps):
-0. Warm pair (when omega_init / nu_init are given, with good or bad): the eta-search of step 1 at
+0. Warm pair (when omega_init / nu_init are given, with good or bad). With search="newton" (the
+   default) it is step 2's second start (below). With search="zoom": the eta-search of step 1 at
    the previous iteration's (omega, nu), clipped to the box (first bracket +-`warm_eta_decades`
    around eta_init, `n_eta_warm` candidates a sweep). A condition whose pair is feasible
    with complementary slackness (a KKT point of the concave dual: optimal), or, with
@@ -25,8 +26,14 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    A pair is converged when some candidate has |KL_prior - eps| <= kl_tol * eps, or when
    eta = min_eta already gives KL_prior <= eps (slack: eta stays at its lower bound). A candidate
    with a non-PD Q_uu or D <= 0 counts as KL = inf (eta too small).
-2. If good/bad are given and the eta-only solution violates KL_good <= chi or KL_bad >= xi, a zooming
-   grid over (omega, nu) in zoom coordinates u in [0, 1] per multiplier (multiplier
+   With `plain_eta` (the caller solved this eta-only problem already) step 1 is one candidate per
+   condition at it, trusted only where it meets eps.
+2. If good/bad are given and the eta-only solution violates KL_good <= chi or KL_bad >= xi:
+   search="newton": Newton steps on the KKT conditions of the dual in v = (log D, omega, nu), from
+   the eta-only point and the warm pair (comment above NEWTON_STEPS); a condition is done once its
+   point passes the checks below (feasible to kl_tol with complementary slackness, or with
+   infeasible="cap" the box KKT conditions); one that is not certified within NEWTON_MAX_SWEEPS
+   goes to the zoom. search="zoom", and those conditions: a zooming grid over (omega, nu) in zoom coordinates u in [0, 1] per multiplier (multiplier
    s (exp(u log(1 + cap / s)) - 1), s = ZOOM_FLOOR cap: geometric from 1e-6 cap up to the cap,
    exactly 0 and the cap at the ends): each round evaluates a `grid` x `grid` set of pairs
    (default 3 x 3, the box corners and centre; `grid` x 1 / 1 x `grid` when only one of good/bad
@@ -627,6 +634,11 @@ def _newton(prob: "_Problem", log_eta0: torch.Tensor, opt, start: tuple | None =
             # at most a factor e^3 in D per step (the log-linear model holds only so far)
             d = d * (3.0 / d[:, :1].abs().clamp_min(3.0))
             pts = vr[:, None, :] + (shrink[rows, None] * steps)[:, :, None] * d[:, None, :]
+            # and the multipliers that the step raises at their caps, D kept: where a bound cannot
+            # be met the optimum is there (the box KKT point), which the steps approach only slowly
+            # on the flat dual (F changed by 0.001 per sweep as omega, nu grew 10 % on planar3)
+            at_cap = torch.where(d[:, 1:] > 0, hi[1:].expand_as(d[:, 1:]), vr[:, 1:])
+            pts = torch.cat([pts, torch.cat([vr[:, :1], at_cap], -1)[:, None, :]], 1)
             pts = torch.maximum(torch.minimum(pts, hi), lo)  # [R, A, 3]
         P = pts.shape[1]
         R = rows.numel()
