@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 export PYTHONHASHSEED := 0
 
-.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics sweep-planar3-authors clean
+.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics sweep-planar3-authors sweep-planar3-rank-by clean
 
 setup: $(STAMP)
 
@@ -109,6 +109,12 @@ sweep-planar3-authors: $(STAMP)
 	$(AUTHORS_SWEEP) bench/planar3_authors_runs.txt runs/sweeps/planar3_authors/main iterations=50
 	$(AUTHORS_SWEEP) bench/planar3_authors_seeds10_29_runs.txt runs/sweeps/planar3_authors/main_s10_29 iterations=50
 	$(AUTHORS_SWEEP) bench/planar3_authors_ablation_runs.txt runs/sweeps/planar3_authors_ablation/runs iterations=50
+
+# The default planar3 task with g and b ranked by the safe-distance cost instead of the total cost
+# (algo.rank_by=safety against cost), D-MDGPS, seeds 0-9, 50 iterations: does steering away from the
+# least safe sample, rather than the costliest, make exploration safer where the two differ?
+sweep-planar3-rank-by: $(STAMP)
+	$(AUTHORS_SWEEP) bench/planar3_rank_by_runs.txt runs/sweeps/planar3/rank_by iterations=50
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache
