@@ -372,7 +372,8 @@ def test_loop_authors_scaled_first_iteration_is_fixed_then_rescaled(tmp_path):
                                             ("algo.max_bad_mult=0.05", "algo.max_bad_mult"),
                                             ("algo.multiplier_order=swapped", "algo.multiplier_order"),
                                             ("algo.rank_by=risk", "algo.rank_by"),
-                                            ("algo.dual_solver=adam", "algo.dual_solver")])
+                                            ("algo.dual_solver=adam", "algo.dual_solver"),
+                                            ("algo.dual_search=bfgs", "algo.dual_search")])
 def test_bad_authors_options_are_refused_by_name(override, field):
     with pytest.raises(ConfigError, match=f"^config error: {field} = "):
         small_config(override)
