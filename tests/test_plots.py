@@ -187,7 +187,8 @@ def test_figures_written(summary, sweep):
     expected = {"fig2_drop_worst_planar3.png", "fig3_safe_cost_planar3.png",
                 "fig4_final_distance_planar3.png", "fig6_safe_cost_arm7.png",
                 "fig7_final_distance_arm7.png", "fitted_vs_analytic_planar3.png",
-                "fig3_safe_cost_planar3_analytic.png", "fig4_final_distance_planar3_analytic.png"}
+                "fig3_safe_cost_planar3_analytic.png", "fig4_final_distance_planar3_analytic.png",
+                "paired_planar3.png"}  # per-seed differences from MDGPS, where a variant shares its seeds
     assert set(summary["figures"]) == expected
     for name in expected:
         path = fig_dir / name

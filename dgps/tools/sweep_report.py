@@ -7,6 +7,9 @@ runs by (task, variant, dynamics), aggregates over seeds and writes
   fig3_safe_cost_<task>.png    safe cost of MDGPS, B-MDGPS, D-MDGPS (fig6_... for arm7);
   fig4_final_distance_<task>.png  final distance, train and test (fig7_... for arm7);
   fitted_vs_analytic_<task>.png   safe cost, final distance, seconds per iteration;
+  paired_<task>.png            each variant's per-seed differences from MDGPS on shared seeds
+                               (cumulative safe cost in % of MDGPS's mean with the equivalence
+                               margin, touching samples, iterations to 0.1 m), mean and bootstrap 95 %;
   (a suffix _<dynamics> when the dynamics is not "fitted");
 - summary.json (per-group statistics, paired comparison of every variant against MDGPS on shared seeds, and analytic vs fitted
   dynamics of a variant run with both) and summary.md.
@@ -452,6 +455,52 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+# the paired-differences figure: (metric, axis title, scaled to MDGPS's mean in %)
+PAIRED_PANELS = (("cum_safe_cost", "cumulative safe cost, A - MDGPS [% of MDGPS's mean]", True),
+                 ("n_touch_total", "touching samples, A - MDGPS", False),
+                 ("iters_to_0.1_train_censored", "iterations to 0.1 m (train), A - MDGPS", False))
+
+
+def _save_paired(pairs: list, base: Group, tag: str, path: Path) -> Path:
+    """One row per variant A: its per-seed differences from MDGPS (dots), their mean with the
+    bootstrap 95 % interval (bar), and for the safe cost the equivalence margin (shaded)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PAIRED_PANELS), figsize=(13, 0.55 * len(pairs) + 1.6), sharey=True)
+    rng = np.random.default_rng(0)  # the dots' vertical jitter only
+    for ax, (metric, title, relative) in zip(axes, PAIRED_PANELS):
+        for row, (v, p) in enumerate(pairs):
+            e = p.get(metric)
+            if not e:
+                continue
+            scale = 1.0
+            if relative:
+                scale = 100.0 / max(float(np.mean(e["b"])), 1e-12)
+            d = np.asarray(e["differences"]) * scale
+            ax.plot(d, row + rng.uniform(-0.18, 0.18, d.size), "o", ms=3, alpha=0.45, color="C0")
+            lo, hi = (e["bootstrap_ci95"] or [np.nan, np.nan])
+            pval = e["t_pvalue"]
+            ax.errorbar(e["mean_difference"] * scale, row, xerr=[[(e["mean_difference"] - lo) * scale],
+                        [(hi - e["mean_difference"]) * scale]], fmt="D", color="k" if (pval or 1) >= 0.05 else "C3",
+                        ms=5, capsize=3)
+            ax.annotate(f"n={d.size}" + ("" if pval is None else f", p={pval:.2g}"), (1.0, row),
+                        xycoords=("axes fraction", "data"), xytext=(-3, 6), textcoords="offset points",
+                        ha="right", fontsize=7)
+        if relative:
+            ax.axvspan(-100 * EQUIVALENCE_MARGIN, 100 * EQUIVALENCE_MARGIN, color="C2", alpha=0.12, lw=0)
+        ax.axvline(0, color="k", lw=0.7)
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].set_yticks(range(len(pairs)), [v for v, _ in pairs], fontsize=8)
+    axes[0].invert_yaxis()
+    fig.suptitle(f"Paired over seeds against MDGPS ({tag}); dots: seeds, diamond: mean with bootstrap 95 % "
+                 f"(red: paired t p < 0.05), green: ±{EQUIVALENCE_MARGIN:.0%} of MDGPS's mean", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def _fig_name(task: str, kind: str, dynamics: str) -> str:
     prefix = FIG_NUMBERS.get(task, {}).get(kind, SUFFIX_NAMES[kind])
     if prefix != SUFFIX_NAMES[kind]:
@@ -521,6 +570,10 @@ def make_figures(groups: list[Group], out: Path) -> tuple[list[str], list[str]]:
         else:
             for kind in ("safe", "dist"):
                 skipped.append(f"{_fig_name(task, kind, dyn)}: no MDGPS/B-MDGPS/D-MDGPS group")
+        pairs = [(v, paired(vs[v], vs["MDGPS"])) for v in main if v != "MDGPS" and "MDGPS" in vs]
+        pairs = [(v, p) for v, p in pairs if p is not None]
+        if pairs:
+            written.append(_save_paired(pairs, vs["MDGPS"], tag, out / f"paired_{task}{'' if dyn == 'fitted' else '_' + dyn}.png").name)
     tasks = sorted({g.task for g in groups})
     for task in tasks:
         fit = {g.variant: g for g in groups if g.task == task and g.dynamics == "fitted"}
