@@ -556,8 +556,9 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
 # so the result is never less certain than the zoom's.
 NEWTON_STEPS = (1.0, 0.4, 2.5)  # multiples of Newton's step
 NEWTON_FD = 1e-5
-NEWTON_MAX_SWEEPS = 10
+NEWTON_MAX_SWEEPS = 16  # 10 sent one more planar3 solve in 8 to the zoom (31 sweeps against 16)
 NEWTON_TIGHT = 0.25
+NEWTON_FD_AFTER_START = 1  # points with forward differences per sweep after the first (0: Broyden alone)
 
 
 def _kkt_residual(F: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
@@ -645,7 +646,7 @@ def _newton(prob: "_Problem", log_eta0: torch.Tensor, opt, start: tuple | None =
         # forward differences at sweep 0's starts and later at Newton's full step (the point most
         # often kept): log D by NEWTON_FD, omega and nu by NEWTON_FD D (backwards at the cap).
         # A shorter or longer step that is kept instead gets Broyden's update of the last J
-        n_fd = P if F is None else 1
+        n_fd = P if F is None else NEWTON_FD_AFTER_START
         fd_at = pts[:, :n_fd]
         d_p = fd_at[..., 0].exp()
         h = torch.stack([torch.full_like(d_p, NEWTON_FD), NEWTON_FD * d_p, NEWTON_FD * d_p], -1)
