@@ -372,3 +372,17 @@ def test_the_authors_options_name_variants_only_where_they_act():
         "B-MDGPS [reference solver]"
     assert plots.variant_name("mdgps", 0, 6, "fixed", 0.1, {"rank_by": "safety"}) == "MDGPS"  # no g, no b
     assert plots.variant_name("gmdgps", 0, 6, "relative 0.9/1.1") == "G-MDGPS (relative 0.9/1.1 bounds)"
+
+
+def test_baseline_variant_replaces_mdgps_in_the_pairs(summary, sweep, tmp_path):
+    """--baseline: every variant is paired against the named one; MDGPS - D-MDGPS is the negative of
+    D-MDGPS - MDGPS, seed by seed; an unknown name is refused with the variants listed."""
+    other = plots.summarize(sweep, tmp_path / "vs_d", figures=False, baseline="D-MDGPS")
+    planar = [p for p in other["paired"] if p["task"] == "planar3" and p["dynamics"] == "fitted"]
+    assert planar and all(p["b"] == "D-MDGPS" for p in planar)
+    (m_vs_d,) = [p for p in planar if p["a"] == "MDGPS"]
+    (d_vs_m,) = [p for p in summary["paired"] if p["a"] == "D-MDGPS" and p["b"] == "MDGPS" and p["task"] == "planar3"
+                 and p["dynamics"] == "fitted"]
+    assert m_vs_d["cum_safe_cost"]["differences"] == pytest.approx([-d for d in d_vs_m["cum_safe_cost"]["differences"]])
+    with pytest.raises(ValueError, match="--baseline: no variant 'E-MDGPS'.*D-MDGPS"):
+        plots.summarize(sweep, tmp_path / "none", figures=False, baseline="E-MDGPS")

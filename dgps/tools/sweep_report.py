@@ -461,9 +461,10 @@ PAIRED_PANELS = (("cum_safe_cost", "cumulative safe cost, A - MDGPS [% of MDGPS'
                  ("iters_to_0.1_train_censored", "iterations to 0.1 m (train), A - MDGPS", False))
 
 
-def _save_paired(pairs: list, base: Group, tag: str, path: Path) -> Path:
-    """One row per variant A: its per-seed differences from MDGPS (dots), their mean with the
-    bootstrap 95 % interval (bar), and for the safe cost the equivalence margin (shaded)."""
+def _save_paired(pairs: list, base: str, tag: str, path: Path) -> Path:
+    """One row per variant A: its per-seed differences from the baseline variant `base` (dots),
+    their mean with the bootstrap 95 % interval (bar), and for the safe cost the equivalence
+    margin (shaded)."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(PAIRED_PANELS), figsize=(13, 0.55 * len(pairs) + 1.6), sharey=True)
@@ -489,12 +490,12 @@ def _save_paired(pairs: list, base: Group, tag: str, path: Path) -> Path:
         if relative:
             ax.axvspan(-100 * EQUIVALENCE_MARGIN, 100 * EQUIVALENCE_MARGIN, color="C2", alpha=0.12, lw=0)
         ax.axvline(0, color="k", lw=0.7)
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title.replace("MDGPS", base), fontsize=9)
         ax.grid(alpha=0.3)
     axes[0].set_yticks(range(len(pairs)), [v for v, _ in pairs], fontsize=8)
     axes[0].invert_yaxis()
-    fig.suptitle(f"Paired over seeds against MDGPS ({tag}); dots: seeds, diamond: mean with bootstrap 95 % "
-                 f"(red: paired t p < 0.05), green: ±{EQUIVALENCE_MARGIN:.0%} of MDGPS's mean", fontsize=9)
+    fig.suptitle(f"Paired over seeds against {base} ({tag}); dots: seeds, diamond: mean with bootstrap 95 % "
+                 f"(red: paired t p < 0.05), green: ±{EQUIVALENCE_MARGIN:.0%} of its mean", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -509,7 +510,7 @@ def _fig_name(task: str, kind: str, dynamics: str) -> str:
     return f"{prefix}_{task}{suffix}.png"
 
 
-def make_figures(groups: list[Group], out: Path) -> tuple[list[str], list[str]]:
+def make_figures(groups: list[Group], out: Path, baseline: str = "MDGPS") -> tuple[list[str], list[str]]:
     """Writes the figures the sweep has data for; returns (written names, skipped reasons)."""
     import matplotlib
 
@@ -570,10 +571,10 @@ def make_figures(groups: list[Group], out: Path) -> tuple[list[str], list[str]]:
         else:
             for kind in ("safe", "dist"):
                 skipped.append(f"{_fig_name(task, kind, dyn)}: no MDGPS/B-MDGPS/D-MDGPS group")
-        pairs = [(v, paired(vs[v], vs["MDGPS"])) for v in main if v != "MDGPS" and "MDGPS" in vs]
+        pairs = [(v, paired(vs[v], vs[baseline])) for v in main if v != baseline and baseline in vs]
         pairs = [(v, p) for v, p in pairs if p is not None]
         if pairs:
-            written.append(_save_paired(pairs, vs["MDGPS"], tag, out / f"paired_{task}{'' if dyn == 'fitted' else '_' + dyn}.png").name)
+            written.append(_save_paired(pairs, baseline, tag, out / f"paired_{task}{'' if dyn == 'fitted' else '_' + dyn}.png").name)
     tasks = sorted({g.task for g in groups})
     for task in tasks:
         fit = {g.variant: g for g in groups if g.task == task and g.dynamics == "fitted"}
@@ -708,8 +709,9 @@ def _mechanism_table(mech: list[dict], groups: dict) -> list[str]:
 
 
 def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = False,
-              figures: bool = True) -> dict:
-    """Reads the sweep, writes figures, summary.json and summary.md into `out`; returns the summary."""
+              figures: bool = True, baseline: str | None = None) -> dict:
+    """Reads the sweep, writes figures, summary.json and summary.md into `out`; returns the summary.
+    baseline: the variant every other is paired against (default MDGPS, at the same tolerance)."""
     sweep = Path(sweep)
     runs, excluded = load_runs(sweep)
     groups = group_runs(runs, drop_incomplete)
@@ -738,7 +740,7 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
     for (task, variant, dyn), g in idx.items():  # every variant against MDGPS on the same seeds,
         # solved to the same KL tolerance where that MDGPS was run
         same_tol = variant_name("mdgps", 0, None, "fixed", g.runs[0].kl_tol)
-        base = same_tol if (task, same_tol, dyn) in idx else "MDGPS"
+        base = baseline or (same_tol if (task, same_tol, dyn) in idx else "MDGPS")
         if variant != base and (task, base, dyn) in idx:
             p = paired(g, idx[(task, base, dyn)])
             if p is not None:
@@ -752,7 +754,10 @@ def summarize(sweep: Path, out: Path | None = None, drop_incomplete: bool = Fals
             if p is not None:
                 p.update(dynamics="analytic - fitted", a=f"{variant} analytic", b=f"{variant} fitted")
                 summary["paired"].append(p)
-    written, skipped = make_figures(groups, out) if figures else ([], ["figures disabled"])
+    if baseline is not None and not any(v == baseline for _, v, _ in idx):
+        raise ValueError(f"--baseline: no variant {baseline!r} in the sweep; its variants: "
+                         f"{sorted({v for _, v, _ in idx})}")
+    written, skipped = make_figures(groups, out, baseline or "MDGPS") if figures else ([], ["figures disabled"])
     summary["figures"], summary["figures_skipped"] = written, skipped
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     (out / "summary.md").write_text(markdown_table(summary))
@@ -766,9 +771,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drop-incomplete", action="store_true",
                     help="drop runs shorter than the longest of their group instead of cutting the group")
     ap.add_argument("--no-figures", action="store_true", help="only summary.json / summary.md")
+    ap.add_argument("--baseline", default=None, metavar="VARIANT",
+                    help="pair every variant against this one instead of MDGPS (a variant name as the "
+                         "summary table prints it)")
     a = ap.parse_args(argv)
     try:
-        s = summarize(a.sweep, a.out, a.drop_incomplete, figures=not a.no_figures)
+        s = summarize(a.sweep, a.out, a.drop_incomplete, figures=not a.no_figures, baseline=a.baseline)
     except ValueError as exc:
         print(f"dgps.tools.sweep_report: error: {exc}", file=sys.stderr)
         return 2
