@@ -456,9 +456,9 @@ def _save(fig, path: Path) -> Path:
 
 
 # the paired-differences figure: (metric, axis title, scaled to MDGPS's mean in %)
-PAIRED_PANELS = (("cum_safe_cost", "cumulative safe cost, A - MDGPS [% of MDGPS's mean]", True),
-                 ("n_touch_total", "touching samples, A - MDGPS", False),
-                 ("iters_to_0.1_train_censored", "iterations to 0.1 m (train), A - MDGPS", False))
+PAIRED_PANELS = (("cum_safe_cost", "cumulative safe cost, A - B [% of B's mean]", True),
+                 ("n_touch_total", "touching samples, A - B", False),
+                 ("iters_to_0.1_train_censored", "iterations to 0.1 m (train), A - B", False))
 
 
 def _save_paired(pairs: list, base: str, tag: str, path: Path) -> Path:
@@ -467,7 +467,7 @@ def _save_paired(pairs: list, base: str, tag: str, path: Path) -> Path:
     margin (shaded)."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(PAIRED_PANELS), figsize=(13, 0.55 * len(pairs) + 1.6), sharey=True)
+    fig, axes = plt.subplots(1, len(PAIRED_PANELS), figsize=(13, 0.55 * len(pairs) + 1.9), sharey=True)
     rng = np.random.default_rng(0)  # the dots' vertical jitter only
     for ax, (metric, title, relative) in zip(axes, PAIRED_PANELS):
         for row, (v, p) in enumerate(pairs):
@@ -490,12 +490,12 @@ def _save_paired(pairs: list, base: str, tag: str, path: Path) -> Path:
         if relative:
             ax.axvspan(-100 * EQUIVALENCE_MARGIN, 100 * EQUIVALENCE_MARGIN, color="C2", alpha=0.12, lw=0)
         ax.axvline(0, color="k", lw=0.7)
-        ax.set_title(title.replace("MDGPS", base), fontsize=9)
+        ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
     axes[0].set_yticks(range(len(pairs)), [v for v, _ in pairs], fontsize=8)
     axes[0].invert_yaxis()
-    fig.suptitle(f"Paired over seeds against {base} ({tag}); dots: seeds, diamond: mean with bootstrap 95 % "
-                 f"(red: paired t p < 0.05), green: ±{EQUIVALENCE_MARGIN:.0%} of its mean", fontsize=9)
+    fig.suptitle(f"A paired with B = {base} over their seeds ({tag})\ndots: seeds, diamond: mean with "
+                 f"bootstrap 95 % (red: paired t p < 0.05), green: ±{EQUIVALENCE_MARGIN:.0%} of B's mean", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
