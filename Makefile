@@ -102,7 +102,7 @@ sweep-dynamics: $(STAMP)
 # one run per line of each runs file, N_JOBS at a time (on a 16-core machine:
 # JOBS=16 bash bench/gpu_sweep.sh start ..., bench/README.md): MDGPS, B-, D- and G-MDGPS (good bound
 # only), B- and D-MDGPS with the authors' multiplier swap (algo.multiplier_order=authors) on seeds
-# 0-9; MDGPS and the swapped D-MDGPS on seeds 10-29 too (the main safety claim over 30 seeds); and
+# 0-9; MDGPS and the swapped D- and B-MDGPS on seeds 10-29 too (the main safety claim over 30 seeds); and
 # MDGPS with one of the authors' settings at a time put back to ours, seeds 0-2
 AUTHORS_SWEEP = PYTHON=$(PY) JOBS=$(N_JOBS) WARM_CACHE=$(WARP_CACHE_PATH) bash bench/gpu_sweep.sh run
 sweep-planar3-authors: $(STAMP)
