@@ -57,11 +57,18 @@ def test_dualist_meets_constraints_with_complementary_slackness(seed):
     # slack constraints: multiplier exactly at zero
     assert r.omega[1] == 0 and r.omega[3] == 0
     assert r.nu[2] == 0 and r.nu[3] == 0
-    # active ones end active: KL at its bound to the tolerance (omega[0] = 0.05 at the optimum is
-    # ill-determined at TOL: with omega = 0, KL(p || g) can already sit within TOL above chi)
+    # active ones end active: KL at its bound to the tolerance, nu away from zero (omega[0] = 0.05
+    # at the optimum is ill-determined at TOL: with omega = 0, KL(p || g) can already sit within TOL
+    # above chi, so the default search may stop there)
     for kl, bound, m in ((r.kl_good, chi, 0), (r.kl_bad, xi, 0), (r.kl_bad, xi, 1)):
         assert abs(float(kl[m] / bound[m]) - 1) <= TOL, (m, kl[m], bound[m])
     assert r.nu[0] > 0 and r.nu[1] > 0
+    # solved tightly, every active multiplier is away from zero: the planted ones, to 1e-3
+    tight = dualist_update(dyn, cost, prior, good, bad, eps=eps, chi=chi, xi=xi, kl_tol=1e-3)
+    assert tight.fallback == ["none"] * 4
+    assert tight.omega[0] > 0 and tight.nu[0] > 0 and tight.nu[1] > 0
+    torch.testing.assert_close(tight.omega[[0, 2]], torch.tensor([0.05, 0.08], dtype=torch.float64), rtol=1e-3, atol=0)
+    torch.testing.assert_close(tight.nu[0], torch.tensor(0.3, dtype=torch.float64), rtol=1e-3, atol=0)
     # the reported KLs are those of the returned policy
     torch.testing.assert_close(r.kl_good, kl_divergence(r.policy, good, dyn))
     assert r.n_passes >= 2

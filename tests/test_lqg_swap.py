@@ -196,14 +196,15 @@ def test_authors_scheme_brackets_eta_and_meets_feasible_bounds():
     assert bool((mdgps.omega == 0).all() and (mdgps.nu == 0).all())
     plain = dualist_update(dyn, cost, prior, eps=eps)
     xi = 1.3 * kl_divergence(plain.policy, bad, dyn)
-    ref = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=50.0)
+    ref = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=50.0, search="zoom")
     assert bool(ref.feasible.all()) and bool((ref.nu > 0).all())
     res = authors_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=50.0)
     _check_truthful(res, (dyn, cost, prior, None, bad), eps, None, xi)
     assert bool(res.feasible.all()) and res.status == ["dualist"] * 3
     assert bool(((res.kl_bad - xi).abs() <= 0.1 * xi).all())  # their two-sided test: active
-    # one dual, two schemes: the authors' Adam stops once KL(p || b) is within 10 % below xi, which
-    # is up to 40 % below the optimal nu (the batched solver's at kl_tol 1e-4), approached from below
+    torch.testing.assert_close(res.nu, ref.nu, rtol=0.35, atol=0)  # one dual, two tolerances (the zoom's)
+    # the authors' Adam stops once KL(p || b) is within 10 % below xi, which is up to 40 % below the
+    # optimal nu (the batched solver's at kl_tol 1e-4), approached from below
     exact = dualist_update(dyn, cost, prior, None, bad, eps=eps, xi=xi, max_nu=50.0, kl_tol=1e-4)
     assert bool(exact.feasible.all()) and bool(((exact.kl_bad - xi).abs() <= 1e-4 * xi).all())
     assert bool((res.nu <= exact.nu * 1.01).all()), (res.nu, exact.nu)
