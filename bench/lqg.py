@@ -53,26 +53,25 @@ def make_problem(M: int, device: str, T: int = 500, dX: int = 12, dU: int = 3, s
     return prob, st["kl_prior"][:, 0], st["kl_good"][:, 0], st["kl_bad"][:, 0]
 
 
-def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"):
-    """The dual solve's inputs at iteration `iterations` of a real D-MDGPS run (seed 0, paper
-    settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options); the
-    loop's warm pair (omega_init, nu_init) is left out of options, see `loop_table`."""
+def _loop_dual_calls(iterations: int, device: str, task: str) -> list:
+    """Every `dualist_update` call (args, kwargs) of the first `iterations` iterations of a real
+    D-MDGPS run (seed 0, the default settings), in order, as the loop made them."""
     import dgps.algo.mdgps as mdgps
     from dgps.algo.components import build
-    from dgps.run.callbacks import PhaseTimer
     from dgps.config import compose
     from dgps.policy.network import make_optimizer
+    from dgps.run.callbacks import PhaseTimer
 
     cfg = compose([f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"])
     comp = build(cfg)
     opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
     gen = torch.Generator().manual_seed(0)
     st = mdgps.initial_state(comp)
-    captured = {}
+    calls = []
     real = mdgps.dualist_update
 
     def spy(*args, **kw):
-        captured["args"], captured["kw"] = args, dict(kw)
+        calls.append((args, dict(kw)))
         return real(*args, **kw)
 
     mdgps.dualist_update = spy
@@ -81,11 +80,26 @@ def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"
             st, _ = mdgps.iteration(comp, st, opt, gen, PhaseTimer())
     finally:
         mdgps.dualist_update = real
-    kw = captured["kw"]
+    return calls
+
+
+def loop_problem(iterations: int = 3, device: str = "cpu", task: str = "planar3"):
+    """The last dual solve's inputs by iteration `iterations` of a real D-MDGPS run (seed 0,
+    default settings): ((dynamics, cost, prior, good, bad), eps, chi, xi, eta_init, options); the
+    loop's warm pair (omega_init, nu_init) is left out of options, see `loop_table`."""
+    args, kw = _loop_dual_calls(iterations, device, task)[-1]
     eps, chi, xi, eta_init = kw.pop("eps"), kw.pop("chi"), kw.pop("xi"), kw.pop("eta_init")
     kw.pop("backend", None)  # the loop's (cfg.accel.sweep): the tables choose their own
     warm = {n: kw.pop(n) for n in ("omega_init", "nu_init") if n in kw}
-    return captured["args"], eps, chi, xi, eta_init, dict(kw, _warm=warm)
+    return args, eps, chi, xi, eta_init, dict(kw, _warm=warm)
+
+
+def loop_calls(iterations: int = 8, device: str = "cpu", task: str = "planar3") -> list:
+    """Every dualist solve (with g or b) of the first `iterations` iterations of a real D-MDGPS run
+    (seed 0, the default bounds): a list of (args, kwargs) as the loop passed them, `search` left out."""
+    return [(args, {k: v for k, v in kw.items() if k != "search"})
+            for args, kw in _loop_dual_calls(iterations, device, task)
+            if len(args) > 3 and (args[3] is not None or args[4] is not None)]
 
 
 def _violation(kp, kg, kb, eps, chi, xi):
@@ -103,37 +117,6 @@ def _timed(fn, repeats):
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), res
-
-
-def loop_calls(iterations: int = 8, device: str = "cpu", task: str = "planar3") -> list:
-    """Every dualist solve (with g or b) of the first `iterations` iterations of a real D-MDGPS run
-    (seed 0, the default bounds): a list of (args, kwargs) as the loop passed them, `search` left out."""
-    import dgps.algo.mdgps as mdgps
-    from dgps.algo.components import build
-    from dgps.config import compose
-    from dgps.policy.network import make_optimizer
-    from dgps.run.callbacks import PhaseTimer
-
-    cfg = compose([f"task={task}", "algo=dmdgps", f"device={device}", "progress=false", "record=false"])
-    comp = build(cfg)
-    opt = make_optimizer(comp.policy, lr=cfg.task.policy.lr)
-    gen = torch.Generator().manual_seed(0)
-    st = mdgps.initial_state(comp)
-    calls = []
-    real = mdgps.dualist_update
-
-    def spy(*args, **kw):
-        if len(args) > 3 and (args[3] is not None or args[4] is not None):
-            calls.append((args, {k: v for k, v in kw.items() if k != "search"}))
-        return real(*args, **kw)
-
-    mdgps.dualist_update = spy
-    try:
-        for _ in range(iterations):
-            st, _ = mdgps.iteration(comp, st, opt, gen, PhaseTimer())
-    finally:
-        mdgps.dualist_update = real
-    return calls
 
 
 def search_table(dev: str, iterations: int) -> None:
@@ -289,9 +272,8 @@ def loop_table(dev: str, skip_reference: bool) -> None:
         print(f"# speed ratio, original scheme (reference on the torch sweep) / batched on the warp "
               f"sweep: {rows[3][1] / rows[0][1]:.0f}x; same sweep code (both warp): "
               f"{rows[4][1] / rows[0][1]:.0f}x; with the warm pair: {rows[3][1] / rows[2][1]:.0f}x")
-    print("# chi is out of reach within omega <= 0.1 (KL to the good fit ~1e4-1e5): the batched "
-          "solver stops at the box-constrained dual's KKT point ('capped'); the reference runs "
-          "its 500 passes per condition")
+    print("# the loop's own arguments (default bounds: chi, xi relative to the plain MDGPS step, "
+          "its eta handed on as plain_eta); the reference runs until its tolerance or 500 passes")
 
 
 if __name__ == "__main__":

@@ -216,9 +216,10 @@ def adjust_step(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodB
 
 
 def relative_reference(comp: Components, st: AlgoState, samples: SampleBatch, gb: GoodBad, step: StepSize,
-                       pbar: LinearGaussianPolicy, dyn, cost) -> tuple[LinearGaussianPolicy, GoodBad, object]:
-    """Before step 8: the policy the dualist bounds chi / xi are measured from, step 6's g_i, b_i
-    as step 8 uses them, and the plain step's eta [M] (step 8's own eta-only step, done; else None). p_i itself and g, b unchanged, except with relative bounds
+                       pbar: LinearGaussianPolicy, dyn, cost) -> tuple[LinearGaussianPolicy, GoodBad, torch.Tensor | None]:
+    """Before step 8: the policy the dualist bounds chi / xi are measured from, step 6's g_i, b_i as
+    step 8 uses them, and the plain step's eta [M] (step 8's eta-only step, done; else None).
+    p_i itself and g, b unchanged, except with relative bounds
     (algo.dualist_bounds=relative | adaptive, a variant with g or b; dgps/algo/dualist_bounds.py):
     there it is where the plain MDGPS step (KL(p || pbar) <= eps alone) ends, a condition whose plain step failed keeping p_i,
     and with algo.good_bad_model=local g and b are re-centred on it instead of on p_i."""

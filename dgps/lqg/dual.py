@@ -33,7 +33,8 @@ Algorithm (every step evaluates many candidates in one batched sweep; `n_passes`
    the eta-only point and the warm pair (comment above NEWTON_STEPS); a condition is done once its
    point passes the checks below (feasible to kl_tol with complementary slackness, or with
    infeasible="cap" the box KKT conditions); one that is not certified within NEWTON_MAX_SWEEPS
-   goes to the zoom. search="zoom", and those conditions: a zooming grid over (omega, nu) in zoom coordinates u in [0, 1] per multiplier (multiplier
+   goes to the zoom. search="zoom", and those conditions: a zooming grid over (omega, nu) in zoom
+   coordinates u in [0, 1] per multiplier (multiplier
    s (exp(u log(1 + cap / s)) - 1), s = ZOOM_FLOOR cap: geometric from 1e-6 cap up to the cap,
    exactly 0 and the cap at the ends): each round evaluates a `grid` x `grid` set of pairs
    (default 3 x 3, the box corners and centre; `grid` x 1 / 1 x `grid` when only one of good/bad
@@ -75,6 +76,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import torch
 
@@ -546,19 +548,20 @@ def _zoom(prob: _Problem, log_eta0: torch.Tensor, opt, known: dict | None = None
 # F nearly linear where the multipliers themselves do not: KL_prior falls like D^-2, and moving nu
 # at fixed D keeps the augmented cost's curvature, where at fixed eta it removes it (nu -> eta
 # leaves Q_uu singular; on bench.lqg's problem F grew 15-fold over the first 0.05 of nu). Each sweep
-# evaluates, per condition, NEWTON_STEPS points along the projected Newton step from the current
-# point and at every one forward differences in each coordinate (NEWTON_FD; relative to D for
-# omega and nu), so the sweep that takes a step also gives the Jacobian at its end. The point of
-# least KKT residual is kept. A condition is done once its point passes the zoom's checks
-# (`_feasible`, `_kkt`, KL_prior within tol of eps; with infeasible="cap" `_box_kkt`) and is a
-# tight root (residual below NEWTON_TIGHT tol). One that is not certified after NEWTON_MAX_SWEEPS,
-# or whose eta would leave [min_eta, max_eta] (a prior bound slack at min_eta), goes to the zoom,
-# so the result is never less certain than the zoom's.
+# evaluates, per condition, Newton's step (over the coordinates not held at a bound) at
+# NEWTON_STEPS times its length and the raised multipliers at their caps; forward differences
+# (NEWTON_FD; relative to D for omega and nu) at the full step give the Jacobian there, and a
+# point kept instead gets Broyden's update of the last one. The point of least projected residual
+# is kept; a sweep that keeps nothing is retried with steps a tenth as long, three times at most.
+# A condition is done once its point passes the zoom's checks (`_feasible`, `_kkt`, KL_prior within
+# tol of eps; with infeasible="cap" `_box_kkt`) and is a tight root (residual below NEWTON_TIGHT
+# tol) or converging slowly. One that is not certified after NEWTON_MAX_SWEEPS, or whose eta would
+# leave [min_eta, max_eta] (a prior bound slack at min_eta), goes to the zoom, so the result is
+# never less certain than the zoom's.
 NEWTON_STEPS = (1.0, 0.4, 2.5)  # multiples of Newton's step
 NEWTON_FD = 1e-5
 NEWTON_MAX_SWEEPS = 16  # 10 sent one more planar3 solve in 8 to the zoom (31 sweeps against 16)
 NEWTON_TIGHT = 0.25
-NEWTON_FD_AFTER_START = 1  # points with forward differences per sweep after the first (0: Broyden alone)
 
 
 def _kkt_residual(F: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
@@ -646,7 +649,7 @@ def _newton(prob: "_Problem", log_eta0: torch.Tensor, opt, start: tuple | None =
         # forward differences at sweep 0's starts and later at Newton's full step (the point most
         # often kept): log D by NEWTON_FD, omega and nu by NEWTON_FD D (backwards at the cap).
         # A shorter or longer step that is kept instead gets Broyden's update of the last J
-        n_fd = P if F is None else NEWTON_FD_AFTER_START
+        n_fd = P if F is None else 1
         fd_at = pts[:, :n_fd]
         d_p = fd_at[..., 0].exp()
         h = torch.stack([torch.full_like(d_p, NEWTON_FD), NEWTON_FD * d_p, NEWTON_FD * d_p], -1)
@@ -694,14 +697,15 @@ def _newton(prob: "_Problem", log_eta0: torch.Tensor, opt, start: tuple | None =
             pt[k] = torch.where(moved, stat[k], best[k][rows] if k in best else torch.zeros_like(stat[k]).bool())
         feas = _feasible({k: pt[k][:, None] for k in ("kl_prior", "kl_good", "kl_bad", "ok")}, sel, tol)[:, 0] & moved
         # eta's own condition, which the zoom's eta-searches meet by construction: KL_prior
-        # within tol of eps, or eta at its floor with KL_prior <= eps
+        # within tol of eps (eta at its floor is the zoom's case: no candidate below it is inside)
         eta_ok = (pt["kl_prior"] - sel.eps).abs() <= tol * sel.eps
         ok_f = feas & eta_ok & _kkt(pt, sel, cap_w, cap_n, tol)
         ok_c = torch.zeros_like(ok_f)
         if opt.get("infeasible") == "cap":
             ok_c = ~feas & moved & eta_ok & pt["ok"].bool() & _box_kkt(pt, sel, cap_w, cap_n, tol)
         log.debug("newton sweep %d: rows %s, step %s, F %s, v %s, moved %s, certified %s / capped %s", sweep,
-                  rows.tolist(), j.tolist(), pick(Fp).tolist(), pick(pts).tolist(), moved.tolist(), ok_f.tolist(), ok_c.tolist())
+                  rows.tolist(), j.tolist(), pick(Fp).tolist(), pick(pts).tolist(), moved.tolist(),
+                  ok_f.tolist(), ok_c.tolist())
         for k in ("log_eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "dual"):
             best[k][rows] = torch.where(moved, pt[k].to(dt), best[k][rows])
         # the certificate of the current point; the condition stops once it holds and the point
@@ -727,7 +731,6 @@ def _newton(prob: "_Problem", log_eta0: torch.Tensor, opt, start: tuple | None =
 
 def _bounds_view(prob: "_Problem", rows: torch.Tensor):
     """The bounds of the conditions `rows` as `_feasible` / `_kkt` read them (no sweep backend)."""
-    from types import SimpleNamespace
     pick = lambda t: None if t is None else t[rows]  # noqa: E731
     return SimpleNamespace(eps=prob.eps[rows], chi=pick(prob.chi), xi=pick(prob.xi), good=prob.good, bad=prob.bad)
 
@@ -979,7 +982,8 @@ def _solve_block(dynamics, cost, prior, good, bad, eps_t, chi_t, xi_t, eta_init,
         sub = prob if rest.numel() == M else prob.select(rest)
         e_rest = None if eta_init is None else _per_condition(eta_init, M, like)[rest]
         p_rest = None if plain_eta is None else _per_condition(plain_eta, M, like)[rest]
-        le, om, nv, fb, stt = _cold_search(sub, e_rest, opt, p_rest, warm if warm is None else tuple(t[rest] for t in warm))
+        w_rest = None if warm is None else tuple(t[rest] for t in warm)
+        le, om, nv, fb, stt = _cold_search(sub, e_rest, opt, p_rest, w_rest)
         log_eta[rest], omega[rest], nu[rest] = le, om, nv
         for i, m in enumerate(rest.tolist()):
             fallback[m], status[m] = fb[i], stt[i]
