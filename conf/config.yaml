@@ -79,7 +79,7 @@ algo:
   # the batched solver's search over (omega, nu): newton (ours: Newton steps on the dual's KKT conditions
   # in (log D, omega, nu), 3-10 sweeps, the zoom for any condition they leave uncertified) or zoom (ours:
   # the 3 x 3 grid halved each round, 20-55 sweeps); both end certified to kl_tol (dgps/lqg/dual.py;
-  # docs/decisions/newton_dual_search.md)
+  # docs/performance.md, change 33: 5.2x fewer seconds on a replay of planar3 solves, learning unchanged)
   dual_search: newton
   # authors_scaled: xi's multiplier clipped to [min_bad_mult, max_bad_mult] after clip(J(b)/J(p), 0.1, 10)
   # (authors: scenarios/iros2018/scenario.py l. 623-624 min_bad_mult / max_bad_mult, 1e44806; applied in
