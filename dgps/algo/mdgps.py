@@ -223,7 +223,7 @@ def relative_reference(comp: Components, st: AlgoState, samples: SampleBatch, gb
     (algo.dualist_bounds=relative | adaptive, a variant with g or b; dgps/algo/dualist_bounds.py):
     there it is where the plain MDGPS step (KL(p || pbar) <= eps alone) ends, a condition whose plain step failed keeping p_i,
     and with algo.good_bad_model=local g and b are re-centred on it instead of on p_i."""
-    a, M = comp.cfg.algo, comp.task.n_train
+    a, M = comp.cfg.algo, len(step.eps)  # the run's conditions, or a lockstep batch's (dgps.algo.lockstep)
     if not (a.dualist_bounds in ("relative", "adaptive") and gb.used):
         return st.local, gb, None
     plain = dualist_update(dyn, cost, pbar, eps=step.eps, eta_init=st.eta, infeasible=a.dual_fallback,
@@ -243,7 +243,7 @@ def solve_local(comp: Components, st: AlgoState, gb: GoodBad, step: StepSize, pb
     <= eps and the dualist constraints to g and b, with bounds chi / xi relative to `reference`
     where the scheme is relative (`relative_reference`, whose plain_eta spares the solver its eta-only
     step). A condition whose update failed keeps its previous controller and its last multipliers (section 7.2)."""
-    a, T, M = comp.cfg.algo, comp.cfg.horizon, comp.task.n_train
+    a, T, M = comp.cfg.algo, comp.cfg.horizon, len(step.eps)
     bounds = step.bounds
     chi, xi = dualist_bounds(
         a.dualist_bounds, T=T, chi=a.chi, xi=a.xi, reference=reference, dynamics=dyn, good=gb.good, bad=gb.bad,

@@ -27,7 +27,7 @@ if TYPE_CHECKING:  # annotations only: the components import every module that i
     from dgps.config import TaskConfig
     from dgps.lqg import LinearGaussianPolicy
 
-__all__ = ["SampleBatch", "sample_local", "sample_policy", "noisy_policy_rollouts", "final_distance",
+__all__ = ["SampleBatch", "sample_local", "sample_linear_gaussian", "sample_policy", "noisy_policy_rollouts", "final_distance",
            "initial_joint_state", "linear_gaussian_offset", "linear_gaussian_action", "task_noise"]
 
 ActionFn = Callable[[int, torch.Tensor], torch.Tensor]
@@ -181,13 +181,21 @@ def task_noise(task_cfg: TaskConfig, seed: int, stream: int, ids: list[int], n: 
 def sample_local(comp: Components, local: LinearGaussianPolicy, iteration: int) -> tuple[SampleBatch, Rollouts]:
     """N noisy rollouts of every local controller: samples [M, N, T, ...] and the joint states."""
     cfg = comp.cfg
-    M, N, T, dU = local.M, cfg.samples, cfg.horizon, local.dU
-    noise = task_noise(cfg.task, cfg.seed, iteration, comp.train_ids.tolist(), N, T, dU).to(comp.device)
+    noise = task_noise(cfg.task, cfg.seed, iteration, comp.train_ids.tolist(), cfg.samples, cfg.horizon, local.dU)
+    return sample_linear_gaussian(comp, local, noise, comp.train_ids)
+
+
+def sample_linear_gaussian(comp: Components, local: LinearGaussianPolicy, noise: torch.Tensor, ids: torch.Tensor
+                           ) -> tuple[SampleBatch, Rollouts]:
+    """N = noise.shape[1] rollouts of local [M, T, ...] from conditions ids [M] with standard noise
+    [M, N, T, dU]: samples [M, N, T, ...] and the joint states. `sample_local` draws a run's noise;
+    `dgps.algo.lockstep` joins several runs' controllers, noises and conditions in one call."""
+    M, N, T, dU = noise.shape
     rep = lambda t: t.to(comp.device).repeat_interleave(N, 0)  # noqa: E731  [M, ...] -> [M*N, ...]
-    offset = linear_gaussian_offset(rep(local.k), rep(local.chol), noise.reshape(M * N, T, dU))
-    q0, qd0 = initial_joint_state(comp, comp.train_ids, N)
+    offset = linear_gaussian_offset(rep(local.k), rep(local.chol), noise.to(comp.device).reshape(M * N, T, dU))
+    q0, qd0 = initial_joint_state(comp, ids, N)
     # cfg.accel.rollouts: one Warp launch for the horizon, or the step-by-step reference (dgps.task.rollouts)
-    ro = comp.accel.rollouts.linear_gaussian(comp.sim, comp.task, comp.train_ids.repeat_interleave(N), q0, qd0,
+    ro = comp.accel.rollouts.linear_gaussian(comp.sim, comp.task, ids.repeat_interleave(N), q0, qd0,
                                              rep(local.K), offset)
     return _sample_batch(comp, ro, M, N, T, dU), ro
 
