@@ -25,12 +25,14 @@ from dgps.algo.components import Components
 from dgps.algo.condition_axis import cat_conditions, split_conditions
 from dgps.algo.mdgps import AlgoState
 from dgps.algo.metrics import iteration_metrics
+from dgps.algo.supervised import eq13_targets, fit_policy_covariance
 from dgps.config import Config, ConfigError
+from dgps.policy.network import clip_precision, supervised_steps
 from dgps.run.callbacks import PhaseTimer
 from dgps.task.cost import mean_expansion_over_usable
 from dgps.task.sampling import sample_linear_gaussian, task_noise
 
-__all__ = ["check_batchable", "lockstep_iteration"]
+__all__ = ["check_batchable", "lockstep_iteration", "supervised_stacked", "SUPERVISED"]
 
 # what may differ between the runs of one batch: the seed, the variant (cfg.algo: its dual solve
 # is its own) and the run-control fields; everything else shapes the shared rollouts
@@ -161,6 +163,26 @@ def _joined_state(states: list[AlgoState]) -> AlgoState:
                      cat_conditions([s.step_mult for s in states]), cat_conditions([s.eta for s in states]),
                      omega=cat_conditions([s.omega for s in states]), nu=cat_conditions([s.nu for s in states]),
                      bounds=cat_conditions([s.bounds for s in states]))
+
+
+def supervised_stacked(comps, samples, locals_, optimizers, generators) -> list[float]:
+    """Step 9 of every run in one Adam loop (`dgps.policy.network.supervised_steps`: the runs'
+    networks stacked, each with its own data, minibatches and Adam state); the same numbers as
+    `_supervised_each` to float32 rounding. Needs one task.policy for all runs (a batch has it)."""
+    pc = comps[0].cfg.task.policy
+    data = [eq13_targets(c, s, p) for c, s, p in zip(comps, samples, locals_)]
+    policies = [c.policy for c in comps]
+    for p in policies:
+        p.train()
+    losses = supervised_steps(policies, [d[0] for d in data], [d[1] for d in data],
+                              [clip_precision(d[2], pc.precision_clip) for d in data], pc.iterations,
+                              pc.batch_size, generators, optimizers)
+    for p in policies:
+        p.eval()
+    return [fit_policy_covariance(c, d[2], ls) for c, d, ls in zip(comps, data, losses)]
+
+
+SUPERVISED = {"each": None, "stacked": supervised_stacked}
 
 
 def _supervised_each(comps, samples, locals_, optimizers, generators) -> list[float]:

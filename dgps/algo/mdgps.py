@@ -34,7 +34,8 @@ from dgps.lqg import LinearGaussianPolicy, dualist_update
 from dgps.lqg.backends import laplace_costs
 from dgps.lqg.dual_reference import authors_update
 from dgps.policy.linearize import linearize_policy
-from dgps.policy.network import clip_precision, closed_form_covariance, supervised_step, supervised_targets
+from dgps.algo.supervised import eq13_targets, fit_policy_covariance
+from dgps.policy.network import clip_precision, supervised_step
 from dgps.run.callbacks import PhaseTimer
 from dgps.task.cost import mean_expansion_over_usable
 from dgps.task.rollout_result import Rollouts
@@ -273,14 +274,11 @@ def supervised_update(comp: Components, samples: SampleBatch, local: LinearGauss
     """Step 9 (eq. 13): fit pi_theta to the local controllers at every kept sample state
     (the Adam loop in `worker`'s process if given: same numbers)."""
     pc = comp.cfg.task.policy
-    limit = comp.robot.torque_limit if comp.cfg.algo.clip_targets else None
-    x, mu, prec = supervised_targets(samples, local, drop_worst_k=comp.cfg.algo.drop_worst, action_limit=limit)
+    x, mu, prec = eq13_targets(comp, samples, local)
     losses = supervised_step(comp.policy, x, mu, clip_precision(prec, pc.precision_clip), iterations=pc.iterations,
                              batch_size=pc.batch_size, lr=pc.lr, generator=generator, optimizer=optimizer,
                              worker=worker, trainer=comp.accel.supervised)
-    comp.policy.action_cov.copy_(closed_form_covariance(prec, diagonal=True, min_var=pc.min_var)
-                                 .to(comp.policy.action_cov))
-    return float(losses[-50:].mean()) if len(losses) else float("nan")
+    return fit_policy_covariance(comp, prec, losses)
 
 
 @torch.no_grad()

@@ -18,12 +18,12 @@ from torch import nn
 
 from dgps.algo.good_bad import drop_worst_mask
 from dgps.lqg import LinearGaussianPolicy
-from dgps.policy.packed_adam import layer_blocks, minibatches as _minibatches, packed_adam_loop
+from dgps.policy.packed_adam import layer_blocks, minibatches as _minibatches, packed_adam_loop, stacked_adam_loop
 from dgps.task.sampling import SampleBatch
 from dgps.policy.worker import WorkerExited
 
 __all__ = ["GlobalPolicy", "eq13_loss", "supervised_step", "closed_form_covariance",
-           "supervised_targets", "make_optimizer", "SupervisedTrainer", "PlainAdamTrainer",
+           "supervised_targets", "supervised_steps", "make_optimizer", "SupervisedTrainer", "PlainAdamTrainer",
            "PackedAdamTrainer", "supervised_trainer"]
 
 
@@ -271,8 +271,27 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
     dt, dev = xs.dtype, xs.device
     if iterations == 0:
         return torch.empty(0, dtype=dt, device=dev)
+    theta, exp_avg, exp_avg_sq, step, shapes, hyper = _pack_adam(linears, opt, dt, dev)
+    args = (theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, chunk, hyper)
+    losses = None
+    if worker is not None and dev.type == "cpu":
+        try:
+            theta, exp_avg, exp_avg_sq, losses = worker.run(*args)
+        except WorkerExited as e:  # the same loop here: same numbers, only slower beside the pipeline
+            warnings.warn(f"{e}; running the supervised step in this process")
+    if losses is None:
+        losses = packed_adam_loop(*args)
+    _unpack_adam(linears, opt, theta, exp_avg, exp_avg_sq, step + iterations, shapes)
+    return losses
+
+
+def _pack_adam(linears, opt, dt, dev):
+    """The layers' parameters and `opt`'s Adam moments packed (`dgps.policy.packed_adam`): theta,
+    exp_avg, exp_avg_sq [sum_l out_l (in_l + 1)], the step count (0-d), the layer shapes and
+    Adam's hyperparameters."""
     g = opt.param_groups[0]
     shapes = [(lin.out_features, lin.in_features) for lin in linears]
+
     def pack(w_of, b_of):
         flat = torch.empty(sum(o * (i + 1) for o, i in shapes), dtype=dt, device=dev)
         for v, lin in zip(layer_blocks(flat, shapes), linears):
@@ -290,23 +309,58 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
         exp_avg_sq = pack(lambda l: opt.state[l.weight]["exp_avg_sq"],
                           lambda l: opt.state[l.bias]["exp_avg_sq"])
         step = opt.state[linears[0].weight]["step"].detach().clone()
-    hyper = {k: g[k] for k in ("lr", "betas", "eps", "weight_decay")}
-    args = (theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, chunk, hyper)
-    losses = None
-    if worker is not None and dev.type == "cpu":
-        try:
-            theta, exp_avg, exp_avg_sq, losses = worker.run(*args)
-        except WorkerExited as e:  # the same loop here: same numbers, only slower beside the pipeline
-            warnings.warn(f"{e}; running the supervised step in this process")
-    if losses is None:
-        losses = packed_adam_loop(*args)
-    step = step + iterations
+    return theta, exp_avg, exp_avg_sq, step, shapes, {k: g[k] for k in ("lr", "betas", "eps", "weight_decay")}
+
+
+@torch.no_grad()
+def _unpack_adam(linears, opt, theta, exp_avg, exp_avg_sq, step, shapes) -> None:
+    """The inverse of `_pack_adam`: the parameters and `opt`'s state as `opt.step()` leaves them."""
     for v, m1, m2, lin in zip(*(layer_blocks(t, shapes) for t in (theta, exp_avg, exp_avg_sq)), linears):
         for p, sl in ((lin.weight, (slice(None), slice(None, -1))), (lin.bias, (slice(None), -1))):
             p.copy_(v[sl])
             opt.state[p] = {"step": step.clone(), "exp_avg": m1[sl].contiguous(),
                             "exp_avg_sq": m2[sl].contiguous()}
-    return losses
+
+
+@torch.no_grad()
+def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iterations: int, batch_size: int,
+                     generators: Sequence[torch.Generator], optimizers: Sequence[torch.optim.Optimizer]
+                     ) -> list[torch.Tensor]:
+    """`supervised_step` of R networks of one shape at once (R runs of a lockstep batch, each its
+    own data xs[r] [S_r, dX], mus[r] [S_r, dU], precisions[r] [S_r, dU, dU], generator and Adam
+    `make_optimizer` built): one `dgps.policy.packed_adam.stacked_adam_loop`. Each run's minibatches
+    are the ones its generator draws alone, so its numbers are supervised_step's to float32
+    rounding. Where the stacked loop does not apply (full batches, another optimizer), each run's
+    `supervised_step` runs in turn. Returns each run's losses [iterations]."""
+    linears = [_linear_layers(p) for p in policies]
+    stackable = (iterations > 0 and len({(p.dX, p.dU, p.hidden, p.param_dtype) for p in policies}) == 1
+                 and all(batch_size is not None and batch_size < x.shape[0] for x in xs)
+                 and all(_packed_adam_applies(o, lin) for o, lin in zip(optimizers, linears))
+                 and len({tuple(o.param_groups[0][k] for k in ("lr", "betas", "eps", "weight_decay"))
+                          for o in optimizers}) == 1)
+    if not stackable:
+        return [supervised_step(p, x, m, P, iterations=iterations, batch_size=batch_size, generator=g, optimizer=o)
+                for p, x, m, P, g, o in zip(policies, xs, mus, precisions, generators, optimizers)]
+    dt, dev = policies[0].param_dtype, policies[0].x_mean.device
+    data, packed = [], []
+    for p, x, m, P, g, o, lin in zip(policies, xs, mus, precisions, generators, optimizers, linears):
+        p.set_standardization(x)
+        P = P.to(dev, torch.float64)
+        xs_r = ((x.to(dev, dt) - p.x_mean) / p.x_std).contiguous()
+        gdev = g.device if g is not None else torch.device("cpu")
+        idx = torch.randint(x.shape[0], (iterations, int(batch_size)), generator=g, device=gdev).to(dev)
+        data.append((xs_r, m.to(dev, dt), (0.5 * (P + P.mT)).to(dt), idx))
+        packed.append(_pack_adam(lin, o, dt, dev))
+    theta, m1, m2 = (torch.stack([pk[i] for pk in packed]) for i in range(3))
+    step = torch.stack([pk[3] for pk in packed])
+    shapes, hyper = packed[0][4], packed[0][5]
+    B = int(batch_size)
+    chunk = max(1, min(iterations, 2**22 // max(1, len(policies) * B * (policies[0].dX + 1 + policies[0].dU
+                                                                          * (1 + policies[0].dU)))))
+    losses = stacked_adam_loop(theta, m1, m2, step, shapes, *(list(c) for c in zip(*data)), iterations, chunk, hyper)
+    for r, (lin, o) in enumerate(zip(linears, optimizers)):
+        _unpack_adam(lin, o, theta[r], m1[r], m2[r], step[r] + iterations, shapes)
+    return list(losses.unbind(0))
 
 
 def _linear_layers(policy: GlobalPolicy) -> list[nn.Linear]:

@@ -14,7 +14,7 @@ from typing import List
 
 import torch
 
-__all__ = ["packed_adam_loop", "minibatches", "layer_blocks"]
+__all__ = ["packed_adam_loop", "stacked_adam_loop", "minibatches", "layer_blocks"]
 
 
 def layer_blocks(flat: torch.Tensor, shapes: list[tuple[int, int]]) -> list[torch.Tensor]:
@@ -135,3 +135,62 @@ def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor
         # they are built here (it does not see the mutation through a fresh list)
         torch._fused_adam_(theta, grad, exp_avg, exp_avg_sq, [], steps[j:j + 1], lr=lr, beta1=beta1,
                            beta2=beta2, weight_decay=weight_decay, eps=eps, amsgrad=False, maximize=False)
+
+
+def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+                      step: torch.Tensor, shapes: list[tuple[int, int]], xs: list[torch.Tensor],
+                      mus: list[torch.Tensor], P: list[torch.Tensor], idx_all: list[torch.Tensor],
+                      iterations: int, chunk: int, hyper: dict) -> torch.Tensor:
+    """`packed_adam_loop` for R networks of one shape at once (R runs of a lockstep batch): each
+    layer's product is one batched product over the runs, one fused-Adam call updates them all.
+
+    theta, exp_avg, exp_avg_sq [R, sum_l out_l (in_l + 1)] (row r run r's packed parameters and
+    moments, updated in place); step [R] Adam's step counts before the loop; xs[r] [S_r, dX],
+    mus[r] [S_r, dU], P[r] [S_r, dU, dU]: run r's standardized inputs, targets and symmetric
+    precisions; idx_all[r] [iterations, B]: its minibatch rows (one B for all runs). Returns the
+    losses [R, iterations]. Run r's numbers are `packed_adam_loop`'s on its own data to float32
+    rounding (batched products sum in another order; tests/test_lockstep.py)."""
+    R, dt, dev = theta.shape[0], theta.dtype, theta.device
+    B = idx_all[0].shape[1]
+    if any(i.shape != (iterations, B) for i in idx_all):
+        raise ValueError(f"idx_all: expected [{iterations}, {B}] for every run, got {[list(i.shape) for i in idx_all]}")
+    sizes = [o * (i + 1) for o, i in shapes]
+    W = [v.view(R, o, i + 1) for v, (o, i) in zip(theta.split(sizes, 1), shapes)]
+    grad = torch.zeros_like(theta)
+    dW = [v.view(R, o, i + 1) for v, (o, i) in zip(grad.split(sizes, 1), shapes)]
+    W_t = [w.transpose(1, 2) for w in W]
+    W_no_bias = [w[:, :, :-1] for w in W]
+    # every run's rows in one table, each run's minibatch indices offset to its rows
+    xs1 = torch.cat([torch.cat([x, torch.ones(x.shape[0], 1, dtype=dt, device=dev)], 1) for x in xs])
+    offsets = torch.tensor([0] + [x.shape[0] for x in xs[:-1]], device=dev).cumsum(0)
+    idx = torch.stack([i.to(dev) + o for i, o in zip(idx_all, offsets)], 1)  # [iterations, R, B]
+    neg_mus, P2 = -torch.cat(mus), torch.cat(P) * (2.0 / B)
+    step_at = (step[:, None] + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)).t().contiguous()
+    thetas, grads, m1s, m2s = theta.unbind(0), grad.unbind(0), exp_avg.unbind(0), exp_avg_sq.unbind(0)
+    losses = torch.empty(iterations, R, dtype=dt, device=dev)
+    b1, b2 = hyper["betas"]
+    L = len(shapes)
+    with torch.inference_mode():
+        for start in range(0, iterations, chunk):
+            stop = min(iterations, start + chunk)
+            i = idx[start:stop]
+            Xc, Mc, Pc = xs1[i], neg_mus[i], P2[i]  # [n, R, B, ...]
+            for j in range(stop - start):
+                a, acts = Xc[j], []
+                for l in range(L - 1):
+                    a = torch.bmm(a, W_t[l]).clamp_min_(0)
+                    acts.append(a)
+                    a = torch.cat([a, torch.ones(R, B, 1, dtype=dt, device=dev)], 2)
+                    acts[-1] = a
+                d = torch.baddbmm(Mc[j], a, W_t[L - 1])  # [R, B, dU]: mu_theta(x) - mu
+                Pd = (Pc[j] @ d.unsqueeze(-1)).squeeze(-1)
+                losses[start + j] = (Pd * d).sum((1, 2))
+                gout = Pd
+                for l in range(L - 1, -1, -1):
+                    dW[l].copy_(torch.bmm(gout.transpose(1, 2), Xc[j] if l == 0 else acts[l - 1]))
+                    if l > 0:
+                        gout = torch.bmm(gout, W_no_bias[l]) * (acts[l - 1][:, :, :-1] > 0)
+                torch._fused_adam_(list(thetas), list(grads), list(m1s), list(m2s), [],
+                                   list(step_at[start + j].unbind(0)), lr=hyper["lr"], beta1=b1, beta2=b2,
+                                   weight_decay=hyper["weight_decay"], eps=hyper["eps"], amsgrad=False, maximize=False)
+    return losses.t().mul(0.5)

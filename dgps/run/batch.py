@@ -39,8 +39,7 @@ def run_batch(cfgs: Sequence[Config], run_dirs: Sequence[Path], supervised=None,
     sessions = []
     for cfg, d in zip(cfgs, run_dirs):
         d.mkdir(parents=True, exist_ok=True)
-        if not (d / "checkpoints" / "last.pt").exists():
-            write_resolved_config(d, cfg)
+        write_resolved_config(d, cfg)  # as `python -m dgps.train` does on every start
         sessions.append(RunSession(cfg, d))
     stop = _StopFlag()
     total = sum(c.iterations for c in cfgs)
