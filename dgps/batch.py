@@ -84,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = compose([*args.overrides, *v, f"seed={s}", "pipeline=false"])
                 d = Path(args.out) / f"{variant_label(v)}_s{s}"
                 plan.append((_resumed(cfg, d, [*args.overrides, *v]), d))
+        from dgps.algo.lockstep import check_batchable
+
+        check_batchable([c for c, _ in plan])  # before any run directory is made
         return _train(plan, args.supervised)
     except ConfigError as e:
         print(str(e), file=sys.stderr)
