@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         for v in variants:
             check_overrides([*args.overrides, *v])
             for s in args.seed_list:
-                cfg = compose([*args.overrides, *v, f"seed={s}", "pipeline=false"])
+                cfg = compose([*args.overrides, *v, f"seed={s}"])
                 d = Path(args.out) / f"{variant_label(v)}_s{s}"
                 plan.append((_resumed(cfg, d, [*args.overrides, *v]), d))
         from dgps.algo.lockstep import check_batchable

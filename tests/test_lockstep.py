@@ -1,6 +1,7 @@
 """S runs in one process (dgps.algo.lockstep, dgps.run.batch, dgps.batch): a run of a batch is the
 run alone, bitwise with step 9 each in turn, to float32 rounding with step 9 stacked; its run
 directory resumes in the batch and alone; what cannot share a batch is refused by name."""
+import dataclasses
 import subprocess
 import sys
 
@@ -65,6 +66,25 @@ def test_a_run_of_a_batch_is_the_run_alone_bitwise(tmp_path):
         wb = torch.load(tmp_path / f"batch{i}" / "checkpoints" / "policy_iter001.pt")
         assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert _numbers(batch[0]) != _numbers(batch[1])  # the seeds differ: a batch shares no noise
+
+
+def test_pipelined_batch_keeps_the_numbers(tmp_path):
+    """With the pipeline (iteration k+1's steps 3-4 beside steps 9-10, the Adam loop in the worker
+    process) a batch is still the runs alone, bitwise, and the stacked step 9 in the worker is the
+    stacked step in process, bitwise."""
+    cfgs = [small_config(f"algo={a}", f"seed={s}", "iterations=3", "record=false", "figures=false")
+            for a in ("mdgps", "dmdgps") for s in (0, 1)]
+    assert all(c.pipeline and c.supervised_worker for c in cfgs)
+    alone = [run(c, tmp_path / f"alone{i}") for i, c in enumerate(cfgs)]
+    batch = run_batch(cfgs, [tmp_path / f"batch{i}" for i in range(len(cfgs))], progress=False)
+    assert [_numbers(r) for r in batch] == [_numbers(r) for r in alone]
+    assert all(r["seconds_background_wait"] >= 0 for r in batch[0][:-1])  # it did pipeline
+    serial = [dataclasses.replace(c, pipeline=False) for c in cfgs]
+    s_in = run_batch(serial, [tmp_path / f"s{i}" for i in range(len(cfgs))], supervised=supervised_stacked,
+                     progress=False)
+    s_worker = run_batch(cfgs, [tmp_path / f"w{i}" for i in range(len(cfgs))], supervised=supervised_stacked,
+                         progress=False)
+    assert [_numbers(r) for r in s_worker] == [_numbers(r) for r in s_in]
 
 
 def test_batch_resumes_in_the_batch_and_alone(tmp_path):

@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # annotations only: dgps.algo.components imports this module
     from dgps.lqg import LinearGaussianPolicy
 
 __all__ = ["Overlap", "SerialExecution", "OverlappedExecution", "collected_ahead", "execution_for", "pipelined",
-           "supervised_worker"]
+           "pipeline_thread", "supervised_worker"]
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ class OverlappedExecution(SerialExecution):
             return
         model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
         bg_timer = PhaseTimer(iteration=k + 1, callbacks=timer.callbacks)
-        pending = _pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
+        pending = pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
         overlap = Overlap(worker=supervised_worker(cfg.threads) if cfg.supervised_worker and cfg.algo.train_policy
                           and comp.accel.supervised.uses_worker else None)
         try:
@@ -124,7 +124,7 @@ def pipelined(cfg: Config, device: torch.device) -> bool:
 _PIPELINE: concurrent.futures.ThreadPoolExecutor | None = None
 
 
-def _pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:
+def pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:
     global _PIPELINE
     if _PIPELINE is None:
         _PIPELINE = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dgps-pipeline")

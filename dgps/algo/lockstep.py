@@ -18,11 +18,16 @@ batch_runs says how many runs shared it).
 """
 from __future__ import annotations
 
+import concurrent.futures
+import logging
+from contextlib import contextmanager
+
 import torch
 
 from dgps.algo import mdgps
 from dgps.algo.components import Components
 from dgps.algo.condition_axis import cat_conditions, split_conditions
+from dgps.algo.execution import Overlap, collected_ahead, pipeline_thread, pipelined, supervised_worker
 from dgps.algo.mdgps import AlgoState
 from dgps.algo.metrics import iteration_metrics
 from dgps.algo.supervised import eq13_targets, fit_policy_covariance
@@ -32,7 +37,9 @@ from dgps.run.callbacks import PhaseTimer
 from dgps.task.cost import mean_expansion_over_usable
 from dgps.task.sampling import sample_linear_gaussian, task_noise
 
-__all__ = ["check_batchable", "lockstep_iteration", "supervised_stacked", "SUPERVISED"]
+log = logging.getLogger(__name__)
+
+__all__ = ["collect_runs", "check_batchable", "lockstep_iteration", "supervised_stacked", "SUPERVISED"]
 
 # what may differ between the runs of one batch: the seed, the variant (cfg.algo: its dual solve
 # is its own) and the run-control fields; everything else shapes the shared rollouts
@@ -66,7 +73,9 @@ def lockstep_iteration(comps: list[Components], states: list[AlgoState], optimiz
     """One pass of Algorithm 1's loop body for S runs at the same iteration; returns, per run,
     what `mdgps.iteration` returns (the new state and {"metrics", "samples", "rollouts",
     "global_rollouts", "good_idx", "bad_idx"}). `supervised(comps, samples, locals_, optimizers,
-    generators) -> [loss]` is step 9 for all runs (default: `mdgps.supervised_update` per run)."""
+    generators, worker) -> [loss]` is step 9 for all runs (default: `mdgps.supervised_update` per
+    run). Where every run pipelines (cfg.pipeline, CPU), iteration k+1's steps 3-4 run beside
+    steps 9-10 as for a run alone (the new states' `ahead`): the same numbers."""
     k = states[0].iteration
     if any(st.iteration != k for st in states):
         raise ValueError(f"lockstep_iteration: the runs are at iterations {[st.iteration for st in states]}")
@@ -75,14 +84,12 @@ def lockstep_iteration(comps: list[Components], states: list[AlgoState], optimiz
     a0 = comps[0].cfg.algo
 
     # ------------------------------------------------------------------ steps 3-4: collect
-    with timer("sampling"):  # step 3, one batch of rollouts for every run
-        drawn = _sample_runs(comps, [st.local for st in states], k)
-    samples = [d[0] for d in drawn]
-    ro = [d[1] for d in drawn]
-    with timer("dynamics_fit"):  # step 4
-        dyn = [c.dynamics_model.update(s) for c, s in zip(comps, samples)]
-    with timer("cost_expansion"):
-        cost = [mean_expansion_over_usable(c.task.cost, s) for c, s in zip(comps, samples)]
+    if all(st.ahead is not None for st in states):  # done beside the last iteration's steps 9-10
+        for st in states:
+            collected_ahead(st.ahead, timer)  # the same phases for every run: the timer's once
+        samples, ro, dyn, cost = ([st.ahead[n] for st in states] for n in ("samples", "rollouts", "dynamics", "cost"))
+    else:
+        samples, ro, dyn, cost = collect_runs(comps, [st.local for st in states], k, timer)
     if k == 0 and a0.train_policy:  # catch pi_theta up to the initial controllers
         with timer("supervised"):
             step9(comps, samples, [st.local for st in states], optimizers, generators)
@@ -111,19 +118,21 @@ def lockstep_iteration(comps: list[Components], states: list[AlgoState], optimiz
     # ------------------------------------------------------------------ steps 9-10
     losses = [float("nan")] * S
     gro, dist = [None] * S, [None] * S
-    if a0.train_policy:
-        with timer("supervised"):  # step 9
-            losses = step9(comps, samples, [s.local for s in sol], optimizers, generators)
-        with timer("evaluation"):  # step 10
-            for r, c in enumerate(comps):
-                gro[r], dist[r] = mdgps.sample_global(c)
+    with _next_collect_beside(comps, [s.local for s in sol], k, timer) as overlap:  # iteration k+1's steps 3-4
+        if a0.train_policy:
+            with timer("supervised"):  # step 9
+                losses = step9(comps, samples, [s.local for s in sol], optimizers, generators, worker=overlap.worker)
+            with timer("evaluation"):  # step 10
+                for r, c in enumerate(comps):
+                    gro[r], dist[r] = mdgps.sample_global(c)
+    ahead = overlap.ahead or [None] * S
 
     out = []
     for r, c in enumerate(comps):
         m = iteration_metrics(c, k, samples[r], ro[r], step[r], sol[r], losses[r], dist[r])
         m["batch_runs"] = S
         s = sol[r]
-        new = AlgoState(k + 1, s.local, step[r].step_mult, s.eta, omega=s.omega, nu=s.nu,
+        new = AlgoState(k + 1, s.local, step[r].step_mult, s.eta, ahead=ahead[r], omega=s.omega, nu=s.nu,
                         prev={"pbar": pbar[r], "local": s.local, "dyn": dyn[r], "cost": cost[r]}, bounds=s.bounds)
         out.append((new, {"metrics": m, "samples": samples[r], "rollouts": ro[r], "global_rollouts": gro[r],
                           "good_idx": s.good_bad.good_idx, "bad_idx": s.good_bad.bad_idx}))
@@ -131,6 +140,51 @@ def lockstep_iteration(comps: list[Components], states: list[AlgoState], optimiz
 
 
 # ---------------------------------------------------------------------- helpers
+def collect_runs(comps: list[Components], locals_, k: int, timer: PhaseTimer):
+    """Steps 3-4 of iteration k for every run: per run, what `mdgps.collect` returns (samples,
+    rollouts, dynamics, cost), as four lists; one rollout launch for all runs."""
+    with timer("sampling"):  # step 3, one batch of rollouts for every run
+        drawn = _sample_runs(comps, locals_, k)
+    samples = [d[0] for d in drawn]
+    with timer("dynamics_fit"):  # step 4
+        dyn = [c.dynamics_model.update(s) for c, s in zip(comps, samples)]
+    with timer("cost_expansion"):
+        cost = [mean_expansion_over_usable(c.task.cost, s) for c, s in zip(comps, samples)]
+    return samples, [d[1] for d in drawn], dyn, cost
+
+
+@contextmanager
+def _next_collect_beside(comps: list[Components], new_locals, k: int, timer: PhaseTimer):
+    """`dgps.algo.execution.OverlappedExecution` for a batch: iteration k+1's `collect_runs` in the
+    pipeline thread while the block runs steps 9-10 (the Adam loop in the supervised worker), where
+    every run pipelines (`pipelined`) and goes on; `Overlap.ahead` is then one ahead dict per run
+    (each with its dynamics model's state from before, for its checkpoint), else None. A failure
+    ahead puts every model back and is redone in its turn, as for a run alone."""
+    cfg0 = comps[0].cfg
+    if not all(pipelined(c.cfg, c.device) and k + 1 < c.cfg.iterations for c in comps):
+        yield Overlap()
+        return
+    model_states = [c.dynamics_model.state_dict() for c in comps]  # update() rebinds, never mutates
+    bg_timer = PhaseTimer(iteration=k + 1, callbacks=timer.callbacks)
+    pending = pipeline_thread().submit(collect_runs, comps, new_locals, k + 1, bg_timer)
+    overlap = Overlap(worker=supervised_worker(cfg0.threads) if cfg0.supervised_worker and cfg0.algo.train_policy
+                      and comps[0].accel.supervised.uses_worker else None)
+    try:
+        yield overlap
+    finally:
+        with timer("background_wait"):
+            concurrent.futures.wait([pending])  # never return while it still changes a model
+    try:
+        got = pending.result()
+        overlap.ahead = [{"samples": s1, "rollouts": ro1, "dynamics": d1, "cost": c1,
+                          "seconds": dict(bg_timer.seconds), "model_state": ms}
+                         for s1, ro1, d1, c1, ms in zip(*got, model_states)]
+    except Exception as e:  # noqa: BLE001 - iteration k+1 redoes the work and raises it there
+        for c, ms in zip(comps, model_states):
+            c.dynamics_model.load_state_dict(ms)
+        log.info("pipeline: iteration %d's sampling/dynamics fit failed ahead (%s); redone in its turn", k + 1, e)
+
+
 def _sample_runs(comps: list[Components], locals_, k: int):
     """Step 3 of every run in one call of the rollout engine: run r's samples are those
     `mdgps.collect` draws for it alone (its seed's noise, its controllers, its conditions)."""
@@ -165,7 +219,7 @@ def _joined_state(states: list[AlgoState]) -> AlgoState:
                      bounds=cat_conditions([s.bounds for s in states]))
 
 
-def supervised_stacked(comps, samples, locals_, optimizers, generators) -> list[float]:
+def supervised_stacked(comps, samples, locals_, optimizers, generators, worker=None) -> list[float]:
     """Step 9 of every run in one Adam loop (`dgps.policy.network.supervised_steps`: the runs'
     networks stacked, each with its own data, minibatches and Adam state); the same numbers as
     `_supervised_each` to float32 rounding. Needs one task.policy for all runs (a batch has it)."""
@@ -176,7 +230,7 @@ def supervised_stacked(comps, samples, locals_, optimizers, generators) -> list[
         p.train()
     losses = supervised_steps(policies, [d[0] for d in data], [d[1] for d in data],
                               [clip_precision(d[2], pc.precision_clip) for d in data], pc.iterations,
-                              pc.batch_size, generators, optimizers)
+                              pc.batch_size, generators, optimizers, worker=worker)
     for p in policies:
         p.eval()
     return [fit_policy_covariance(c, d[2], ls) for c, d, ls in zip(comps, data, losses)]
@@ -185,7 +239,7 @@ def supervised_stacked(comps, samples, locals_, optimizers, generators) -> list[
 SUPERVISED = {"each": None, "stacked": supervised_stacked}
 
 
-def _supervised_each(comps, samples, locals_, optimizers, generators) -> list[float]:
+def _supervised_each(comps, samples, locals_, optimizers, generators, worker=None) -> list[float]:
     """Step 9 of every run, one after the other (each its own network, Adam state and minibatches)."""
-    return [mdgps.supervised_update(c, s, p, o, g) for c, s, p, o, g in zip(comps, samples, locals_, optimizers,
-                                                                            generators)]
+    return [mdgps.supervised_update(c, s, p, o, g, worker) for c, s, p, o, g in zip(comps, samples, locals_,
+                                                                                    optimizers, generators)]

@@ -324,14 +324,15 @@ def _unpack_adam(linears, opt, theta, exp_avg, exp_avg_sq, step, shapes) -> None
 
 @torch.no_grad()
 def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iterations: int, batch_size: int,
-                     generators: Sequence[torch.Generator], optimizers: Sequence[torch.optim.Optimizer]
-                     ) -> list[torch.Tensor]:
+                     generators: Sequence[torch.Generator], optimizers: Sequence[torch.optim.Optimizer],
+                     worker=None) -> list[torch.Tensor]:
     """`supervised_step` of R networks of one shape at once (R runs of a lockstep batch, each its
     own data xs[r] [S_r, dX], mus[r] [S_r, dU], precisions[r] [S_r, dU, dU], generator and Adam
     `make_optimizer` built): one `dgps.policy.packed_adam.stacked_adam_loop`. Each run's minibatches
     are the ones its generator draws alone, so its numbers are supervised_step's to float32
     rounding. Where the stacked loop does not apply (full batches, another optimizer), each run's
-    `supervised_step` runs in turn. Returns each run's losses [iterations]."""
+    `supervised_step` runs in turn. worker: a `dgps.policy.worker.SupervisedWorker` to run the
+    stacked loop in (CPU; the same numbers). Returns each run's losses [iterations]."""
     linears = [_linear_layers(p) for p in policies]
     stackable = (iterations > 0 and len({(p.dX, p.dU, p.hidden, p.param_dtype) for p in policies}) == 1
                  and all(batch_size is not None and batch_size < x.shape[0] for x in xs)
@@ -339,8 +340,9 @@ def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iter
                  and len({tuple(o.param_groups[0][k] for k in ("lr", "betas", "eps", "weight_decay"))
                           for o in optimizers}) == 1)
     if not stackable:
-        return [supervised_step(p, x, m, P, iterations=iterations, batch_size=batch_size, generator=g, optimizer=o)
-                for p, x, m, P, g, o in zip(policies, xs, mus, precisions, generators, optimizers)]
+        return [supervised_step(p, x, m, P, iterations=iterations, batch_size=batch_size, generator=g, optimizer=o,
+                                worker=worker) for p, x, m, P, g, o in zip(policies, xs, mus, precisions, generators,
+                                                                         optimizers)]
     dt, dev = policies[0].param_dtype, policies[0].x_mean.device
     data, packed = [], []
     for p, x, m, P, g, o, lin in zip(policies, xs, mus, precisions, generators, optimizers, linears):
@@ -357,7 +359,15 @@ def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iter
     B = int(batch_size)
     chunk = max(1, min(iterations, 2**22 // max(1, len(policies) * B * (policies[0].dX + 1 + policies[0].dU
                                                                           * (1 + policies[0].dU)))))
-    losses = stacked_adam_loop(theta, m1, m2, step, shapes, *(list(c) for c in zip(*data)), iterations, chunk, hyper)
+    args = (theta, m1, m2, step, shapes, *(list(c) for c in zip(*data)), iterations, chunk, hyper)
+    losses = None
+    if worker is not None and dev.type == "cpu":
+        try:
+            theta, m1, m2, losses = worker.run_stacked(*args)
+        except WorkerExited as e:  # the same loop here: same numbers
+            warnings.warn(f"{e}; running the supervised step in this process")
+    if losses is None:
+        losses = stacked_adam_loop(*args)
     for r, (lin, o) in enumerate(zip(linears, optimizers)):
         _unpack_adam(lin, o, theta[r], m1[r], m2[r], step[r] + iterations, shapes)
     return list(losses.unbind(0))

@@ -1,4 +1,5 @@
-"""A child process for the supervised step's Adam loop (`dgps.policy.packed_adam.packed_adam_loop`).
+"""A child process for the supervised step's Adam loop (`dgps.policy.packed_adam.packed_adam_loop`,
+or `stacked_adam_loop` for a lockstep batch's networks).
 
 With `pipeline=true` a thread samples and fits the next iteration while the main thread runs the
 supervised step. Both issue thousands of small torch ops, each of which takes the GIL to parse
@@ -74,6 +75,15 @@ class SupervisedWorker:
         return pickle.load(self._recv)
 
     def run(self, *args):
+        """`packed_adam_loop(*args)` in the child: (theta, exp_avg, exp_avg_sq, losses)."""
+        return self._run(args)
+
+    def run_stacked(self, *args):
+        """`stacked_adam_loop(*args)` in the child (R networks at once): (theta, exp_avg, exp_avg_sq,
+        losses), each [R, ...]."""
+        return self._run(("stacked", args))
+
+    def _run(self, args):
         with self._lock:
             try:
                 out = self._call(args)
@@ -119,7 +129,7 @@ class SupervisedWorker:
 def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
     import torch  # local: the child starts on this module alone; torch loads while the parent samples
 
-    from dgps.policy.packed_adam import packed_adam_loop
+    from dgps.policy.packed_adam import packed_adam_loop, stacked_adam_loop
 
     torch.set_num_threads(threads)
     recv, send = os.fdopen(recv_fd, "rb"), os.fdopen(send_fd, "wb")
@@ -129,8 +139,12 @@ def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
         except (EOFError, OSError, pickle.UnpicklingError):  # the parent closed the pipe or exited
             return
         try:
+            if isinstance(args[0], str):  # ("stacked", args): R networks, eager as in the parent
+                args = args[1]
+                losses = stacked_adam_loop(*args)
+            else:
+                losses = packed_adam_loop(*args, scripted=True)  # the GIL is this process's alone
             theta, exp_avg, exp_avg_sq = args[0], args[1], args[2]
-            losses = packed_adam_loop(*args, scripted=True)  # the GIL is this process's alone
             out = (theta, exp_avg, exp_avg_sq, losses)
         except Exception:  # noqa: BLE001 - reported to the parent, which raises it
             out = traceback.format_exc()
