@@ -4,13 +4,15 @@
 [--iterations 4] [--overrides ...]`
 
 In one process, on the same runs (every variant x seed, each built afresh per arm): "alone" runs
-each run's `dgps.algo.mdgps.iteration` in turn (pipeline off: a batch has none); "batch each" is
+each run's `dgps.algo.mdgps.iteration` in turn; "batch each" is
 `dgps.algo.lockstep.lockstep_iteration` with step 9 per run (bitwise the runs alone); "batch
 stacked" with step 9 of all runs in one Adam loop. Printed: the device, then per arm the median
 over iterations 1.. (iteration 0 also trains the policy on the initial controllers) of the seconds
 per iteration of all S runs together and per phase, and each arm's ratio to "alone". The arms run
 one after another (alone, each, stacked, then stacked, each, alone: ABCCBA), every median over
-both passes.
+both passes. Every arm runs with the config's pipeline (--pipeline true, the default: on the CPU
+steps 3-4 of the next iteration beside steps 9-10, phases marked '*', out of the total) or
+without.
 """
 from __future__ import annotations
 
@@ -31,6 +33,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0-1")
     ap.add_argument("--variants", default="mdgps,bmdgps,dmdgps", help="comma list of algo= options")
     ap.add_argument("--iterations", type=int, default=4)
+    ap.add_argument("--pipeline", choices=("true", "false"), default="true",
+                    help="every arm with the config's pipeline (CPU: steps 3-4 of k+1 beside steps 9-10; default) "
+                         "or without")
     ap.add_argument("--overrides", nargs="*", default=[])
     args = ap.parse_args(argv)
     if args.iterations < 2:
@@ -43,7 +48,7 @@ def main(argv=None) -> int:
     from dgps.run.console import quiet_warp
 
     quiet_warp()
-    cfgs = [compose([f"task={args.task}", f"algo={v}", f"seed={s}", f"device={args.device}", "pipeline=false",
+    cfgs = [compose([f"task={args.task}", f"algo={v}", f"seed={s}", f"device={args.device}", f"pipeline={args.pipeline}",
                      "progress=false", "record=false", f"iterations={args.iterations}", *args.overrides])
             for v in args.variants.split(",") for s in seeds]
     arms = {"alone": None, "batch each": "each", "batch stacked": "stacked"}
@@ -57,7 +62,7 @@ def main(argv=None) -> int:
           f"threads={torch.get_num_threads()}; medians over iterations 1-{args.iterations - 1} of two passes")
     phases = list(dict.fromkeys(p for rows in per_arm.values() for d in rows for p in d))
     med = {a: {p: statistics.median(d.get(p, 0.0) for d in rows) for p in phases} | {
-        "total": statistics.median(sum(d.values()) for d in rows)} for a, rows in per_arm.items()}
+        "total": statistics.median(_total(d) for d in rows)} for a, rows in per_arm.items()}
     names = list(arms)
     print(f"{'phase [s, all runs]':<22}" + "".join(f"{a:>15}" for a in names)
           + "".join(f"{a + ' / alone':>22}" for a in names[1:]))
@@ -65,8 +70,15 @@ def main(argv=None) -> int:
         base = med["alone"][p]
         print(f"{p:<22}" + "".join(f"{med[a][p]:>15.3f}" for a in names)
               + "".join(f"{(med[a][p] / base if base > 0 else float('nan')):>22.2f}" for a in names[1:]))
-    print(f"per run and iteration: " + ", ".join(f"{a} {med[a]['total'] / len(cfgs):.3f} s" for a in names))
+    print("per run and iteration: " + ", ".join(f"{a} {med[a]['total'] / len(cfgs):.3f} s" for a in names))
+    if any(p.endswith("*") for p in phases):
+        print("* ran in the pipeline thread beside the previous iteration's steps 9-10; not in the total "
+              "(background_wait is)")
     return 0
+
+
+def _total(d: dict) -> float:
+    return sum(v for n, v in d.items() if not n.endswith("*"))
 
 
 def _time(cfgs, iterations: int, supervised: str | None, device: str) -> list[dict]:
@@ -88,19 +100,25 @@ def _time(cfgs, iterations: int, supervised: str | None, device: str) -> list[di
             for r, c in enumerate(comps):
                 timer = PhaseTimer()
                 states[r], _ = iteration(c, states[r], opts[r], gens[r], timer)
-                for n, v in timer.seconds.items():
+                for n, v in _marked(timer).items():
                     total[n] = total.get(n, 0.0) + v
         else:
             timer = PhaseTimer()
             t0 = time.perf_counter()
             res = lockstep_iteration(comps, states, opts, gens, timer, supervised=SUPERVISED[supervised])
             states = [st for st, _ in res]
-            total = dict(timer.seconds)
-            total["other"] = time.perf_counter() - t0 - sum(total.values())
+            wall = time.perf_counter() - t0
+            total = _marked(timer)
+            total["other"] = wall - timer.total()
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         out.append(total)
     return out
+
+
+def _marked(timer) -> dict:
+    """A timer's phases, those that ran in the pipeline thread marked with a '*'."""
+    return {(f"{n}*" if n in timer.background else n): v for n, v in timer.seconds.items()}
 
 
 def _cpu_name() -> str:
