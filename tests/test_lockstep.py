@@ -175,6 +175,8 @@ def test_what_cannot_share_a_batch_is_refused_by_name():
         check_batchable([small_config(), small_config("horizon=20")])
     with pytest.raises(ConfigError, match=r"algo.sample_from = 'global'.*allowed: local"):
         check_batchable([small_config("algo.sample_from=global")])
+    with pytest.raises(ConfigError, match=r"algo.train_policy = False in run 1"):
+        check_batchable([small_config("algo=mdgps"), small_config("algo=trajopt")])
     check_batchable([small_config("algo=mdgps", "seed=3"), small_config("algo=dmdgps", "bounds=mild")])
 
 
@@ -184,3 +186,27 @@ def test_command_line_user_errors_exit_2_with_one_line(tmp_path):
         p = subprocess.run([sys.executable, "-m", "dgps.batch", *args], capture_output=True, text=True)
         assert p.returncode == 2, p.stderr
         assert says in p.stderr.strip().splitlines()[-1]
+
+
+def test_command_line_writes_run_directories_that_eval_and_resume_read(tmp_path):
+    """`python -m dgps.batch` writes one run directory per (variant, seed); `dgps.eval` reads one,
+    and the same command with more iterations resumes every run."""
+    small = ["horizon=30", "samples=3", "task.policy.iterations=30", "record=false", "figures=false",
+             "progress=false"]
+    cmd = [sys.executable, "-m", "dgps.batch", "--seeds", "0-1", "--variant", "algo=mdgps", "--variant",
+           "algo=dmdgps", "--out", str(tmp_path)]
+    p = subprocess.run([*cmd, "--", "iterations=1", *small], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    dirs = sorted(d.name for d in tmp_path.iterdir())
+    assert dirs == ["algo-dmdgps_s0", "algo-dmdgps_s1", "algo-mdgps_s0", "algo-mdgps_s1"]
+    run_dir = tmp_path / "algo-dmdgps_s1"
+    assert (run_dir / "config_resolved.yaml").is_file() and (run_dir / "checkpoints" / "policy_iter000.pt").is_file()
+    e = subprocess.run([sys.executable, "-m", "dgps.eval", str(run_dir), f"out={tmp_path / 'eval'}"],
+                       capture_output=True, text=True)
+    assert e.returncode == 0, e.stderr
+    assert (tmp_path / "eval" / "eval.json").is_file()
+    p = subprocess.run([*cmd, "--", "iterations=2", *small], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.count("resumed from") == 4
+    with open(run_dir / "metrics.csv") as fh:
+        assert [r.split(",")[0] for r in fh.read().splitlines()[1:]] == ["0", "1"]

@@ -55,6 +55,10 @@ def check_batchable(cfgs: list[Config]) -> None:
 
     first = flatten(asdict(cfgs[0]))
     for i, c in enumerate(cfgs):
+        if c.algo.train_policy != cfgs[0].algo.train_policy:  # steps 9-10 run for all runs or for none
+            raise ConfigError(f"config error: algo.train_policy = {c.algo.train_policy} in run {i}, "
+                              f"{cfgs[0].algo.train_policy} in run 0: batch trajectory optimization (algo=trajopt) "
+                              "apart from the variants with a global policy")
         if c.algo.sample_from != "local":
             raise ConfigError(f"config error: algo.sample_from = {c.algo.sample_from!r}: a batch samples the local "
                               "controllers only (allowed: local); run on-policy runs alone")
