@@ -68,6 +68,16 @@ def test_a_run_of_a_batch_is_the_run_alone_bitwise(tmp_path):
     assert _numbers(batch[0]) != _numbers(batch[1])  # the seeds differ: a batch shares no noise
 
 
+@pytest.mark.parametrize("dynamics", ["analytic", "numdiff"])
+def test_a_batch_linearizes_every_run_in_one_call_with_the_numbers_of_each(tmp_path, dynamics):
+    """With dynamics from the simulator (stateless) step 4 is one call for all runs: still the
+    runs alone, bitwise."""
+    cfgs = _configs(2, ("mdgps", "dmdgps"), (0, 1), f"dynamics={dynamics}")
+    alone = [run(c, tmp_path / f"alone{i}") for i, c in enumerate(cfgs)]
+    batch = run_batch(cfgs, [tmp_path / f"batch{i}" for i in range(len(cfgs))], progress=False)
+    assert [_numbers(r) for r in batch] == [_numbers(r) for r in alone]
+
+
 def test_pipelined_batch_keeps_the_numbers(tmp_path):
     """With the pipeline (iteration k+1's steps 3-4 beside steps 9-10, the Adam loop in the worker
     process) a batch is still the runs alone, bitwise, and the stacked step 9 in the worker is the

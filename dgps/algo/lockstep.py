@@ -2,7 +2,8 @@
 of one task at one iteration, with the batched steps done once for all S x M conditions.
 
     3: sampling                  once: every run's controllers, each with its own seed's noise
-    4: dynamics fit              per run (a fitted model's prior belongs to its run)
+    4: dynamics fit              per run (a fitted model's prior belongs to its run); the
+                                 simulator's linearization (analytic, numdiff) once for all
     5-7: pbar, g / b, eps        per run (the same functions as a run alone)
     8: dual solves               once per variant: the runs that share cfg.algo, their conditions joined
     9: supervised step           per run, or stacked: every run's network in one Adam loop
@@ -19,6 +20,7 @@ batch_runs says how many runs shared it).
 from __future__ import annotations
 
 import concurrent.futures
+import copy
 import logging
 from contextlib import contextmanager
 
@@ -32,6 +34,7 @@ from dgps.algo.mdgps import AlgoState
 from dgps.algo.metrics import iteration_metrics
 from dgps.algo.supervised import eq13_targets, fit_policy_covariance
 from dgps.config import Config, ConfigError
+from dgps.dynamics.analytic import AnalyticDynamics
 from dgps.policy.network import clip_precision, supervised_steps
 from dgps.run.callbacks import PhaseTimer
 from dgps.task.cost import mean_expansion_over_usable
@@ -151,10 +154,24 @@ def collect_runs(comps: list[Components], locals_, k: int, timer: PhaseTimer):
         drawn = _sample_runs(comps, locals_, k)
     samples = [d[0] for d in drawn]
     with timer("dynamics_fit"):  # step 4
-        dyn = [c.dynamics_model.update(s) for c, s in zip(comps, samples)]
+        dyn = _fit_dynamics(comps, samples)
     with timer("cost_expansion"):
         cost = [mean_expansion_over_usable(c.task.cost, s) for c, s in zip(comps, samples)]
     return samples, [d[1] for d in drawn], dyn, cost
+
+
+def _fit_dynamics(comps: list[Components], samples: list):
+    """Step 4 of every run: one call for all runs where the model has no state of its own (the
+    simulator's linearization, `dynamics=analytic|numdiff`: one launch for every run's sample
+    states), else each run's model on its own samples (a fitted model's prior and buffer are its
+    run's)."""
+    models = [c.dynamics_model for c in comps]
+    if len(models) > 1 and isinstance(models[0], AnalyticDynamics) and all(type(m) is type(models[0])
+                                                                            for m in models):
+        joined = copy.copy(models[0])  # the same settings (a batch shares its dynamics config)
+        joined.condition_ids = torch.cat([m.condition_ids for m in models])
+        return split_conditions(joined.update(cat_conditions(samples)), [s.M for s in samples])
+    return [m.update(s) for m, s in zip(models, samples)]
 
 
 @contextmanager
