@@ -152,16 +152,41 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _collected(marks: str) -> set[str] | None:
-    """Node ids (below tests/) of `pytest --co -m MARKS`, or None when collection fails."""
+_COLLECT = """
+import sys, pytest
+class P:
+    def pytest_collection_finish(self, session):
+        for it in session.items:
+            print("@@", it.nodeid, int(it.get_closest_marker("slow") is not None))
+sys.exit(pytest.main(["--co", "-q", "-p", "no:cacheprovider", "-m", "cuda", "tests"], plugins=[P()]))
+"""
+
+
+def collected() -> dict[str, bool] | None:
+    """`pytest --co -m cuda`: node id (below tests/) -> marked slow, or None when collection fails."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    cmd = [sys.executable, "-m", "pytest", "--co", "-q", "-p", "no:cacheprovider", "-m", marks, "tests"]
     try:
-        out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=300).stdout
+        out = subprocess.run([sys.executable, "-c", _COLLECT], cwd=root, capture_output=True, text=True,
+                             timeout=300).stdout
     except (OSError, subprocess.TimeoutExpired):
         return None
-    ids = {line.strip().removeprefix("tests/") for line in out.splitlines() if line.startswith("tests/")}
-    return ids or None
+    got = {}
+    for line in out.splitlines():
+        if line.startswith("@@ tests/"):
+            node, slow = line[3:].rsplit(" ", 1)
+            got[node.removeprefix("tests/")] = slow == "1"
+    return got or None
+
+
+def table_problems(got: dict[str, bool]) -> list[tuple[str, list[str]]]:
+    """Where TESTS and ENTRIES disagree with the collected cuda tests (empty: they agree)."""
+    short = {_short(k) for k in TESTS}
+    used = {t for e in ENTRIES for t in e.tests}
+    return [(what, sorted(ids)) for what, ids in [
+        ("collected but not in this table", set(got) - set(TESTS)),
+        ("in this table but not collected", set(TESTS) - set(got)),
+        ("marked slow differently from this table", {k for k in set(got) & set(TESTS) if got[k] != TESTS[k]}),
+        ("named by a module but not a cuda test", used - short)] if ids]
 
 
 def _compile(module, arch: int | None, cubin: bool) -> float:
@@ -203,6 +228,9 @@ def main(argv=None) -> int:
     import warp as wp
     from warp._src import context
 
+    import warnings
+
+    warnings.filterwarnings("ignore", message="compile_aot_module: CPU module is being compiled with -march=native")
     wp.config.quiet = True
     wp.init()
     if not args.cpu and args.arch not in (context.runtime.nvrtc_supported_archs or ()):
@@ -238,21 +266,15 @@ def main(argv=None) -> int:
     for label, sec in totals:
         print(f"{label:<{width}} {sec:7.1f}  ({sec / 60:.1f} min)")
     if not args.no_check:
-        got, slow = _collected("cuda"), _collected("cuda and slow")
+        got = collected()
         if got is None:
             print("\n(could not collect the cuda tests to check the table)")
         else:
-            slow = slow or set()
-            declared = {k for k, v in TESTS.items() if v}
-            problems = [("collected but not in this table", got - set(TESTS)),
-                        ("in this table but not collected", set(TESTS) - got),
-                        ("marked slow but not so in this table", slow - declared),
-                        ("slow in this table but not marked so", declared - slow)]
+            problems = table_problems(got)
             for what, ids in problems:
-                if ids:
-                    print(f"\ncuda tests {what}:\n  " + "\n  ".join(sorted(ids)))
-            if not any(ids for _, ids in problems):
-                print(f"\n(the table's {len(TESTS)} cuda tests, {len(declared)} of them slow, are those "
+                print(f"\ncuda tests {what}:\n  " + "\n  ".join(ids))
+            if not problems:
+                print(f"\n(the table's {len(TESTS)} cuda tests, {sum(TESTS.values())} of them slow, are those "
                       "pytest --co -m cuda collects)")
     return 0
 
