@@ -15,7 +15,12 @@ pytestmark = [
 ]
 
 
-@pytest.mark.parametrize("name", ["planar3", "arm7"])
+# arm7 is slow (`pytest -m cuda` runs it, `-m "cuda and not slow"` not): its two modules per dtype
+# take about 15 of the suite's 18 minutes of CUDA compilation on a fresh machine
+# (`python -m bench.cuda_compile`), and planar3 runs the same kernel code on CUDA (build(n, scalar)
+# writes one chain for every n: n is an unroll count, joint axes and inertias are data), while
+# tests/test_rollout_kernels.py runs arm7's step and EE pose on CUDA (its rollout module)
+@pytest.mark.parametrize("name", ["planar3", pytest.param("arm7", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_cuda_matches_cpu(name, dtype):
     robot = load_robot(name)
