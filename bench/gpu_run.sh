@@ -4,13 +4,17 @@
 # conditions after a profile of one iteration (the profile is shorter; rows of the table print as
 # they finish). Outputs go to $OUT (or ./gpu_out).
 # SKIP="physics lqg" skips parts (names: tests physics lqg iteration scaling profile).
+# The tests part runs `pytest -m "cuda and not slow"` (on a fresh machine about 3 min of NVRTC and
+# 1 of clang: python -m bench.cuda_compile [--cpu]); CUDA_MARKS=cuda adds the slow arm7 physics
+# tests (15 min of NVRTC more: rerun on the warm machine, its kernel cache keeps what was compiled).
 set -uo pipefail
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 SKIP=${SKIP:-}
 export PYTHONPATH=/tmp/site:$PWD WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/wc} PYTHONUNBUFFERED=1
 want() { [[ " $SKIP " != *" $1 "* ]]; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-want tests && timeout "${TESTS_TIMEOUT:-330}" python3 -m pytest -q -p no:cacheprovider -m cuda tests/ 2>&1 | tail -15 | tee "$OUT/cuda_tests.log"
+CUDA_MARKS=${CUDA_MARKS:-cuda and not slow}
+want tests && timeout "${TESTS_TIMEOUT:-330}" python3 -m pytest -q -p no:cacheprovider -m "$CUDA_MARKS" tests/ 2>&1 | tail -15 | tee "$OUT/cuda_tests.log"
 want physics && timeout "${PHYS_TIMEOUT:-200}" python3 -m bench.physics --device cuda --batch 24,1024,4096 2>&1 \
   | grep -v '^Module' | tee "$OUT/bench_physics_cuda.txt"
 want lqg && timeout "${LQG_TIMEOUT:-150}" python3 -m bench.lqg --device cuda --sizes 4,64,1024 --max-candidates 65536 \
