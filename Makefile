@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 export PYTHONHASHSEED := 0
 
-.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics sweep-planar3-authors sweep-planar3-rank-by clean
+.PHONY: setup run test test-slow test-all bench bench-learning demo figures sweeps sweep-planar3 sweep-arm7 sweep-dynamics sweep-planar3-authors sweep-planar3-rank-by sweep-planar3-batch clean
 
 setup: $(STAMP)
 
@@ -115,6 +115,13 @@ sweep-planar3-authors: $(STAMP)
 # least safe sample, rather than the costliest, make exploration safer where the two differ?
 sweep-planar3-rank-by: $(STAMP)
 	$(AUTHORS_SWEEP) bench/planar3_rank_by_runs.txt runs/sweeps/planar3/rank_by iterations=50
+
+# The main planar3 sweep as one process (dgps.batch: every run in lockstep, bitwise each run alone):
+# MDGPS, B- and D-MDGPS, mild bounds, seeds 0-9, 50 iterations; about 26 minutes on 2 cores
+# (RESULTS.md, "Many runs in one process"; then make figures SWEEP=runs/batch_sweep/planar3 OUT=...)
+sweep-planar3-batch: $(STAMP)
+	$(PY) -m dgps.batch --seeds 0-9 --variant algo=mdgps --variant algo=bmdgps --variant algo=dmdgps \
+		--out runs/batch_sweep/planar3 -- iterations=50 record=false progress=false
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache
