@@ -12,8 +12,9 @@ of one task at one iteration, with the batched steps done once for all S x M con
 Every step is a function of `dgps.algo.mdgps` called on a run's own objects, or on several runs'
 objects joined along the condition axis (`dgps.algo.condition_axis`). What a run computes depends
 only on its own conditions (the rollouts and the dual solve treat each condition apart), so run
-r's numbers are those of the same run alone to rounding (tests/test_lockstep.py): its seed, noise,
-network, dynamics model and warm starts are its own. Two columns differ by design: n_passes counts
+r's numbers are those of the same run alone (tests/test_lockstep.py): bitwise with step 9 per run,
+to float32 rounding with it stacked; its seed, noise, network, dynamics model and warm starts are
+its own. Two columns differ by design: n_passes counts
 the shared dual solve's sweeps, and seconds_* time the whole lockstep iteration (metrics column
 batch_runs says how many runs shared it).
 """
@@ -52,7 +53,8 @@ _MAY_DIFFER = ("seed", "algo", "iterations", "record", "spawn_viewer", "record_s
 
 def check_batchable(cfgs: list[Config]) -> None:
     """Refuse (ConfigError, naming the field) runs that cannot share one batch: another task,
-    horizon, N, device, dynamics or accel than the first run's, or on-policy sampling."""
+    horizon, N, device, dynamics or accel than the first run's, on-policy sampling, or variants
+    with and without a global policy together."""
     from dgps.config import flatten
     from dataclasses import asdict
 
