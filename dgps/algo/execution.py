@@ -31,7 +31,8 @@ if TYPE_CHECKING:  # annotations only: dgps.algo.components imports this module
     from dgps.lqg import LinearGaussianPolicy
 
 __all__ = ["Overlap", "SerialExecution", "OverlappedExecution", "collected_ahead", "execution_for", "pipelined",
-           "pipeline_thread", "supervised_worker"]
+           "collect_beside", "supervised_worker",
+           "supervised_worker_for"]
 
 log = logging.getLogger(__name__)
 
@@ -76,27 +77,50 @@ class OverlappedExecution(SerialExecution):
         the dynamics model is put back as it was and ahead is None: iteration k+1 redoes the work
         in its turn and raises the error there, after this iteration's checkpoint, exactly as
         with pipeline=false."""
-        cfg = comp.cfg
-        if k + 1 >= cfg.iterations:  # the last iteration: nothing to do ahead
+        if k + 1 >= comp.cfg.iterations:  # the last iteration: nothing to do ahead
             yield Overlap()
             return
-        model_state = comp.dynamics_model.state_dict()  # references: update() rebinds, never mutates
-        bg_timer = PhaseTimer(iteration=k + 1, callbacks=timer.callbacks)
-        pending = pipeline_thread().submit(collect, comp, new_local, k + 1, bg_timer)
-        overlap = Overlap(worker=supervised_worker(cfg.threads) if cfg.supervised_worker and cfg.algo.train_policy
-                          and comp.accel.supervised.uses_worker else None)
-        try:
+        with collect_beside(lambda t: [collect(comp, new_local, k + 1, t)], [comp], k, timer) as overlap:
             yield overlap
-        finally:
-            with timer("background_wait"):
-                concurrent.futures.wait([pending])  # never return while it still changes the model
-        try:
-            s1, ro1, dyn1, cost1 = pending.result()
-            overlap.ahead = {"samples": s1, "rollouts": ro1, "dynamics": dyn1, "cost": cost1,
-                             "seconds": dict(bg_timer.seconds), "model_state": model_state}
-        except Exception as e:  # noqa: BLE001 - iteration k+1 redoes the work and raises it there
-            comp.dynamics_model.load_state_dict(model_state)
-            log.info("pipeline: iteration %d's sampling/dynamics fit failed ahead (%s); redone in its turn", k + 1, e)
+        overlap.ahead = overlap.ahead[0] if overlap.ahead is not None else None
+
+
+@contextmanager
+def collect_beside(collect_next: Callable, comps: list, k: int, timer: PhaseTimer):
+    """The pipeline shared by a run (`OverlappedExecution`) and a lockstep batch
+    (`dgps.algo.lockstep`): collect_next(timer of iteration k + 1) -> one (samples, rollouts,
+    dynamics, cost) per run of `comps`, in the pipeline thread while the block runs (with the
+    supervised worker of `supervised_worker_for(comps[0])`); on exit the block has waited for it
+    (`background_wait`) and `Overlap.ahead` holds one ahead dict per run, each with its dynamics
+    model's state from before (for its checkpoint). If it failed, every model is put back and ahead
+    is None: iteration k+1 redoes the work in its turn and raises the error there, after this
+    iteration's checkpoint, exactly as with pipeline=false."""
+    # references: update() rebinds, never mutates
+    model_states = [c.dynamics_model.state_dict() for c in comps]
+    bg_timer = PhaseTimer(iteration=k + 1, callbacks=timer.callbacks)
+    pending = _pipeline_thread().submit(collect_next, bg_timer)
+    overlap = Overlap(worker=supervised_worker_for(comps[0]))
+    try:
+        yield overlap
+    finally:
+        with timer("background_wait"):
+            concurrent.futures.wait([pending])  # never return while it still changes a model
+    try:
+        overlap.ahead = [{"samples": s1, "rollouts": ro1, "dynamics": d1, "cost": c1,
+                          "seconds": dict(bg_timer.seconds), "model_state": ms}
+                         for (s1, ro1, d1, c1), ms in zip(pending.result(), model_states)]
+    except Exception as e:  # noqa: BLE001 - iteration k+1 redoes the work and raises it there
+        for c, ms in zip(comps, model_states):
+            c.dynamics_model.load_state_dict(ms)
+        log.info("pipeline: iteration %d's sampling/dynamics fit failed ahead (%s); redone in its turn", k + 1, e)
+
+
+def supervised_worker_for(comp: Components):
+    """The supervised step's child process where the run's Adam loop goes there (the pipeline
+    with cfg.supervised_worker, a policy to train, a trainer that uses it), else None."""
+    cfg = comp.cfg
+    use = cfg.supervised_worker and cfg.algo.train_policy and comp.accel.supervised.uses_worker
+    return supervised_worker(cfg.threads) if use else None
 
 
 def collected_ahead(ahead: dict | None, timer: PhaseTimer):
@@ -124,7 +148,7 @@ def pipelined(cfg: Config, device: torch.device) -> bool:
 _PIPELINE: concurrent.futures.ThreadPoolExecutor | None = None
 
 
-def pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:
+def _pipeline_thread() -> concurrent.futures.ThreadPoolExecutor:
     global _PIPELINE
     if _PIPELINE is None:
         _PIPELINE = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dgps-pipeline")

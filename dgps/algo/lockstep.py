@@ -20,9 +20,7 @@ batch_runs says how many runs shared it).
 """
 from __future__ import annotations
 
-import concurrent.futures
 import copy
-import logging
 from contextlib import contextmanager
 
 import torch
@@ -30,7 +28,7 @@ import torch
 from dgps.algo import mdgps
 from dgps.algo.components import Components
 from dgps.algo.condition_axis import cat_conditions, split_conditions
-from dgps.algo.execution import Overlap, collected_ahead, pipeline_thread, pipelined, supervised_worker
+from dgps.algo.execution import Overlap, collect_beside, collected_ahead, pipelined
 from dgps.algo.mdgps import AlgoState
 from dgps.algo.metrics import iteration_metrics
 from dgps.algo.supervised import eq13_targets, fit_policy_covariance
@@ -40,8 +38,6 @@ from dgps.policy.network import clip_precision, supervised_steps
 from dgps.run.callbacks import PhaseTimer
 from dgps.task.cost import mean_expansion_over_usable
 from dgps.task.sampling import sample_linear_gaussian, task_noise
-
-log = logging.getLogger(__name__)
 
 __all__ = ["collect_runs", "check_batchable", "lockstep_iteration", "supervised_stacked", "SUPERVISED"]
 
@@ -183,29 +179,11 @@ def _next_collect_beside(comps: list[Components], new_locals, k: int, timer: Pha
     every run pipelines (`pipelined`) and goes on; `Overlap.ahead` is then one ahead dict per run
     (each with its dynamics model's state from before, for its checkpoint), else None. A failure
     ahead puts every model back and is redone in its turn, as for a run alone."""
-    cfg0 = comps[0].cfg
     if not all(pipelined(c.cfg, c.device) and k + 1 < c.cfg.iterations for c in comps):
         yield Overlap()
         return
-    model_states = [c.dynamics_model.state_dict() for c in comps]  # update() rebinds, never mutates
-    bg_timer = PhaseTimer(iteration=k + 1, callbacks=timer.callbacks)
-    pending = pipeline_thread().submit(collect_runs, comps, new_locals, k + 1, bg_timer)
-    overlap = Overlap(worker=supervised_worker(cfg0.threads) if cfg0.supervised_worker and cfg0.algo.train_policy
-                      and comps[0].accel.supervised.uses_worker else None)
-    try:
+    with collect_beside(lambda t: list(zip(*collect_runs(comps, new_locals, k + 1, t))), comps, k, timer) as overlap:
         yield overlap
-    finally:
-        with timer("background_wait"):
-            concurrent.futures.wait([pending])  # never return while it still changes a model
-    try:
-        got = pending.result()
-        overlap.ahead = [{"samples": s1, "rollouts": ro1, "dynamics": d1, "cost": c1,
-                          "seconds": dict(bg_timer.seconds), "model_state": ms}
-                         for s1, ro1, d1, c1, ms in zip(*got, model_states)]
-    except Exception as e:  # noqa: BLE001 - iteration k+1 redoes the work and raises it there
-        for c, ms in zip(comps, model_states):
-            c.dynamics_model.load_state_dict(ms)
-        log.info("pipeline: iteration %d's sampling/dynamics fit failed ahead (%s); redone in its turn", k + 1, e)
 
 
 def _sample_runs(comps: list[Components], locals_, k: int):
