@@ -150,26 +150,35 @@ def supervised_step(policy: GlobalPolicy, x: torch.Tensor, mu_target: torch.Tens
                          f"got {list(precision.shape)}")
     if S < 1 or iterations < 0:
         raise ValueError(f"x, iterations: need S >= 1 and iterations >= 0, got {S}, {iterations}")
-    policy.set_standardization(x)
-    dt, dev = policy.param_dtype, policy.x_mean.device
-    P = precision.to(dev, torch.float64)
-    P = (0.5 * (P + P.mT)).to(dt)
-    with torch.no_grad():  # the standardization is fixed during the step: apply it once
-        xs = ((x.to(dev, dt) - policy.x_mean) / policy.x_std).contiguous()
-    mus = mu_target.to(dev, dt)
     opt = optimizer or make_optimizer(policy, lr=lr, weight_decay=weight_decay)
-    full = batch_size is None or batch_size >= S
-    B = S if full else int(batch_size)
-    idx_all = None
-    if not full:
-        gdev = generator.device if generator is not None else torch.device("cpu")
-        idx_all = torch.randint(S, (iterations, B), generator=generator, device=gdev).to(dev)
+    xs, mus, P, idx_all = _step_inputs(policy, x, mu_target, precision, iterations, batch_size, generator)
+    B = S if idx_all is None else idx_all.shape[1]
     linears = _linear_layers(policy)
     chunk = max(1, min(iterations, 2**22 // max(1, B * (policy.dX + 1 + policy.dU * (1 + policy.dU)))))
     policy.train()
     losses = (trainer or PackedAdamTrainer())(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker)
     policy.eval()
     return losses
+
+
+def _step_inputs(policy: GlobalPolicy, x, mu_target, precision, iterations: int, batch_size: int | None,
+                 generator: torch.Generator | None):
+    """What the Adam loop of `supervised_step` takes, on the policy's device and dtype: the
+    standardized inputs xs [S, dX] (the standardization set from x on first use), targets
+    [S, dU], symmetrized precisions [S, dU, dU] and the minibatch rows idx_all [iterations, B]
+    drawn from `generator` (None for a full batch: batch_size None or >= S)."""
+    S = x.shape[0]
+    policy.set_standardization(x)
+    dt, dev = policy.param_dtype, policy.x_mean.device
+    P = precision.to(dev, torch.float64)
+    P = (0.5 * (P + P.mT)).to(dt)
+    with torch.no_grad():  # the standardization is fixed during the step: apply it once
+        xs = ((x.to(dev, dt) - policy.x_mean) / policy.x_std).contiguous()
+    idx_all = None
+    if not (batch_size is None or batch_size >= S):
+        gdev = generator.device if generator is not None else torch.device("cpu")
+        idx_all = torch.randint(S, (iterations, int(batch_size)), generator=generator, device=gdev).to(dev)
+    return xs, mu_target.to(dev, dt), P, idx_all
 
 
 class SupervisedTrainer(Protocol):
@@ -346,12 +355,7 @@ def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iter
     dt, dev = policies[0].param_dtype, policies[0].x_mean.device
     data, packed = [], []
     for p, x, m, P, g, o, lin in zip(policies, xs, mus, precisions, generators, optimizers, linears):
-        p.set_standardization(x)
-        P = P.to(dev, torch.float64)
-        xs_r = ((x.to(dev, dt) - p.x_mean) / p.x_std).contiguous()
-        gdev = g.device if g is not None else torch.device("cpu")
-        idx = torch.randint(x.shape[0], (iterations, int(batch_size)), generator=g, device=gdev).to(dev)
-        data.append((xs_r, m.to(dev, dt), (0.5 * (P + P.mT)).to(dt), idx))
+        data.append(_step_inputs(p, x, m, P, iterations, batch_size, g))
         packed.append(_pack_adam(lin, o, dt, dev))
     theta, m1, m2 = (torch.stack([pk[i] for pk in packed]) for i in range(3))
     step = torch.stack([pk[3] for pk in packed])
