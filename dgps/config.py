@@ -230,7 +230,8 @@ class AccelConfig:
     every piece's torch reference, "cpu" the accelerated ones (the default), "gpu" those on
     device=cuda. The pieces can be chosen one by one too (accel.sweep=torch)."""
     name: str = MISSING
-    sweep: str = MISSING  # the dual solver's sweep: "torch" (reference) or "warp" (fused kernel)
+    sweep: str = MISSING  # the dual solver's sweep: "torch" (reference), "warp" (fused kernel, a thread
+    # per candidate) or "warp_tiles" (fused kernel, a thread block per candidate: dgps/lqg/_sweep_tiles.py)
     expected_cost: str = MISSING  # the step-size rule's Laplace costs: "torch" or "warp"
     rollouts: str = MISSING  # "steps" (step by step, torch features and controller) or "kernels"
     supervised: str = MISSING  # the Adam loop: "plain" (opt.step() per minibatch) or "packed"
@@ -527,7 +528,7 @@ def _check_accel(a: AccelConfig, dev: str) -> None:
     import torch
 
     _choice("accel.name", a.name, ACCEL_NAMES)
-    _choice("accel.sweep", a.sweep, ("torch", "warp"))
+    _choice("accel.sweep", a.sweep, ("torch", "warp", "warp_tiles"))
     _choice("accel.expected_cost", a.expected_cost, ("torch", "warp"))
     _choice("accel.rollouts", a.rollouts, ("steps", "kernels"))
     _choice("accel.supervised", a.supervised, ("plain", "packed"))

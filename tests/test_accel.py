@@ -36,7 +36,7 @@ def test_accel_group_picks_the_implementations():
 
 @pytest.mark.parametrize("override,field,allowed", [
     ("accel.name=fast", "accel.name", "none, cpu, gpu"),
-    ("accel.sweep=numba", "accel.sweep", "torch, warp"),
+    ("accel.sweep=numba", "accel.sweep", "torch, warp, warp_tiles"),
     ("accel.expected_cost=numpy", "accel.expected_cost", "torch, warp"),
     ("accel.rollouts=fused", "accel.rollouts", "steps, kernels"),
     ("accel.supervised=sgd", "accel.supervised", "plain, packed"),
@@ -80,18 +80,19 @@ def test_sweep_backends_agree_on_a_problem_and_its_subsets():
     eta = torch.exp(torch.randn(3, 6, generator=g, dtype=torch.float64)) + 1.0
     omega = 0.1 * torch.rand(3, 6, generator=g, dtype=torch.float64)
     nu = 0.2 * torch.rand(3, 6, generator=g, dtype=torch.float64)
-    ps = {b: _Problem(*prob, z, z, z, backend=b) for b in ("torch", "warp")}
-    assert {b: p.backend for b, p in ps.items()} == {"torch": "torch", "warp": "warp"}
+    ps = {b: _Problem(*prob, z, z, z, backend=b) for b in ("torch", "warp", "warp_tiles")}
+    assert {b: p.backend for b, p in ps.items()} == {"torch": "torch", "warp": "warp", "warp_tiles": "warp_tiles"}
     idx = torch.tensor([2, 0])
     for sub in (lambda p: p, lambda p: p.select(idx), lambda p: p.select(idx, drop_bad=True)):
-        (a, pa), (b, pb) = (sub(p).evaluate(eta[:len(sub(p).eps)], omega[:len(sub(p).eps)], nu[:len(sub(p).eps)])
-                            for p in ps.values())
-        assert torch.equal(a["ok"], b["ok"]) and bool(a["ok"].any())
-        for n in ("kl_prior", "kl_good", "kl_bad", "cost", "dual"):
-            ok = a["ok"]
-            torch.testing.assert_close(a[n][ok], b[n][ok], rtol=1e-9, atol=1e-9, msg=n)
-        for n in ("K", "k", "cov"):
-            torch.testing.assert_close(getattr(pa, n), getattr(pb, n), rtol=1e-9, atol=1e-10, msg=n)
+        (a, pa), *fast = (sub(p).evaluate(eta[:len(sub(p).eps)], omega[:len(sub(p).eps)], nu[:len(sub(p).eps)])
+                          for p in ps.values())
+        for b, pb in fast:
+            assert torch.equal(a["ok"], b["ok"]) and bool(a["ok"].any())
+            for n in ("kl_prior", "kl_good", "kl_bad", "cost", "dual"):
+                ok = a["ok"]
+                torch.testing.assert_close(a[n][ok], b[n][ok], rtol=1e-9, atol=1e-9, msg=n)
+            for n in ("K", "k", "cov"):
+                torch.testing.assert_close(getattr(pa, n), getattr(pb, n), rtol=1e-9, atol=1e-10, msg=n)
 
 
 def test_expected_cost_implementations_agree():
@@ -285,7 +286,24 @@ def test_accel_none_runs_the_loop_with_the_default_metrics(tmp_path):
                         f"hydra.run.dir={tmp_path / 'none'}"], capture_output=True, text=True, cwd=ROOT,
                        timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
-    a, b = _rows(tmp_path / "cpu" / "metrics.csv"), _rows(tmp_path / "none" / "metrics.csv")
+    differ = _close_metrics(tmp_path / "cpu", tmp_path / "none")
+    assert differ > 0  # the references ran: not bitwise the kernels' numbers
+
+
+def test_block_sweep_kernel_runs_the_loop_with_the_default_metrics(tmp_path):
+    """accel.sweep=warp_tiles (the block sweep kernel, for the GPU) against the thread kernel
+    (accel=cpu) on the same tiny run: every metric within 1e-5 relative (the kernels agree to
+    1e-11 on one sweep, tests/test_lqg_tiles.py; the loop's float32 network amplifies that)."""
+    from dgps.run.runner import run
+
+    run(small_config(*TINY, base=[]), tmp_path / "thread")
+    run(small_config(*TINY, "accel.sweep=warp_tiles", base=[]), tmp_path / "tiles")
+    assert _close_metrics(tmp_path / "thread", tmp_path / "tiles") > 0  # the block kernel ran
+
+
+def _close_metrics(dir_a, dir_b) -> int:
+    """Assert two runs' metrics.csv rows agree to 1e-5 relative; the number of values that differ."""
+    a, b = _rows(dir_a / "metrics.csv"), _rows(dir_b / "metrics.csv")
     assert len(a) == len(b) == 2 and a[0].keys() == b[0].keys()
     differ = 0
     for ra, rb in zip(a, b):
@@ -301,4 +319,4 @@ def test_accel_none_runs_the_loop_with_the_default_metrics(tmp_path):
                 continue
             assert math.isclose(fa, fb, rel_tol=1e-5, abs_tol=1e-9), (k, va, vb)
             differ += fa != fb
-    assert differ > 0  # the references ran: not bitwise the kernels' numbers
+    return differ

@@ -3,6 +3,9 @@ reference and a Warp implementation beside it (docs/design.md, "Reference and ac
 
     piece           interface                      reference ("torch")               accelerated ("warp")
     dual sweep      dgps.lqg.sweep.SweepBackend    dgps.lqg.sweep.TorchSweep         dgps.lqg.fused.WarpSweep
+                                                                                     (a thread per candidate), or
+                                                                                     WarpTilesSweep ("warp_tiles":
+                                                                                     a thread block per candidate)
     expected cost   ExpectedCost (below)           forward.laplace_expected_cost     fused.warp_expected_cost
 
 The reference modules (backward.py, forward.py, kl.py, sweep.py) import no kernel; only this
@@ -18,14 +21,14 @@ from typing import Protocol
 import torch
 
 from dgps.lqg.forward import laplace_expected_cost
-from dgps.lqg.fused import WarpSweep, available, warp_expected_cost
+from dgps.lqg.fused import WarpSweep, WarpTilesSweep, available, warp_expected_cost
 from dgps.lqg.sweep import TorchSweep
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
 __all__ = ["BACKENDS", "ExpectedCost", "resolve_backend", "sweep_backend", "expected_cost_backend",
            "policy_expected_cost", "laplace_costs"]
 
-BACKENDS = ("auto", "warp", "torch")
+BACKENDS = ("auto", "warp", "warp_tiles", "torch")
 
 
 class ExpectedCost(Protocol):
@@ -37,31 +40,37 @@ class ExpectedCost(Protocol):
 
 
 def resolve_backend(backend: str, like: torch.Tensor) -> str:
-    """"torch" or "warp" for a backend name of BACKENDS and tensors like `like` (ValueError
-    naming `backend` for an unknown name, or "warp" where the kernels cannot run)."""
+    """"torch", "warp" or "warp_tiles" for a backend name of BACKENDS and tensors like `like`
+    (ValueError naming `backend` for an unknown name, or a Warp backend where the kernels cannot
+    run). "warp_tiles" is a sweep backend only: the expected cost has one Warp kernel."""
     if backend not in BACKENDS:
-        raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     ok = available(like.device, like.dtype)
-    if backend == "warp" and not ok:
-        raise ValueError(f"backend: 'warp' needs float64 on cpu or cuda, got {like.dtype} on "
+    if backend in ("warp", "warp_tiles") and not ok:
+        raise ValueError(f"backend: {backend!r} needs float64 on cpu or cuda, got {like.dtype} on "
                          f"{like.device}")
-    return "warp" if (backend == "warp" or (backend == "auto" and ok)) else "torch"
+    if backend == "auto":
+        return "warp" if ok else "torch"
+    return backend
 
 
 def sweep_backend(name: str):
-    """The SweepBackend class of a resolved name ("torch" or "warp"); built from a problem."""
+    """The SweepBackend class of a resolved name ("torch", "warp" or "warp_tiles"); built from a
+    problem."""
     if name == "torch":
         return TorchSweep
     if name == "warp":
         return WarpSweep
-    raise ValueError(f"backend: expected 'warp' or 'torch', got {name!r}")
+    if name == "warp_tiles":
+        return WarpTilesSweep
+    raise ValueError(f"backend: expected 'warp', 'warp_tiles' or 'torch', got {name!r}")
 
 
 def expected_cost_backend(name: str) -> ExpectedCost:
     """The ExpectedCost of a resolved name ("torch" or "warp")."""
     if name == "torch":
         return laplace_expected_cost
-    if name == "warp":
+    if name in ("warp", "warp_tiles"):
         return warp_expected_cost
     raise ValueError(f"backend: expected 'warp' or 'torch', got {name!r}")
 

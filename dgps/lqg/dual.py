@@ -154,7 +154,7 @@ class _Problem:
         self._ref_cols = {"good": 1 if self.pull is not None else None,
                           "bad": (2 if self.pull is not None else 1) if self.push is not None else None}
         # the callers resolve "auto" (`resolve_backend`); any other name is the torch sweep
-        self.sweep = sweep_backend("warp" if backend == "warp" else "torch")(self)
+        self.sweep = sweep_backend(backend if backend in ("warp", "warp_tiles") else "torch")(self)
 
     @property
     def backend(self) -> str:

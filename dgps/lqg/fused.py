@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -23,13 +24,16 @@ from dgps.lqg.backward import BatchedPolicy, augmented_dynamics, finish_policy
 from dgps.lqg.sweep import multiplier_roles
 from dgps.lqg.types import LinearGaussianDynamics, LinearGaussianPolicy, QuadraticCost
 
-__all__ = ["FusedSweep", "WarpSweep", "warp_expected_cost", "available", "cpu_threads", "set_cpu_threads"]
+KERNELS = ("thread", "tiles")
+
+__all__ = ["FusedSweep", "KERNELS", "WarpSweep", "WarpTilesSweep", "warp_expected_cost", "available", "cpu_threads", "set_cpu_threads"]
 
 # CPU launches of Warp kernels run on one core; the candidates of a sweep are independent, so
 # they are split over this many Python threads (ctypes releases the GIL while a kernel runs).
 # Results do not depend on it (each candidate's arithmetic is the same in any split).
 _CPU_THREADS = [max(1, min(8, int(os.environ.get("DGPS_LQG_THREADS", os.cpu_count() or 1))))]
 _POOL: dict[int, ThreadPoolExecutor] = {}
+_CPU_TILE_LOCK = threading.Lock()
 
 
 def cpu_threads() -> int:
@@ -66,12 +70,18 @@ class FusedSweep:
     """
 
     def __init__(self, dyn: LinearGaussianDynamics, cost: QuadraticCost,
-                 refs: list[LinearGaussianPolicy], stacked: torch.Tensor | None = None):
+                 refs: list[LinearGaussianPolicy], stacked: torch.Tensor | None = None,
+                 kernel: str = "thread", block_dim: int = 64):
         import warp as wp  # local, as the kernel modules: `import dgps.lqg` stays free of Warp
 
         import dgps.lqg._sweep_kernels as _sweep_kernels
 
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
+        if int(block_dim) < 1:
+            raise ValueError(f"block_dim: threads per candidate must be >= 1, got {block_dim}")
         wp.init()
+        self.kernel, self.block_dim = kernel, int(block_dim)
         self.M, self.T, self.dX, self.dU = dyn.M, dyn.T, dyn.dX, dyn.dU
         self.n_refs = len(refs)
         self.k = _sweep_kernels.build(self.dX, self.dU, self.n_refs)
@@ -112,6 +122,34 @@ class FusedSweep:
             else:
                 _on_cpu_threads(M, lambda lo, hi: wp.launch(
                     k.stack, dim=(hi - lo, T), inputs=[x[lo:hi] for x in args], device=dev))
+        if kernel == "tiles":
+            self._init_tiles(dyn)
+
+    def _init_tiles(self, dyn: LinearGaussianDynamics) -> None:
+        """The block kernel's inputs (`_sweep_tiles`): the same tensors as row-stacked 2-d
+        arrays, plus the zero-padded noise W_bar, the initial second moment E[x_bar x_bar'] and
+        the references' [K_q, k_q]."""
+        import warp as wp
+
+        import dgps.lqg._sweep_tiles as _sweep_tiles
+
+        s, dX, M, T = self._keep, self.dX, self.M, self.T
+        a, n = dX + 1, dX + self.dU + 1
+        self.kt = _sweep_tiles.build(dX, self.dU, self.n_refs, self.block_dim)
+        Wb = torch.zeros(M, T, a, a, dtype=torch.float64, device=self.device)
+        Wb[..., :dX, :dX] = s["W"]
+        mu, S0 = s["x0"], s["S0"]
+        M20 = torch.zeros(M, a, a, dtype=torch.float64, device=self.device)
+        M20[:, :dX, :dX] = S0 + mu[:, :, None] * mu[:, None, :]
+        M20[:, :dX, dX] = mu
+        M20[:, dX, :dX] = mu
+        M20[:, dX, dX] = 1.0
+        s["Wb"], s["M20"] = Wb, M20
+        s["Kqb"] = torch.cat([s["Kq"], s["kq"].unsqueeze(-1)], -1).contiguous()
+        rows = lambda name, c: wp.from_torch(s[name].reshape(-1, c))  # noqa: E731
+        self._args_tiles = [rows("Fb", n), rows("St", n), rows("Wb", a), rows("M20", a),
+                            wp.from_torch(s["c"]), rows("Kqb", a), rows("Pq", self.dU),
+                            wp.from_torch(s["ldq"])]
 
     def run(self, cand_m: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor,
             want_policy: bool = False):
@@ -138,13 +176,29 @@ class FusedSweep:
         inputs = [wp.from_torch(cand_m.to(torch.int32).contiguous()),
                   wp.from_torch(weights.to(f64).contiguous()),
                   wp.from_torch(valid.to(torch.int32).contiguous()), *self._args, T]
-        outputs = [wp.from_torch(G, dtype=k.mat_ua), wp.from_torch(Rc, dtype=k.mat_uu),
-                   wp.from_torch(kl), wp.from_torch(cost), wp.from_torch(ok)]
+        if self.kernel == "tiles":
+            inputs[3:-1] = self._args_tiles
+            outputs = [wp.from_torch(G.view(-1, a)), wp.from_torch(Rc.view(-1, dU))]
+            launch = lambda args, dim: wp.launch_tiled(  # noqa: E731
+                self.kt.sweep, dim=[dim], inputs=args, block_dim=self.block_dim, device=self._wp_device)
+            rows = T * dU  # of G and Rc per candidate
+        else:
+            outputs = [wp.from_torch(G, dtype=k.mat_ua), wp.from_torch(Rc, dtype=k.mat_uu)]
+            launch = lambda args, dim: wp.launch(  # noqa: E731
+                k.sweep, dim=dim, inputs=args, device=self._wp_device)
+            rows = 1
+        outputs += [wp.from_torch(kl), wp.from_torch(cost), wp.from_torch(ok)]
         if dev.type == "cuda":
             with wp.ScopedStream(wp.stream_from_torch(dev)):
-                wp.launch(k.sweep, dim=P, inputs=inputs + outputs, device=self._wp_device)
+                launch(inputs + outputs, P)
+        elif self.kernel == "tiles":
+            # one launch, under a lock: Warp's CPU tile kernels share one process-wide
+            # shared-memory arena (warp/native/tile.h, not thread-local), so two at once corrupt
+            # each other's tiles
+            with _CPU_TILE_LOCK:
+                launch(inputs + outputs, P)
         else:
-            self._launch_cpu(inputs, outputs, P)
+            self._launch_cpu(launch, inputs, outputs, P, rows)
         okb = ok.bool()
         kl = torch.where(okb[:, None], kl, 0.0)
         cost = torch.where(okb, cost, 0.0)
@@ -153,13 +207,14 @@ class FusedSweep:
             policy = finish_policy(G.unsqueeze(0), Rc.unsqueeze(0), okb.unsqueeze(0), self.dX)
         return kl, cost, okb, policy
 
-    def _launch_cpu(self, inputs, outputs, P: int) -> None:
-        """Launch over P candidates, split in contiguous chunks over `cpu_threads()` threads."""
-        import warp as wp
-
+    @staticmethod
+    def _launch_cpu(launch, inputs, outputs, P: int, rows: int) -> None:
+        """launch(args, dim) over P candidates, split in contiguous chunks over `cpu_threads()`
+        threads; the gains' outputs have `rows` rows per candidate, the other outputs one."""
         def part(lo, hi):
-            args = [x[lo:hi] for x in inputs[:3]] + inputs[3:] + [x[lo:hi] for x in outputs]
-            wp.launch(self.k.sweep, dim=hi - lo, inputs=args, device=self._wp_device)
+            gains = [x[lo * rows:hi * rows] for x in outputs[:2]]
+            args = [x[lo:hi] for x in inputs[:3]] + inputs[3:] + gains + [x[lo:hi] for x in outputs[2:]]
+            launch(args, hi - lo)
 
         _on_cpu_threads(P, part)
 
@@ -185,11 +240,12 @@ class WarpSweep:
     `prob.select` (candidates carry their root condition index, `prob._root_idx`)."""
 
     name = "warp"
+    kernel = "thread"
 
     def __init__(self, prob):
         # the augmented cost's references as in TorchSweep: pbar, then the g and b it weighs
         refs = [prob.prior] + [q for q in (prob.pull, prob.push) if q is not None]
-        self.fused = FusedSweep(prob.dyn, prob.cost, refs)
+        self.fused = FusedSweep(prob.dyn, prob.cost, refs, kernel=self.kernel)
 
     def for_subset(self, prob) -> "WarpSweep":
         return self  # the kernel reads the root's terms
@@ -222,6 +278,15 @@ class WarpSweep:
                                  (bp.K, bp.k, bp.cov, bp.prec_chol, bp.logdet)),
                                bp.ok.reshape(m, C))
         return out, bp
+
+
+class WarpTilesSweep(WarpSweep):
+    """`WarpSweep` on the block kernel (`_sweep_tiles`): a thread block per candidate shares each
+    time step's products (for the GPU; on the CPU a block is one thread and the thread kernel is
+    faster). The same numbers as WarpSweep to rounding."""
+
+    name = "warp_tiles"
+    kernel = "tiles"
 
 
 def warp_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor, dyn: LinearGaussianDynamics,
