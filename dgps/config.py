@@ -234,7 +234,8 @@ class AccelConfig:
     # per candidate) or "warp_tiles" (fused kernel, a thread block per candidate: dgps/lqg/_sweep_tiles.py)
     expected_cost: str = MISSING  # the step-size rule's Laplace costs: "torch" or "warp"
     rollouts: str = MISSING  # "steps" (step by step, torch features and controller) or "kernels"
-    supervised: str = MISSING  # the Adam loop: "plain" (opt.step() per minibatch) or "packed"
+    supervised: str = MISSING  # the Adam loop: "plain" (opt.step() per minibatch), "packed" or
+    # "graphed" (the packed loop replayed from a CUDA graph per chunk; device=cuda only)
 
 
 @dataclass
@@ -531,7 +532,9 @@ def _check_accel(a: AccelConfig, dev: str) -> None:
     _choice("accel.sweep", a.sweep, ("torch", "warp", "warp_tiles"))
     _choice("accel.expected_cost", a.expected_cost, ("torch", "warp"))
     _choice("accel.rollouts", a.rollouts, ("steps", "kernels"))
-    _choice("accel.supervised", a.supervised, ("plain", "packed"))
+    _choice("accel.supervised", a.supervised, ("plain", "packed", "graphed"))
+    if a.supervised == "graphed" and not dev.startswith("cuda"):
+        _fail("accel.supervised", a.supervised, f"replays CUDA graphs: needs device=cuda or cuda:N, got device={dev}")
     if a.name == "gpu":
         if not torch.cuda.is_available():
             _fail("accel.name", a.name, "CUDA is not available on this machine; allowed here: none, cpu")

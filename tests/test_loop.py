@@ -1,5 +1,6 @@
 """The MDGPS loop end to end on tiny problems: outputs, recordings, identical noise, determinism."""
 import csv
+import math
 
 import pytest
 import torch
@@ -84,6 +85,25 @@ def test_whole_loop_runs_on_cuda(tmp_path, dynamics):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 3
     assert all(float(r["final_dist_c0"]) >= 0 for r in rows)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_gpu_kernels_run_the_loop_with_the_default_gpu_metrics(tmp_path):
+    # the block sweep kernel and the graphed supervised loop against accel=gpu's thread kernel
+    # and packed loop: the same run to 1e-5 relative (the kernels agree to 1e-11 on a sweep, the
+    # graphed loop is the packed one's kernels; tests/test_lqg_tiles.py, test_policy_graphed.py)
+    base = ["device=cuda", "accel=gpu", "algo=dmdgps", "iterations=2", "record=false", "figures=false"]
+    run(small_config(*base, "accel.sweep=warp"), tmp_path / "a")
+    run(small_config(*base, "accel.sweep=warp_tiles", "accel.supervised=graphed"), tmp_path / "b")
+    rows = []
+    for d in ("a", "b"):
+        with open(tmp_path / d / "metrics.csv") as fh:
+            rows.append(list(csv.DictReader(fh)))
+    assert len(rows[0]) == len(rows[1]) == 2
+    for ra, rb in zip(*rows):
+        for k in ("final_dist_train", "mean_sample_cost", "eta_c0", "kl_prior_c0", "supervised_loss"):
+            assert math.isclose(float(ra[k]), float(rb[k]), rel_tol=1e-5, abs_tol=1e-9), (k, ra[k], rb[k])
 
 
 def test_laplace_costs_of_stacked_triples_equal_one_forward_pass_each():

@@ -18,7 +18,8 @@ from torch import nn
 
 from dgps.algo.good_bad import drop_worst_mask
 from dgps.lqg import LinearGaussianPolicy
-from dgps.policy.packed_adam import layer_blocks, minibatches as _minibatches, packed_adam_loop, stacked_adam_loop
+from dgps.policy.packed_adam import (graphed_adam_loop, layer_blocks, minibatches as _minibatches, packed_adam_loop,
+                                     stacked_adam_loop)
 from dgps.task.sampling import SampleBatch
 from dgps.policy.worker import WorkerExited
 
@@ -219,7 +220,23 @@ class PackedAdamTrainer:
         return _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
 
 
-TRAINERS = {"plain": PlainAdamTrainer, "packed": PackedAdamTrainer}
+class GraphedAdamTrainer:
+    """The packed loop on CUDA with each chunk of steps replayed from one captured CUDA graph
+    (`dgps.policy.packed_adam.graphed_adam_loop`): the same kernels in the same order, so the
+    packed loop's numbers, without a kernel launch from Python per op. CUDA only (the config
+    refuses it elsewhere); any other optimizer runs the plain loop."""
+
+    name, uses_worker = "graphed", False
+
+    def __call__(self, linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=None):
+        if xs.device.type != "cuda":
+            raise ValueError(f"accel.supervised: 'graphed' replays CUDA graphs, got tensors on {xs.device}")
+        if _packed_adam_applies(opt, linears):
+            return _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, loop=graphed_adam_loop)
+        return _train_plain(linears, opt, xs, mus, P, idx_all, iterations, chunk)
+
+
+TRAINERS = {"plain": PlainAdamTrainer, "packed": PackedAdamTrainer, "graphed": GraphedAdamTrainer}
 
 
 def supervised_trainer(name: str) -> SupervisedTrainer:
@@ -271,9 +288,11 @@ def _packed_adam_applies(opt: torch.optim.Optimizer, linears: list[nn.Linear]) -
 
 
 @torch.no_grad()
-def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=None) -> torch.Tensor:
+def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=None,
+                  loop=packed_adam_loop) -> torch.Tensor:
     """The supervised loop on the parameters and Adam's moments packed into one flat vector
-    (`dgps.policy.packed_adam.packed_adam_loop`; in `worker`'s process if given). At the end the
+    (`loop`: `dgps.policy.packed_adam.packed_adam_loop`, or `graphed_adam_loop` on CUDA; in
+    `worker`'s process if given). At the end the
     parameters and the optimizer state are written back as `opt.step()` would have left them
     (same elementwise Adam; tests/test_policy.py compares with the plain loop).
     """
@@ -289,7 +308,7 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
         except WorkerExited as e:  # the same loop here: same numbers, only slower beside the pipeline
             warnings.warn(f"{e}; running the supervised step in this process")
     if losses is None:
-        losses = packed_adam_loop(*args)
+        losses = loop(*args)
     _unpack_adam(linears, opt, theta, exp_avg, exp_avg_sq, step + iterations, shapes)
     return losses
 

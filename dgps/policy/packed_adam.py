@@ -14,7 +14,7 @@ from typing import List
 
 import torch
 
-__all__ = ["packed_adam_loop", "stacked_adam_loop", "minibatches", "layer_blocks"]
+__all__ = ["packed_adam_loop", "graphed_adam_loop", "cuda_graph", "stacked_adam_loop", "minibatches", "layer_blocks"]
 
 
 def layer_blocks(flat: torch.Tensor, shapes: list[tuple[int, int]]) -> list[torch.Tensor]:
@@ -47,39 +47,121 @@ def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: tor
     scripted: run each chunk's steps compiled by TorchScript (`_scripted()`, the same ops without the
     Python interpreter between them; it holds the GIL throughout, so only for a process of its own).
     """
-    dt, dev = xs.dtype, xs.device
-    # Adam's step counter for every step of the loop, precomputed (no increment op per step)
-    step_at = (step + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)).unbind(0)
-    grad = torch.zeros_like(theta)
-    W, dW = layer_blocks(theta, shapes), layer_blocks(grad, shapes)
-    W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
-    W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
-    B = xs.shape[0] if idx_all is None else idx_all.shape[1]
-    ones = torch.ones(xs.shape[0], 1, dtype=dt, device=dev)
-    xs1 = torch.cat([xs, ones], 1)            # inputs with the ones column
-    # layer l's activation buffers carry the ones column; layer 0's input is the minibatch itself
-    acts = [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
-    hidden = [a[:, :-1] for a in acts]
-    pre = [torch.empty(B, o, dtype=dt, device=dev) for o, _ in shapes[:-1]]
-    back = [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
-    back_t = [b.t() for b in back]
-    d, Pd = torch.empty(B, shapes[-1][0], dtype=dt, device=dev), torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
-    # the output gradient is (2 / B) P d: scale P once, subtract mu inside the last product
-    P2, neg_mus = P * (2.0 / B), -mus
-    losses = torch.empty(iterations, dtype=dt, device=dev)
-    loss_at = losses.unbind(0)
-    b1, b2 = hyper["betas"]
-    steps = _scripted() if scripted else _steps
-    # the loop's buffers and views were made above, outside: inside, only in-place writes to
+    loop = _Loop(theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, hyper,
+                 _scripted() if scripted else _steps)
+    # the loop's buffers and views were made by _Loop, outside: inside, only in-place writes to
     # them (allowed on normal tensors) and temporaries; no version counters or autograd dispatch
     with torch.inference_mode():
         for start in range(0, iterations, chunk):
             stop = min(iterations, start + chunk)
-            Xc, Mc, Pc = minibatches(xs1, neg_mus, P2, idx_all, start, stop)
-            steps(list(Xc), list(Mc), list(Pc), W_t, W_no_bias, dW, acts, hidden, pre, back, back_t, d, Pd,
-                  [theta], [grad], [exp_avg], [exp_avg_sq], list(step_at[start:stop]),
-                  list(loss_at[start:stop]), hyper["lr"], b1, b2, hyper["weight_decay"], hyper["eps"])
-    return losses.mul_(0.5)
+            loop.run(start, stop)
+    return loop.losses.mul_(0.5)
+
+
+class _Loop:
+    """The preallocated buffers and views of one packed Adam loop (`packed_adam_loop`), and
+    `run(start, stop)`: its steps start..stop-1. `run_static` runs `chunk` steps whose minibatch
+    rows and step counts are read from the static buffers idx_buf / step_buf and whose losses go
+    to loss_buf (what a captured CUDA graph replays, `graphed_adam_loop`)."""
+
+    def __init__(self, theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, hyper, steps):
+        dt, dev = xs.dtype, xs.device
+        self.idx_all, self.hyper, self.steps = idx_all, hyper, steps
+        self.theta, self.exp_avg, self.exp_avg_sq = theta, exp_avg, exp_avg_sq
+        # Adam's step counter for every step of the loop, precomputed (no increment op per step)
+        self.step_all = step + torch.arange(1, iterations + 1, dtype=step.dtype, device=dev)
+        self.step_at = self.step_all.unbind(0)
+        self.grad = torch.zeros_like(theta)
+        W, self.dW = layer_blocks(theta, shapes), layer_blocks(self.grad, shapes)
+        self.W_t = [w.t() for w in W]                  # [in + 1, out]: forward products
+        self.W_no_bias = [w[:, :-1] for w in W]        # [out, in]: backward products
+        B = self.B = xs.shape[0] if idx_all is None else idx_all.shape[1]
+        ones = torch.ones(xs.shape[0], 1, dtype=dt, device=dev)
+        self.xs1 = torch.cat([xs, ones], 1)            # inputs with the ones column
+        # layer l's activation buffers carry the ones column; layer 0's input is the minibatch itself
+        self.acts = [torch.ones(B, i + 1, dtype=dt, device=dev) for _, i in shapes[1:]]
+        self.hidden = [a[:, :-1] for a in self.acts]
+        self.pre = [torch.empty(B, o, dtype=dt, device=dev) for o, _ in shapes[:-1]]
+        self.back = [torch.empty(B, i, dtype=dt, device=dev) for _, i in shapes[1:]]
+        self.back_t = [b.t() for b in self.back]
+        self.d = torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
+        self.Pd = torch.empty(B, shapes[-1][0], dtype=dt, device=dev)
+        # the output gradient is (2 / B) P d: scale P once, subtract mu inside the last product
+        self.P2, self.neg_mus = P * (2.0 / B), -mus
+        self.losses = torch.empty(iterations, dtype=dt, device=dev)
+        self.loss_at = self.losses.unbind(0)
+
+    def _call(self, Xc, Mc, Pc, steps, losses) -> None:
+        h = self.hyper
+        b1, b2 = h["betas"]
+        self.steps(list(Xc), list(Mc), list(Pc), self.W_t, self.W_no_bias, self.dW, self.acts, self.hidden,
+                   self.pre, self.back, self.back_t, self.d, self.Pd, [self.theta], [self.grad],
+                   [self.exp_avg], [self.exp_avg_sq], list(steps), list(losses), h["lr"], b1, b2,
+                   h["weight_decay"], h["eps"])
+
+    def run(self, start: int, stop: int) -> None:
+        Xc, Mc, Pc = minibatches(self.xs1, self.neg_mus, self.P2, self.idx_all, start, stop)
+        self._call(Xc, Mc, Pc, self.step_at[start:stop], self.loss_at[start:stop])
+
+    def static_buffers(self, chunk: int) -> None:
+        dev = self.xs1.device
+        self.idx_buf = None if self.idx_all is None else torch.empty(chunk, self.B, dtype=self.idx_all.dtype, device=dev)
+        self.step_buf = torch.empty(chunk, dtype=self.step_all.dtype, device=dev)
+        self.loss_buf = torch.empty(chunk, dtype=self.losses.dtype, device=dev)
+
+    def run_static(self) -> None:
+        n = self.step_buf.shape[0]
+        if self.idx_buf is None:
+            Xc, Mc, Pc = [self.xs1] * n, [self.neg_mus] * n, [self.P2] * n
+        else:
+            Xc, Mc, Pc = (t[self.idx_buf].unbind(0) for t in (self.xs1, self.neg_mus, self.P2))
+        self._call(Xc, Mc, Pc, self.step_buf.unbind(0), self.loss_buf.unbind(0))
+
+    def load_static(self, start: int, stop: int) -> None:
+        if self.idx_buf is not None:
+            self.idx_buf.copy_(self.idx_all[start:stop])
+        self.step_buf.copy_(self.step_all[start:stop])
+
+
+def cuda_graph(body):
+    """`body` captured as a CUDA graph; the returned function replays it (torch.cuda.CUDAGraph)."""
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        body()
+    return g.replay
+
+
+def graphed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+                      step: torch.Tensor, shapes: list[tuple[int, int]], xs: torch.Tensor,
+                      mus: torch.Tensor, P: torch.Tensor, idx_all: torch.Tensor | None,
+                      iterations: int, chunk: int, hyper: dict, capture=cuda_graph) -> torch.Tensor:
+    """`packed_adam_loop` with each chunk of `chunk` steps replayed from one captured CUDA graph:
+    the chunk's minibatch rows and step counts are copied into static buffers, one replay runs
+    its gathers, 5 L products and fused-Adam calls per step, and its losses are copied out. The
+    first chunk runs eagerly (it initializes the libraries the capture must not see initialize),
+    then one chunk is captured; a last partial chunk runs eagerly. Every step runs the kernels of
+    `packed_adam_loop` in its order on the same buffers, so on one device the numbers are its
+    numbers (tests/test_policy_graphed.py). capture(body) -> replay: `cuda_graph` on CUDA; a test
+    passes `lambda body: body` to run the same bookkeeping without a GPU."""
+    loop = _Loop(theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, hyper, _steps)
+    chunk = max(1, min(int(chunk), iterations))
+    loop.static_buffers(chunk)
+    replay = None
+    with torch.inference_mode():
+        for start in range(0, iterations, chunk):
+            stop = min(iterations, start + chunk)
+            if stop - start < chunk:  # the last, shorter chunk
+                loop.run(start, stop)
+                continue
+            loop.load_static(start, stop)
+            if start == 0:
+                loop.run_static()
+            else:
+                if replay is None:
+                    replay = capture(loop.run_static)
+                replay()
+            loop.losses[start:stop].copy_(loop.loss_buf)
+    return loop.losses.mul_(0.5)
 
 
 _SCRIPTED = None
