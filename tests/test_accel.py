@@ -39,7 +39,7 @@ def test_accel_group_picks_the_implementations():
     ("accel.sweep=numba", "accel.sweep", "torch, warp, warp_tiles"),
     ("accel.expected_cost=numpy", "accel.expected_cost", "torch, warp"),
     ("accel.rollouts=fused", "accel.rollouts", "steps, kernels"),
-    ("accel.supervised=sgd", "accel.supervised", "plain, packed"),
+    ("accel.supervised=sgd", "accel.supervised", "plain, packed, graphed"),
 ])
 def test_bad_accel_values_name_the_field_and_the_allowed_values(override, field, allowed):
     with pytest.raises(ConfigError, match=f"^config error: {field} = .*allowed: {allowed}$"):

@@ -4,10 +4,12 @@ Every accelerated piece has a readable torch reference and the fast version besi
 one small interface each (docs/design.md, "Reference and acceleration"):
 
     piece               interface                          reference (accel=none)        accelerated (accel=cpu, gpu)
-    dual solver sweep   dgps.lqg.sweep.SweepBackend        TorchSweep ("torch")          dgps.lqg.fused.WarpSweep ("warp")
+    dual solver sweep   dgps.lqg.sweep.SweepBackend        TorchSweep ("torch")          dgps.lqg.fused.WarpSweep ("warp"),
+                                                                                       WarpTilesSweep ("warp_tiles")
     expected cost       dgps.lqg.backends.ExpectedCost     laplace_expected_cost          warp_expected_cost
     rollouts + features dgps.task.rollouts.RolloutEngine        StepRollouts ("steps")        KernelRollouts ("kernels")
-    supervised step     dgps.policy.network.SupervisedTrainer      PlainAdamTrainer ("plain")    PackedAdamTrainer ("packed")
+    supervised step     dgps.policy.network.SupervisedTrainer      PlainAdamTrainer ("plain")    PackedAdamTrainer ("packed"),
+                                                                                       GraphedAdamTrainer ("graphed", CUDA)
 
 conf/accel/{none,cpu,gpu}.yaml set the four choices (AccelConfig in dgps.config; each can also
 be set alone, e.g. accel.sweep=torch). accel=cpu is the default and today's numbers; accel=none
@@ -30,7 +32,7 @@ class Accel:
     """The implementations one run uses (built once by `dgps.algo.components.build`)."""
 
     name: str
-    sweep: str  # dualist_update's backend: "torch" | "warp"
+    sweep: str  # dualist_update's backend: "torch" | "warp" | "warp_tiles"
     expected_cost: str  # dgps.lqg.backends.laplace_costs' backend: "torch" | "warp"
     rollouts: object  # a dgps.task.rollouts.RolloutEngine
     supervised: object  # a dgps.policy.network.SupervisedTrainer
