@@ -6,7 +6,7 @@ first and last chunks); the cuda tests capture for real."""
 import pytest
 import torch
 
-from dgps.policy.packed_adam import graphed_adam_loop, packed_adam_loop
+from dgps.policy.packed_adam import graphed_adam_loop, packed_adam_loop, stacked_adam_loop
 
 SHAPES = [(8, 5), (8, 8), (2, 8)]
 HYPER = dict(lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-3)
@@ -60,6 +60,26 @@ def test_graphed_loop_bookkeeping_is_the_packed_loop_bitwise(iterations, chunk, 
     assert not torch.equal(got[0], r["theta"])  # it trained
 
 
+def _stacked(iterations, chunk, device="cpu", **kw):
+    runs = [_problem(S=S, iterations=iterations, device=device, seed=s) for s, S in ((3, 40), (4, 57))]
+    theta = torch.stack([r["theta"] for r in runs])
+    m1, m2 = torch.zeros_like(theta), torch.zeros_like(theta)
+    step = torch.tensor([0.0, 7.0], device=theta.device)
+    losses = stacked_adam_loop(theta, m1, m2, step, SHAPES, [r["xs"] for r in runs], [r["mus"] for r in runs],
+                               [r["P"] for r in runs], [r["idx"] for r in runs], iterations, chunk, HYPER, **kw)
+    return theta, m1, m2, losses
+
+
+@pytest.mark.parametrize("iterations,chunk", [(60, 7), (60, 60), (5, 7), (21, 1)])
+def test_graphed_stacked_loop_bookkeeping_is_the_eager_stacked_loop_bitwise(iterations, chunk):
+    want = _stacked(iterations, chunk)
+    cap = _Counting()
+    got = _stacked(iterations, chunk, capture=cap)
+    for a, b in zip(want, got):
+        assert torch.equal(a, b)
+    assert cap.replays == max(0, iterations // chunk - 1)
+
+
 def test_graphed_trainer_is_refused_off_cuda():
     from dgps.config import ConfigError, validate
     from dgps.policy.network import supervised_trainer
@@ -81,5 +101,16 @@ def test_graphed_loop_on_cuda_is_the_packed_loop(iterations, chunk, full_batch):
     r = _problem(S=500, iterations=iterations, B=128, full_batch=full_batch, device="cuda")
     want = _run(packed_adam_loop, r, iterations, chunk)
     got = _run(graphed_adam_loop, r, iterations, chunk)
+    for a, b in zip(want, got):
+        assert torch.equal(a, b), float((a - b).abs().max())
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_graphed_stacked_loop_on_cuda_is_the_eager_stacked_loop():
+    from dgps.policy.packed_adam import cuda_graph
+
+    want = _stacked(130, 20, device="cuda")
+    got = _stacked(130, 20, device="cuda", capture=cuda_graph)
     for a, b in zip(want, got):
         assert torch.equal(a, b), float((a - b).abs().max())

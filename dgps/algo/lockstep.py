@@ -223,7 +223,8 @@ def _joined_state(states: list[AlgoState]) -> AlgoState:
 def supervised_stacked(comps, samples, locals_, optimizers, generators, worker=None) -> list[float]:
     """Step 9 of every run in one Adam loop (`dgps.policy.network.supervised_steps`: the runs'
     networks stacked, each with its own data, minibatches and Adam state); the same numbers as
-    `_supervised_each` to float32 rounding. Needs one task.policy for all runs (a batch has it)."""
+    `_supervised_each` to float32 rounding. Needs one task.policy for all runs (a batch has it);
+    with accel.supervised=graphed (CUDA) the loop's chunks are replayed from one CUDA graph."""
     pc = comps[0].cfg.task.policy
     data = [eq13_targets(c, s, p) for c, s, p in zip(comps, samples, locals_)]
     policies = [c.policy for c in comps]
@@ -231,7 +232,8 @@ def supervised_stacked(comps, samples, locals_, optimizers, generators, worker=N
         p.train()
     losses = supervised_steps(policies, [d[0] for d in data], [d[1] for d in data],
                               [clip_precision(d[2], pc.precision_clip) for d in data], pc.iterations,
-                              pc.batch_size, generators, optimizers, worker=worker)
+                              pc.batch_size, generators, optimizers, worker=worker,
+                              graphed=comps[0].cfg.accel.supervised == "graphed")
     for p in policies:
         p.eval()
     return [fit_policy_covariance(c, d[2], ls) for c, d, ls in zip(comps, data, losses)]

@@ -18,8 +18,8 @@ from torch import nn
 
 from dgps.algo.good_bad import drop_worst_mask
 from dgps.lqg import LinearGaussianPolicy
-from dgps.policy.packed_adam import (graphed_adam_loop, layer_blocks, minibatches as _minibatches, packed_adam_loop,
-                                     stacked_adam_loop)
+from dgps.policy.packed_adam import (cuda_graph, graphed_adam_loop, layer_blocks, minibatches as _minibatches,
+                                     packed_adam_loop, stacked_adam_loop)
 from dgps.task.sampling import SampleBatch
 from dgps.policy.worker import WorkerExited
 
@@ -353,14 +353,16 @@ def _unpack_adam(linears, opt, theta, exp_avg, exp_avg_sq, step, shapes) -> None
 @torch.no_grad()
 def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iterations: int, batch_size: int,
                      generators: Sequence[torch.Generator], optimizers: Sequence[torch.optim.Optimizer],
-                     worker=None) -> list[torch.Tensor]:
+                     worker=None, graphed: bool = False) -> list[torch.Tensor]:
     """`supervised_step` of R networks of one shape at once (R runs of a lockstep batch, each its
     own data xs[r] [S_r, dX], mus[r] [S_r, dU], precisions[r] [S_r, dU, dU], generator and Adam
     `make_optimizer` built): one `dgps.policy.packed_adam.stacked_adam_loop`. Each run's minibatches
     are the ones its generator draws alone, so its numbers are supervised_step's to float32
     rounding. Where the stacked loop does not apply (full batches, another optimizer), each run's
     `supervised_step` runs in turn. worker: a `dgps.policy.worker.SupervisedWorker` to run the
-    stacked loop in (CPU; the same numbers). Returns each run's losses [iterations]."""
+    stacked loop in (CPU; the same numbers). graphed (CUDA, `accel.supervised=graphed`): the stacked
+    loop's chunks replayed from one captured CUDA graph (the same numbers). Returns each run's
+    losses [iterations]."""
     linears = [_linear_layers(p) for p in policies]
     stackable = (iterations > 0 and len({(p.dX, p.dU, p.hidden, p.param_dtype) for p in policies}) == 1
                  and all(batch_size is not None and batch_size < x.shape[0] for x in xs)
@@ -390,7 +392,9 @@ def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iter
         except WorkerExited as e:  # the same loop here: same numbers
             warnings.warn(f"{e}; running the supervised step in this process")
     if losses is None:
-        losses = stacked_adam_loop(*args)
+        if graphed and dev.type != "cuda":
+            raise ValueError(f"accel.supervised: 'graphed' replays CUDA graphs, got tensors on {dev}")
+        losses = stacked_adam_loop(*args, capture=cuda_graph if graphed else None)
     for r, (lin, o) in enumerate(zip(linears, optimizers)):
         _unpack_adam(lin, o, theta[r], m1[r], m2[r], step[r] + iterations, shapes)
     return list(losses.unbind(0))

@@ -222,7 +222,7 @@ def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor
 def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
                       step: torch.Tensor, shapes: list[tuple[int, int]], xs: list[torch.Tensor],
                       mus: list[torch.Tensor], P: list[torch.Tensor], idx_all: list[torch.Tensor],
-                      iterations: int, chunk: int, hyper: dict) -> torch.Tensor:
+                      iterations: int, chunk: int, hyper: dict, capture=None) -> torch.Tensor:
     """`packed_adam_loop` for R networks of one shape at once (R runs of a lockstep batch): each
     layer's product is one batched product over the runs, one fused-Adam call updates them all.
 
@@ -231,7 +231,10 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     mus[r] [S_r, dU], P[r] [S_r, dU, dU]: run r's standardized inputs, targets and symmetric
     precisions; idx_all[r] [iterations, B]: its minibatch rows (one B for all runs). Returns the
     losses [R, iterations]. Run r's numbers are `packed_adam_loop`'s on its own data to float32
-    rounding (batched products sum in another order; tests/test_lockstep.py)."""
+    rounding (batched products sum in another order; tests/test_lockstep.py).
+    capture: None (eager), or capture(body) -> replay (`cuda_graph` on CUDA): every full chunk
+    after the first replays one captured chunk from static buffers, as `graphed_adam_loop` does,
+    with the eager loop's numbers (tests/test_policy_graphed.py)."""
     R, dt, dev = theta.shape[0], theta.dtype, theta.device
     B = idx_all[0].shape[1]
     if any(i.shape != (iterations, B) for i in idx_all):
@@ -252,27 +255,47 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     losses = torch.empty(iterations, R, dtype=dt, device=dev)
     b1, b2 = hyper["betas"]
     L = len(shapes)
+
+    def run(i, step_rows, loss_rows) -> None:
+        """The steps of minibatch rows i [n, R, B] with Adam step counts step_rows [n, R]; the
+        losses into loss_rows [n, R]."""
+        Xc, Mc, Pc = xs1[i], neg_mus[i], P2[i]  # [n, R, B, ...]
+        for j in range(i.shape[0]):
+            a, acts = Xc[j], []
+            for l in range(L - 1):
+                a = torch.bmm(a, W_t[l]).clamp_min_(0)
+                acts.append(a)
+                a = torch.cat([a, torch.ones(R, B, 1, dtype=dt, device=dev)], 2)
+                acts[-1] = a
+            d = torch.baddbmm(Mc[j], a, W_t[L - 1])  # [R, B, dU]: mu_theta(x) - mu
+            Pd = (Pc[j] @ d.unsqueeze(-1)).squeeze(-1)
+            loss_rows[j].copy_((Pd * d).sum((1, 2)))
+            gout = Pd
+            for l in range(L - 1, -1, -1):
+                dW[l].copy_(torch.bmm(gout.transpose(1, 2), Xc[j] if l == 0 else acts[l - 1]))
+                if l > 0:
+                    gout = torch.bmm(gout, W_no_bias[l]) * (acts[l - 1][:, :, :-1] > 0)
+            torch._fused_adam_(list(thetas), list(grads), list(m1s), list(m2s), [],
+                               list(step_rows[j].unbind(0)), lr=hyper["lr"], beta1=b1, beta2=b2,
+                               weight_decay=hyper["weight_decay"], eps=hyper["eps"], amsgrad=False, maximize=False)
+
+    chunk = max(1, min(int(chunk), iterations))
+    idx_buf, step_buf = idx[:chunk].clone(), step_at[:chunk].clone()
+    loss_buf = losses[:chunk].clone()
+    replay = None
     with torch.inference_mode():
         for start in range(0, iterations, chunk):
             stop = min(iterations, start + chunk)
-            i = idx[start:stop]
-            Xc, Mc, Pc = xs1[i], neg_mus[i], P2[i]  # [n, R, B, ...]
-            for j in range(stop - start):
-                a, acts = Xc[j], []
-                for l in range(L - 1):
-                    a = torch.bmm(a, W_t[l]).clamp_min_(0)
-                    acts.append(a)
-                    a = torch.cat([a, torch.ones(R, B, 1, dtype=dt, device=dev)], 2)
-                    acts[-1] = a
-                d = torch.baddbmm(Mc[j], a, W_t[L - 1])  # [R, B, dU]: mu_theta(x) - mu
-                Pd = (Pc[j] @ d.unsqueeze(-1)).squeeze(-1)
-                losses[start + j] = (Pd * d).sum((1, 2))
-                gout = Pd
-                for l in range(L - 1, -1, -1):
-                    dW[l].copy_(torch.bmm(gout.transpose(1, 2), Xc[j] if l == 0 else acts[l - 1]))
-                    if l > 0:
-                        gout = torch.bmm(gout, W_no_bias[l]) * (acts[l - 1][:, :, :-1] > 0)
-                torch._fused_adam_(list(thetas), list(grads), list(m1s), list(m2s), [],
-                                   list(step_at[start + j].unbind(0)), lr=hyper["lr"], beta1=b1, beta2=b2,
-                                   weight_decay=hyper["weight_decay"], eps=hyper["eps"], amsgrad=False, maximize=False)
+            if capture is None or stop - start < chunk:
+                run(idx[start:stop], step_at[start:stop], losses[start:stop])
+                continue
+            idx_buf.copy_(idx[start:stop])
+            step_buf.copy_(step_at[start:stop])
+            if start == 0:  # eager: the libraries initialize outside the capture
+                run(idx_buf, step_buf, loss_buf)
+            else:
+                if replay is None:
+                    replay = capture(lambda: run(idx_buf, step_buf, loss_buf))
+                replay()
+            losses[start:stop].copy_(loss_buf)
     return losses.t().mul(0.5)
