@@ -28,7 +28,9 @@ are what a step needs, and they compile in seconds instead of minutes of LTO.
 
 Tiles handed to tile_cholesky and tile_cholesky_solve are contiguous copies, not views of Q:
 in warp-lang 1.19 the factor of a strided view solves wrongly (the factor inherits the view's
-strides; checked on the CPU fallback).
+strides; checked on the CPU fallback). A shared tile is never overwritten from a register tile
+computed from that same tile: `tile_assign` from a register tile writes without waiting for the
+block's reads (warp/native/tile.h), which only a GPU would show.
 
 Do not add `from __future__ import annotations` here: Warp reads the annotation objects.
 """
@@ -82,6 +84,7 @@ def build(dX: int, dU: int, n_refs: int, block_dim: int) -> SimpleNamespace:
         if valid[p] == 0:
             return
         V = wp.tile_zeros(shape=(a, a), dtype=scalar, storage="shared")
+        Vf = wp.tile_zeros(shape=(a, a), dtype=scalar, storage="shared")  # V before symmetrizing
         Q = wp.tile_zeros(shape=(n, n), dtype=scalar, storage="shared")
         Quu = wp.tile_zeros(shape=(dU, dU), dtype=scalar, storage="shared")
         Qua = wp.tile_zeros(shape=(dU, a), dtype=scalar, storage="shared")
@@ -107,10 +110,11 @@ def build(dX: int, dU: int, n_refs: int, block_dim: int) -> SimpleNamespace:
             if okf == 0:
                 return
             sol = wp.tile_cholesky_solve(Lch, Qua)
-            wp.tile_assign(V, wp.tile_view(Q, offset=(0, 0), shape=(a, a)))
-            wp.tile_matmul(wp.tile_transpose(Qua), sol, V, alpha=scalar(-1.0))
-            Vs = wp.tile_map(wp.add, V, wp.tile_transpose(V)) * half
-            wp.tile_assign(V, Vs)
+            wp.tile_assign(Vf, wp.tile_view(Q, offset=(0, 0), shape=(a, a)))
+            wp.tile_matmul(wp.tile_transpose(Qua), sol, Vf, alpha=scalar(-1.0))
+            # into another tile: a register tile's assignment does not wait for the other
+            # threads' reads, and each thread reads the transposed element of another's
+            wp.tile_assign(V, wp.tile_map(wp.add, Vf, wp.tile_transpose(Vf)) * half)
             wp.tile_store(G_out, sol, offset=((p * T + t) * dU, 0))
             wp.tile_store(R_out, Lch, offset=((p * T + t) * dU, 0))
         # forward pass with KLs and the Laplace expected cost
