@@ -34,19 +34,27 @@ TESTS = {
     "test_dynamics_fit.py::test_cuda_matches_cpu": False,
     "test_loop.py::test_whole_loop_runs_on_cuda[fitted]": False,
     "test_loop.py::test_whole_loop_runs_on_cuda[analytic]": False,
+    "test_loop.py::test_gpu_kernels_run_the_loop_with_the_default_gpu_metrics": False,
     "test_lqg_dual.py::test_cuda_matches_cpu": False,
     "test_lqg_forward.py::test_warp_kernel_on_cuda_equals_cpu": False,
     "test_lqg_fused.py::test_fused_sweep_cuda_equals_cpu": False,
+    "test_lqg_tiles.py::test_block_kernel_cuda_equals_thread_kernel_on_cpu[32]": False,
+    "test_lqg_tiles.py::test_block_kernel_cuda_equals_thread_kernel_on_cpu[64]": False,
+    "test_lqg_tiles.py::test_block_kernel_cuda_equals_thread_kernel_on_cpu[128]": False,
     "test_physics_cuda.py::test_cuda_matches_cpu[dtype0-planar3]": False,
     "test_physics_cuda.py::test_cuda_matches_cpu[dtype0-arm7]": True,
     "test_physics_cuda.py::test_cuda_matches_cpu[dtype1-planar3]": False,
     "test_physics_cuda.py::test_cuda_matches_cpu[dtype1-arm7]": True,
     "test_policy.py::test_cuda_policy_pipeline": False,
+    "test_policy_graphed.py::test_graphed_loop_on_cuda_is_the_packed_loop[300-50-False]": False,
+    "test_policy_graphed.py::test_graphed_loop_on_cuda_is_the_packed_loop[130-50-False]": False,
+    "test_policy_graphed.py::test_graphed_loop_on_cuda_is_the_packed_loop[100-25-True]": False,
+    "test_policy_graphed.py::test_graphed_stacked_loop_on_cuda_is_the_eager_stacked_loop": False,
     "test_robots.py::test_fk_on_cuda_matches_cpu": False,
     "test_rollout_kernels.py::test_rollout_kernels_on_cuda_equal_cpu[planar3]": False,
     "test_rollout_kernels.py::test_rollout_kernels_on_cuda_equal_cpu[arm7]": False,
 }
-# (test_dynamics_fit, test_policy and test_robots run torch alone on the GPU: no Warp module)
+# (test_dynamics_fit, test_policy, test_policy_graphed and test_robots run torch alone on the GPU: no Warp module)
 
 
 @dataclass(frozen=True)
@@ -99,6 +107,14 @@ def _sweep(dX: int, dU: int, n_refs: int):
     return build
 
 
+def _tiles(dX: int, dU: int, n_refs: int, block_dim: int):
+    def build():
+        from dgps.lqg import _sweep_tiles
+
+        return _sweep_tiles.build(dX, dU, n_refs, block_dim).module
+    return build
+
+
 def _cost(dX: int, dU: int):
     def build():
         from dgps.lqg import _cost_kernels
@@ -107,7 +123,7 @@ def _cost(dX: int, dU: int):
     return build
 
 
-LOOP = ("loop[fitted]", "loop[analytic]")
+LOOP = ("loop[fitted]", "loop[analytic]", "loop")  # "loop": the GPU kernels' run (fitted dynamics)
 PHYS = {(n, f64): f"physics_cuda[{'dtype0' if f64 else 'dtype1'}-{'planar3' if n == 3 else 'arm7'}]"
         for n in (3, 7) for f64 in (True, False)}
 ENTRIES = [
@@ -129,6 +145,10 @@ ENTRIES = [
     Entry(_sweep(4, 2, 3), ("lqg_dual",)),
     Entry(_cost(5, 2), ("lqg_forward",)),
     Entry(_sweep(5, 2, 3), ("lqg_fused",)),
+    Entry(_tiles(12, 3, 1, 64), ("loop",)),
+    Entry(_tiles(12, 3, 3, 64), ("loop", "lqg_tiles[64]")),
+    Entry(_tiles(12, 3, 3, 32), ("lqg_tiles[32]",)),
+    Entry(_tiles(12, 3, 3, 128), ("lqg_tiles[128]",)),
 ]
 
 

@@ -99,6 +99,30 @@ def test_scripted_steps_are_bitwise_the_eager_loop(dtype, n_layers):
         assert torch.equal(a, b)
 
 
+def test_scripted_stacked_steps_are_bitwise_the_eager_loop():
+    # the worker runs the stacked loop of a batch scripted: every output bitwise the eager loop's
+    from dgps.policy.packed_adam import stacked_adam_loop
+
+    g = torch.Generator().manual_seed(9)
+    shapes = [(9, 5), (9, 9), (3, 9)]
+    n_par = sum(o * (i + 1) for o, i in shapes)
+    xs = [torch.randn(S, 5, generator=g) for S in (80, 120)]
+    mus = [torch.randn(x.shape[0], 3, generator=g) for x in xs]
+    P = [(lambda A: A @ A.mT + torch.eye(3))(torch.randn(x.shape[0], 3, 3, generator=g)) for x in xs]
+    idx = [torch.randint(x.shape[0], (50, 16), generator=g) for x in xs]
+    theta0 = 0.5 * torch.randn(2, n_par, generator=g)
+    hyper = dict(lr=1e-2, betas=(0.9, 0.99), eps=1e-8, weight_decay=0.01)
+    outs = []
+    for scripted in (False, True):
+        theta, m1, m2 = theta0.clone(), torch.zeros_like(theta0), torch.zeros_like(theta0)
+        losses = stacked_adam_loop(theta, m1, m2, torch.tensor([0.0, 3.0]), shapes, xs, mus, P, idx, 50, 12,
+                                   hyper, scripted=scripted)
+        outs.append((losses, theta, m1, m2))
+    assert not torch.equal(outs[1][1], theta0) and bool((outs[1][3] > 0).any())
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+
+
 def test_a_child_that_cannot_start_falls_back_to_this_process(monkeypatch):
     import sys
 

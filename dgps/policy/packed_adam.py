@@ -222,7 +222,8 @@ def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor
 def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
                       step: torch.Tensor, shapes: list[tuple[int, int]], xs: list[torch.Tensor],
                       mus: list[torch.Tensor], P: list[torch.Tensor], idx_all: list[torch.Tensor],
-                      iterations: int, chunk: int, hyper: dict, capture=None) -> torch.Tensor:
+                      iterations: int, chunk: int, hyper: dict, capture=None, scripted: bool = False
+                      ) -> torch.Tensor:
     """`packed_adam_loop` for R networks of one shape at once (R runs of a lockstep batch): each
     layer's product is one batched product over the runs, one fused-Adam call updates them all.
 
@@ -234,7 +235,9 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     rounding (batched products sum in another order; tests/test_lockstep.py).
     capture: None (eager), or capture(body) -> replay (`cuda_graph` on CUDA): every full chunk
     after the first replays one captured chunk from static buffers, as `graphed_adam_loop` does,
-    with the eager loop's numbers (tests/test_policy_graphed.py)."""
+    with the eager loop's numbers (tests/test_policy_graphed.py). scripted: each chunk's steps
+    compiled by TorchScript (`_scripted_stacked`, the same ops; for the worker process, as
+    `packed_adam_loop`'s)."""
     R, dt, dev = theta.shape[0], theta.dtype, theta.device
     B = idx_all[0].shape[1]
     if any(i.shape != (iterations, B) for i in idx_all):
@@ -254,30 +257,14 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     thetas, grads, m1s, m2s = theta.unbind(0), grad.unbind(0), exp_avg.unbind(0), exp_avg_sq.unbind(0)
     losses = torch.empty(iterations, R, dtype=dt, device=dev)
     b1, b2 = hyper["betas"]
-    L = len(shapes)
+    ones = torch.ones(R, B, 1, dtype=dt, device=dev)  # the activations' ones column
+    steps = _scripted_stacked() if scripted else _stacked_steps
 
     def run(i, step_rows, loss_rows) -> None:
         """The steps of minibatch rows i [n, R, B] with Adam step counts step_rows [n, R]; the
         losses into loss_rows [n, R]."""
-        Xc, Mc, Pc = xs1[i], neg_mus[i], P2[i]  # [n, R, B, ...]
-        for j in range(i.shape[0]):
-            a, acts = Xc[j], []
-            for l in range(L - 1):
-                a = torch.bmm(a, W_t[l]).clamp_min_(0)
-                acts.append(a)
-                a = torch.cat([a, torch.ones(R, B, 1, dtype=dt, device=dev)], 2)
-                acts[-1] = a
-            d = torch.baddbmm(Mc[j], a, W_t[L - 1])  # [R, B, dU]: mu_theta(x) - mu
-            Pd = (Pc[j] @ d.unsqueeze(-1)).squeeze(-1)
-            loss_rows[j].copy_((Pd * d).sum((1, 2)))
-            gout = Pd
-            for l in range(L - 1, -1, -1):
-                dW[l].copy_(torch.bmm(gout.transpose(1, 2), Xc[j] if l == 0 else acts[l - 1]))
-                if l > 0:
-                    gout = torch.bmm(gout, W_no_bias[l]) * (acts[l - 1][:, :, :-1] > 0)
-            torch._fused_adam_(list(thetas), list(grads), list(m1s), list(m2s), [],
-                               list(step_rows[j].unbind(0)), lr=hyper["lr"], beta1=b1, beta2=b2,
-                               weight_decay=hyper["weight_decay"], eps=hyper["eps"], amsgrad=False, maximize=False)
+        steps(xs1[i], neg_mus[i], P2[i], W_t, W_no_bias, dW, list(thetas), list(grads), list(m1s), list(m2s),
+              list(step_rows.unbind(0)), loss_rows, ones, hyper["lr"], b1, b2, hyper["weight_decay"], hyper["eps"])
 
     chunk = max(1, min(int(chunk), iterations))
     idx_buf, step_buf = idx[:chunk].clone(), step_at[:chunk].clone()
@@ -299,3 +286,51 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
                 replay()
             losses[start:stop].copy_(loss_buf)
     return losses.t().mul(0.5)
+
+
+def _stacked_steps(Xc: torch.Tensor, Mc: torch.Tensor, Pc: torch.Tensor, W_t: List[torch.Tensor],
+                   W_no_bias: List[torch.Tensor], dW: List[torch.Tensor], thetas: List[torch.Tensor],
+                   grads: List[torch.Tensor], m1s: List[torch.Tensor], m2s: List[torch.Tensor],
+                   step_rows: List[torch.Tensor], loss_rows: torch.Tensor, ones: torch.Tensor, lr: float,
+                   beta1: float, beta2: float, weight_decay: float, eps: float) -> None:
+    """Xc.shape[0] steps of `stacked_adam_loop`: minibatches Xc [n, R, B, dX + 1] (ones column
+    included), Mc [n, R, B, dU] (-mu), Pc [n, R, B, dU, dU] (2/B P); step_rows[j] [R] Adam's
+    counts of step j; losses into loss_rows [n, R]; ones [R, B, 1]. Eager, or compiled by
+    `_scripted_stacked` (the same ops)."""
+    L = len(W_t)
+    for j in range(Xc.shape[0]):
+        a = Xc[j]
+        acts: List[torch.Tensor] = []
+        for l in range(L - 1):
+            a = torch.cat([torch.bmm(a, W_t[l]).clamp_min_(0), ones], 2)
+            acts.append(a)
+        d = torch.baddbmm(Mc[j], a, W_t[L - 1])  # [R, B, dU]: mu_theta(x) - mu
+        Pd = torch.matmul(Pc[j], d.unsqueeze(-1)).squeeze(-1)
+        loss_rows[j].copy_((Pd * d).sum([1, 2]))
+        gout = Pd
+        for k in range(L):
+            l = L - 1 - k
+            src = Xc[j] if l == 0 else acts[l - 1]
+            dW[l].copy_(torch.bmm(gout.transpose(1, 2), src))
+            if l > 0:
+                gout = torch.bmm(gout, W_no_bias[l]) * (acts[l - 1][:, :, :-1] > 0)
+        # the parameter lists come from the caller (see `_steps`)
+        torch._fused_adam_(thetas, grads, m1s, m2s, [], list(step_rows[j].unbind(0)), lr=lr, beta1=beta1,
+                           beta2=beta2, weight_decay=weight_decay, eps=eps, amsgrad=False, maximize=False)
+
+
+_SCRIPTED_STACKED = None
+
+
+def _scripted_stacked():
+    """`_stacked_steps` compiled by TorchScript, once per process (eager where it fails, as `_scripted`)."""
+    global _SCRIPTED_STACKED
+    if _SCRIPTED_STACKED is None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                _SCRIPTED_STACKED = torch.jit.script(_stacked_steps)
+        except Exception as e:  # noqa: BLE001 - a slower but equal fallback
+            warnings.warn(f"TorchScript could not compile the stacked supervised loop ({e}); running it eagerly")
+            _SCRIPTED_STACKED = _stacked_steps
+    return _SCRIPTED_STACKED

@@ -139,9 +139,9 @@ def _serve(recv_fd: int, send_fd: int, threads: int) -> None:
         except (EOFError, OSError, pickle.UnpicklingError):  # the parent closed the pipe or exited
             return
         try:
-            if isinstance(args[0], str):  # ("stacked", args): R networks, eager as in the parent
+            if isinstance(args[0], str):  # ("stacked", args): R networks, the same ops scripted
                 args = args[1]
-                losses = stacked_adam_loop(*args)
+                losses = stacked_adam_loop(*args, scripted=True)
             else:
                 losses = packed_adam_loop(*args, scripted=True)  # the GIL is this process's alone
             theta, exp_avg, exp_avg_sq = args[0], args[1], args[2]
