@@ -60,6 +60,25 @@ def test_graphed_loop_bookkeeping_is_the_packed_loop_bitwise(iterations, chunk, 
     assert not torch.equal(got[0], r["theta"])  # it trained
 
 
+def test_a_capture_that_fails_runs_the_chunks_eagerly():
+    """A capture that raises (an op the CUDA graph cannot record): a warning, then the same
+    numbers from the eager loop, for the packed and the stacked loop."""
+    def failing(body):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    r = _problem(iterations=40)
+    want = _run(packed_adam_loop, r, 40, 7)
+    with pytest.warns(UserWarning, match="could not be captured as a CUDA graph.*running it eagerly"):
+        got = _run(graphed_adam_loop, r, 40, 7, capture=failing)
+    for a, b in zip(want, got):
+        assert torch.equal(a, b)
+    want = _stacked(40, 7)
+    with pytest.warns(UserWarning, match="could not be captured"):
+        got = _stacked(40, 7, capture=failing)
+    for a, b in zip(want, got):
+        assert torch.equal(a, b)
+
+
 def _stacked(iterations, chunk, device="cpu", **kw):
     runs = [_problem(S=S, iterations=iterations, device=device, seed=s) for s, S in ((3, 40), (4, 57))]
     theta = torch.stack([r["theta"] for r in runs])

@@ -1,5 +1,9 @@
 """Fused LQG sweeps on Warp: one kernel launch evaluates P candidate multiplier sets.
 
+Two kernels: a thread per candidate (`_sweep_kernels`, the default; `WarpSweep`) or a thread block
+per candidate sharing each time step's products through Warp tiles (`_sweep_tiles`, for the GPU;
+`WarpTilesSweep`, `accel.sweep=warp_tiles`), the same numbers to rounding.
+
 `FusedSweep` converts an update's fixed data (dynamics, task cost, the reference policies and
 their -log q quadratics) to Warp arrays once; `run` then takes the candidates (condition index,
 term weights, validity) and returns per candidate the KL to each reference, the expected cost,
@@ -181,12 +185,10 @@ class FusedSweep:
             outputs = [wp.from_torch(G.view(-1, a)), wp.from_torch(Rc.view(-1, dU))]
             launch = lambda args, dim: wp.launch_tiled(  # noqa: E731
                 self.kt.sweep, dim=[dim], inputs=args, block_dim=self.block_dim, device=self._wp_device)
-            rows = T * dU  # of G and Rc per candidate
         else:
             outputs = [wp.from_torch(G, dtype=k.mat_ua), wp.from_torch(Rc, dtype=k.mat_uu)]
             launch = lambda args, dim: wp.launch(  # noqa: E731
                 k.sweep, dim=dim, inputs=args, device=self._wp_device)
-            rows = 1
         outputs += [wp.from_torch(kl), wp.from_torch(cost), wp.from_torch(ok)]
         if dev.type == "cuda":
             with wp.ScopedStream(wp.stream_from_torch(dev)):
@@ -198,7 +200,7 @@ class FusedSweep:
             with _CPU_TILE_LOCK:
                 launch(inputs + outputs, P)
         else:
-            self._launch_cpu(launch, inputs, outputs, P, rows)
+            self._launch_cpu(launch, inputs, outputs, P)
         okb = ok.bool()
         kl = torch.where(okb[:, None], kl, 0.0)
         cost = torch.where(okb, cost, 0.0)
@@ -208,12 +210,11 @@ class FusedSweep:
         return kl, cost, okb, policy
 
     @staticmethod
-    def _launch_cpu(launch, inputs, outputs, P: int, rows: int) -> None:
-        """launch(args, dim) over P candidates, split in contiguous chunks over `cpu_threads()`
-        threads; the gains' outputs have `rows` rows per candidate, the other outputs one."""
+    def _launch_cpu(launch, inputs, outputs, P: int) -> None:
+        """launch(args, dim) of the thread kernel over P candidates, split in contiguous chunks
+        over `cpu_threads()` threads."""
         def part(lo, hi):
-            gains = [x[lo * rows:hi * rows] for x in outputs[:2]]
-            args = [x[lo:hi] for x in inputs[:3]] + inputs[3:] + gains + [x[lo:hi] for x in outputs[2:]]
+            args = [x[lo:hi] for x in inputs[:3]] + inputs[3:] + [x[lo:hi] for x in outputs]
             launch(args, hi - lo)
 
         _on_cpu_threads(P, part)

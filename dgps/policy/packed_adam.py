@@ -154,14 +154,22 @@ def graphed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
                 loop.run(start, stop)
                 continue
             loop.load_static(start, stop)
-            if start == 0:
-                loop.run_static()
-            else:
-                if replay is None:
-                    replay = capture(loop.run_static)
-                replay()
+            if start > 0 and replay is None:
+                replay = _captured(capture, loop.run_static)
+            (loop.run_static if start == 0 else replay)()
             loop.losses[start:stop].copy_(loop.loss_buf)
     return loop.losses.mul_(0.5)
+
+
+def _captured(capture, body):
+    """capture(body), or body itself (eager, with a warning) where the capture fails: a capture
+    only records, so nothing has run and the loop goes on with the same numbers."""
+    try:
+        return capture(body)
+    except Exception as e:  # noqa: BLE001 - a slower but equal fallback
+        warnings.warn(f"the supervised loop could not be captured as a CUDA graph ({type(e).__name__}: "
+                      f"{e}); running it eagerly")
+        return body
 
 
 _SCRIPTED = None
@@ -278,12 +286,10 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
                 continue
             idx_buf.copy_(idx[start:stop])
             step_buf.copy_(step_at[start:stop])
-            if start == 0:  # eager: the libraries initialize outside the capture
-                run(idx_buf, step_buf, loss_buf)
-            else:
-                if replay is None:
-                    replay = capture(lambda: run(idx_buf, step_buf, loss_buf))
-                replay()
+            body = lambda: run(idx_buf, step_buf, loss_buf)  # noqa: E731
+            if start > 0 and replay is None:  # after the eager first chunk (libraries initialize)
+                replay = _captured(capture, body)
+            (body if start == 0 else replay)()
             losses[start:stop].copy_(loss_buf)
     return losses.t().mul(0.5)
 
