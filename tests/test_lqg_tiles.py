@@ -127,8 +127,8 @@ def test_cpu_tile_launches_are_serialized():
 @pytest.mark.parametrize("dX,dU,max_kib", [(12, 3, 48), (6, 3, 48), (38, 7, 227)])
 def test_block_kernel_compiles_for_cuda_within_shared_memory(tmp_path, dX, dU, max_kib):
     """NVRTC (shipped with warp-lang) compiles the block kernel to sm_90 PTX here; its shared
-    memory fits one block: under the default 48 KiB at the paper's and planar3's sizes, under the
-    H100's 227 KiB opt-in (which Warp requests) at arm7's."""
+    memory fits one block: under the default 48 KiB at planar3's size (dX = 12, the paper's) and a
+    smaller one, under the H100's 227 KiB opt-in (which Warp requests) at arm7's (dX = 38)."""
     from warp._src import context
 
     from dgps.lqg import _sweep_tiles
