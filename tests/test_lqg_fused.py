@@ -49,11 +49,13 @@ def test_fused_sweep_with_subsets_of_references(with_good, with_bad):
         assert torch.allclose(st_t[n], st_w[n], rtol=1e-9, atol=1e-9), n
 
 
-def test_dualist_update_same_result_on_both_backends():
+@pytest.mark.parametrize("backend", ["warp", "warp_tiles"])
+def test_dualist_update_same_result_on_both_backends(backend):
+    # warp_tiles: the block kernel (tests/test_lqg_tiles.py)
     dyn, cost, prior, good, bad = random_problem(M=3, T=40, dX=4, dU=2, seed=5)
     kw = dict(eps=2.0, chi=15.0, xi=40.0, infeasible="cap")
     rt = dualist_update(dyn, cost, prior, good, bad, backend="torch", **kw)
-    rw = dualist_update(dyn, cost, prior, good, bad, backend="warp", **kw)
+    rw = dualist_update(dyn, cost, prior, good, bad, backend=backend, **kw)
     assert rt.fallback == rw.fallback and rt.n_passes == rw.n_passes
     for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "expected_cost"):
         assert torch.allclose(getattr(rt, n), getattr(rw, n), rtol=1e-7, atol=1e-9), n

@@ -85,17 +85,6 @@ def test_block_kernel_never_reads_the_last_steps_dynamics():
     _close(ref, got, ref[0]["ok"])
 
 
-def test_dualist_update_on_the_block_kernel():
-    dyn, cost, prior, good, bad = random_problem(M=3, T=40, dX=4, dU=2, seed=5)
-    kw = dict(eps=2.0, chi=15.0, xi=40.0, infeasible="cap")
-    rw = dualist_update(dyn, cost, prior, good, bad, backend="warp", **kw)
-    rt = dualist_update(dyn, cost, prior, good, bad, backend="warp_tiles", **kw)
-    assert rt.fallback == rw.fallback and rt.n_passes == rw.n_passes
-    for n in ("eta", "omega", "nu", "kl_prior", "kl_good", "kl_bad", "expected_cost"):
-        assert torch.allclose(getattr(rw, n), getattr(rt, n), rtol=1e-7, atol=1e-9), n
-    assert torch.allclose(rw.policy.K, rt.policy.K, rtol=1e-7, atol=1e-9)
-
-
 def test_block_kernel_options_are_validated():
     dyn, cost, prior, _, _ = random_problem(M=1, T=5, dX=3, dU=1, seed=0)
     with pytest.raises(ValueError, match="kernel"):

@@ -172,22 +172,24 @@ def _captured(capture, body):
         return body
 
 
-_SCRIPTED = None
+_SCRIPTED: dict = {}
 
 
-def _scripted():
-    """`_steps` compiled by TorchScript, once per process. torch 2.13 marks `torch.jit.script`
-    deprecated (torch is pinned); where it fails, the same Python function runs eagerly."""
-    global _SCRIPTED
-    if _SCRIPTED is None:
+def _scripted(fn=None):
+    """`fn` (default `_steps`; also `_stacked_steps`) compiled by TorchScript, once per process.
+    torch 2.13 marks `torch.jit.script` deprecated (torch is pinned); where it fails, the same
+    Python function runs eagerly."""
+    fn = _steps if fn is None else fn
+    if fn not in _SCRIPTED:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", DeprecationWarning)
-                _SCRIPTED = torch.jit.script(_steps)
+                _SCRIPTED[fn] = torch.jit.script(fn)
         except Exception as e:  # noqa: BLE001 - a slower but equal fallback
-            warnings.warn(f"TorchScript could not compile the supervised loop ({e}); running it eagerly")
-            _SCRIPTED = _steps
-    return _SCRIPTED
+            warnings.warn(f"TorchScript could not compile {fn.__name__} of the supervised loop ({e}); "
+                          "running it eagerly")
+            _SCRIPTED[fn] = fn
+    return _SCRIPTED[fn]
 
 
 def _steps(Xs: List[torch.Tensor], Ms: List[torch.Tensor], Ps: List[torch.Tensor], W_t: List[torch.Tensor],
@@ -244,7 +246,7 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     capture: None (eager), or capture(body) -> replay (`cuda_graph` on CUDA): every full chunk
     after the first replays one captured chunk from static buffers, as `graphed_adam_loop` does,
     with the eager loop's numbers (tests/test_policy_graphed.py). scripted: each chunk's steps
-    compiled by TorchScript (`_scripted_stacked`, the same ops; for the worker process, as
+    compiled by TorchScript (`_scripted`, the same ops; for the worker process, as
     `packed_adam_loop`'s)."""
     R, dt, dev = theta.shape[0], theta.dtype, theta.device
     B = idx_all[0].shape[1]
@@ -266,7 +268,7 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     losses = torch.empty(iterations, R, dtype=dt, device=dev)
     b1, b2 = hyper["betas"]
     ones = torch.ones(R, B, 1, dtype=dt, device=dev)  # the activations' ones column
-    steps = _scripted_stacked() if scripted else _stacked_steps
+    steps = _scripted(_stacked_steps) if scripted else _stacked_steps
 
     def run(i, step_rows, loss_rows) -> None:
         """The steps of minibatch rows i [n, R, B] with Adam step counts step_rows [n, R]; the
@@ -302,7 +304,7 @@ def _stacked_steps(Xc: torch.Tensor, Mc: torch.Tensor, Pc: torch.Tensor, W_t: Li
     """Xc.shape[0] steps of `stacked_adam_loop`: minibatches Xc [n, R, B, dX + 1] (ones column
     included), Mc [n, R, B, dU] (-mu), Pc [n, R, B, dU, dU] (2/B P); step_rows[j] [R] Adam's
     counts of step j; losses into loss_rows [n, R]; ones [R, B, 1]. Eager, or compiled by
-    `_scripted_stacked` (the same ops)."""
+    `_scripted` (the same ops)."""
     L = len(W_t)
     for j in range(Xc.shape[0]):
         a = Xc[j]
@@ -323,20 +325,3 @@ def _stacked_steps(Xc: torch.Tensor, Mc: torch.Tensor, Pc: torch.Tensor, W_t: Li
         # the parameter lists come from the caller (see `_steps`)
         torch._fused_adam_(thetas, grads, m1s, m2s, [], list(step_rows[j].unbind(0)), lr=lr, beta1=beta1,
                            beta2=beta2, weight_decay=weight_decay, eps=eps, amsgrad=False, maximize=False)
-
-
-_SCRIPTED_STACKED = None
-
-
-def _scripted_stacked():
-    """`_stacked_steps` compiled by TorchScript, once per process (eager where it fails, as `_scripted`)."""
-    global _SCRIPTED_STACKED
-    if _SCRIPTED_STACKED is None:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", DeprecationWarning)
-                _SCRIPTED_STACKED = torch.jit.script(_stacked_steps)
-        except Exception as e:  # noqa: BLE001 - a slower but equal fallback
-            warnings.warn(f"TorchScript could not compile the stacked supervised loop ({e}); running it eagerly")
-            _SCRIPTED_STACKED = _stacked_steps
-    return _SCRIPTED_STACKED
