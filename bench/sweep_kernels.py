@@ -65,8 +65,9 @@ def main(argv=None) -> int:
         cand_m = torch.arange(M).repeat_interleave(a.candidates).to(dev)
         # eta large enough that Q_uu stays positive definite: every candidate runs to t = 0
         eta = torch.exp(1 + torch.rand(P, generator=g, dtype=torch.float64))
-        w = torch.stack([torch.ones(P, dtype=torch.float64), eta, 0.05 * torch.ones(P, dtype=torch.float64),
-                         -0.05 * torch.ones(P, dtype=torch.float64)], -1) / (eta + 0.05 - 0.05)[:, None]
+        # omega = nu = 0.05, so D = eta + omega - nu = eta; term weights [1, eta, omega, -nu] / D
+        w = torch.stack([torch.ones(P, dtype=torch.float64), eta, torch.full((P,), 0.05, dtype=torch.float64),
+                         torch.full((P,), -0.05, dtype=torch.float64)], -1) / eta[:, None]
         w, valid = w.to(dev), torch.ones(P, dtype=torch.bool, device=dev)
         arms = {"thread": FusedSweep(dyn, cost, refs)}
         for b in blocks:

@@ -94,6 +94,12 @@ def test_block_kernel_options_are_validated():
     p32 = [o.to(dtype=torch.float32) for o in random_problem(M=1, T=5, dX=3, dU=1, seed=0)]
     with pytest.raises(ValueError, match="'warp_tiles' needs float64"):
         dualist_update(*p32, eps=1.0, chi=1.0, xi=1.0, backend="warp_tiles")
+    from dgps.lqg.backends import laplace_costs, policy_expected_cost
+
+    with pytest.raises(ValueError, match="'warp_tiles' is a sweep kernel"):
+        policy_expected_cost(prior.K, prior.k, prior.cov, dyn, cost, backend="warp_tiles")
+    with pytest.raises(ValueError, match="'warp_tiles' is a sweep kernel"):
+        laplace_costs((prior, dyn, cost), backend="warp_tiles")
 
 
 def test_cpu_tile_launches_are_serialized():

@@ -30,9 +30,8 @@ if TYPE_CHECKING:  # annotations only: dgps.algo.components imports this module
     from dgps.algo.components import Components
     from dgps.lqg import LinearGaussianPolicy
 
-__all__ = ["Overlap", "SerialExecution", "OverlappedExecution", "collected_ahead", "execution_for", "pipelined",
-           "collect_beside", "supervised_worker",
-           "supervised_worker_for"]
+__all__ = ["Overlap", "SerialExecution", "OverlappedExecution", "collect_beside", "collected_ahead", "execution_for",
+           "pipelined", "supervised_worker", "supervised_worker_for"]
 
 log = logging.getLogger(__name__)
 

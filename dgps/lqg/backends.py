@@ -70,9 +70,17 @@ def expected_cost_backend(name: str) -> ExpectedCost:
     """The ExpectedCost of a resolved name ("torch" or "warp")."""
     if name == "torch":
         return laplace_expected_cost
-    if name in ("warp", "warp_tiles"):
+    if name == "warp":
         return warp_expected_cost
     raise ValueError(f"backend: expected 'warp' or 'torch', got {name!r}")
+
+
+def _expected_cost_name(backend: str, like: torch.Tensor) -> str:
+    """`resolve_backend` for the expected cost, which has one Warp kernel: "warp_tiles" (a sweep
+    kernel) is refused by name."""
+    if backend == "warp_tiles":
+        raise ValueError("backend: 'warp_tiles' is a sweep kernel; the expected cost takes 'auto', 'warp' or 'torch'")
+    return resolve_backend(backend, like)
 
 
 def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
@@ -82,11 +90,9 @@ def policy_expected_cost(K: torch.Tensor, k: torch.Tensor, cov: torch.Tensor,
     `backend` ("warp": the kernel, float64 only; "torch": the reference; "auto": warp where
     available). Both give the same numbers to rounding; non-finite inputs give non-finite
     costs on both."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend: expected 'auto', 'warp' or 'torch', got {backend!r}")
     if backend == "warp" and K.dtype != torch.float64:
         raise ValueError(f"backend: 'warp' needs float64, got {K.dtype}")
-    return expected_cost_backend(resolve_backend(backend, K))(K, k, cov, dyn, cost)
+    return expected_cost_backend(_expected_cost_name(backend, K))(K, k, cov, dyn, cost)
 
 
 def laplace_costs(*triples: tuple[LinearGaussianPolicy, LinearGaussianDynamics, QuadraticCost], block: int = 64,
@@ -101,7 +107,7 @@ def laplace_costs(*triples: tuple[LinearGaussianPolicy, LinearGaussianDynamics, 
     ~3 MB per condition, the joint [x; u] covariance is never formed).
     """
     dev = triples[0][0].K.device
-    if resolve_backend(backend, triples[0][0].K) == "warp":
+    if _expected_cost_name(backend, triples[0][0].K) == "warp":
         return [warp_expected_cost(pol.K, pol.k, pol.cov, dyn, cost).cpu() for pol, dyn, cost in triples]
     pieces = [(i, m0, min(m0 + block, pol.M)) for i, (pol, _, _) in enumerate(triples)
               for m0 in range(0, pol.M, block)]

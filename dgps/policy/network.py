@@ -292,9 +292,9 @@ def _train_packed(linears, opt, xs, mus, P, idx_all, iterations, chunk, worker=N
                   loop=packed_adam_loop) -> torch.Tensor:
     """The supervised loop on the parameters and Adam's moments packed into one flat vector
     (`loop`: `dgps.policy.packed_adam.packed_adam_loop`, or `graphed_adam_loop` on CUDA; in
-    `worker`'s process if given). At the end the
-    parameters and the optimizer state are written back as `opt.step()` would have left them
-    (same elementwise Adam; tests/test_policy.py compares with the plain loop).
+    `worker`'s process if given). At the end the parameters and the optimizer state are written
+    back as `opt.step()` would have left them (same elementwise Adam; tests/test_policy.py compares
+    with the plain loop).
     """
     dt, dev = xs.dtype, xs.device
     if iterations == 0:
@@ -370,9 +370,10 @@ def supervised_steps(policies: Sequence[GlobalPolicy], xs, mus, precisions, iter
                  and len({tuple(o.param_groups[0][k] for k in ("lr", "betas", "eps", "weight_decay"))
                           for o in optimizers}) == 1)
     if not stackable:
+        trainer = GraphedAdamTrainer() if graphed else None
         return [supervised_step(p, x, m, P, iterations=iterations, batch_size=batch_size, generator=g, optimizer=o,
-                                worker=worker) for p, x, m, P, g, o in zip(policies, xs, mus, precisions, generators,
-                                                                         optimizers)]
+                                worker=worker, trainer=trainer)
+                for p, x, m, P, g, o in zip(policies, xs, mus, precisions, generators, optimizers)]
     dt, dev = policies[0].param_dtype, policies[0].x_mean.device
     data, packed = [], []
     for p, x, m, P, g, o, lin in zip(policies, xs, mus, precisions, generators, optimizers, linears):

@@ -52,9 +52,7 @@ def packed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: tor
     # the loop's buffers and views were made by _Loop, outside: inside, only in-place writes to
     # them (allowed on normal tensors) and temporaries; no version counters or autograd dispatch
     with torch.inference_mode():
-        for start in range(0, iterations, chunk):
-            stop = min(iterations, start + chunk)
-            loop.run(start, stop)
+        _run_chunks(iterations, chunk, loop.run)
     return loop.losses.mul_(0.5)
 
 
@@ -146,19 +144,29 @@ def graphed_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
     loop = _Loop(theta, exp_avg, exp_avg_sq, step, shapes, xs, mus, P, idx_all, iterations, hyper, _steps)
     chunk = max(1, min(int(chunk), iterations))
     loop.static_buffers(chunk)
-    replay = None
     with torch.inference_mode():
-        for start in range(0, iterations, chunk):
-            stop = min(iterations, start + chunk)
-            if stop - start < chunk:  # the last, shorter chunk
-                loop.run(start, stop)
-                continue
-            loop.load_static(start, stop)
-            if start > 0 and replay is None:
-                replay = _captured(capture, loop.run_static)
-            (loop.run_static if start == 0 else replay)()
-            loop.losses[start:stop].copy_(loop.loss_buf)
+        _run_chunks(iterations, chunk, loop.run, capture, loop.load_static, loop.run_static,
+                    lambda start, stop: loop.losses[start:stop].copy_(loop.loss_buf))
     return loop.losses.mul_(0.5)
+
+
+def _run_chunks(iterations: int, chunk: int, run, capture=None, load=None, body=None, store=None) -> None:
+    """The chunk loop of the Adam loops: run(start, stop) runs steps start..stop-1 eagerly. With
+    `capture` (capture(body) -> replay), each full chunk instead loads its minibatch rows and step
+    counts into the static buffers (load(start, stop)), runs body() on them (eagerly for the first
+    chunk, so that libraries initialize outside the capture; then the replay of its one capture)
+    and stores its losses (store(start, stop)); a last, shorter chunk runs eagerly."""
+    replay = None
+    for start in range(0, iterations, chunk):
+        stop = min(iterations, start + chunk)
+        if capture is None or stop - start < chunk:
+            run(start, stop)
+            continue
+        load(start, stop)
+        if start > 0 and replay is None:
+            replay = _captured(capture, body)
+        (body if start == 0 else replay)()
+        store(start, stop)
 
 
 def _captured(capture, body):
@@ -277,22 +285,16 @@ def stacked_adam_loop(theta: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: to
               list(step_rows.unbind(0)), loss_rows, ones, hyper["lr"], b1, b2, hyper["weight_decay"], hyper["eps"])
 
     chunk = max(1, min(int(chunk), iterations))
-    idx_buf, step_buf = idx[:chunk].clone(), step_at[:chunk].clone()
-    loss_buf = losses[:chunk].clone()
-    replay = None
+    idx_buf, step_buf, loss_buf = idx[:chunk].clone(), step_at[:chunk].clone(), losses[:chunk].clone()
+
+    def load(start, stop):
+        idx_buf.copy_(idx[start:stop])
+        step_buf.copy_(step_at[start:stop])
+
     with torch.inference_mode():
-        for start in range(0, iterations, chunk):
-            stop = min(iterations, start + chunk)
-            if capture is None or stop - start < chunk:
-                run(idx[start:stop], step_at[start:stop], losses[start:stop])
-                continue
-            idx_buf.copy_(idx[start:stop])
-            step_buf.copy_(step_at[start:stop])
-            body = lambda: run(idx_buf, step_buf, loss_buf)  # noqa: E731
-            if start > 0 and replay is None:  # after the eager first chunk (libraries initialize)
-                replay = _captured(capture, body)
-            (body if start == 0 else replay)()
-            losses[start:stop].copy_(loss_buf)
+        _run_chunks(iterations, chunk, lambda start, stop: run(idx[start:stop], step_at[start:stop], losses[start:stop]),
+                    capture, load, lambda: run(idx_buf, step_buf, loss_buf),
+                    lambda start, stop: losses[start:stop].copy_(loss_buf))
     return losses.t().mul(0.5)
 
 
